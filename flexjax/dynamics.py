@@ -1,0 +1,312 @@
+"""Rigid-body terms M(q), C(q, q̇) q̇ + g(q) of an elastic-joint arm, in pure JAX.
+
+Two interchangeable backends compute the same quantities as MuJoCo's ``mj_fullM`` and
+``qfrc_bias`` (tested against MuJoCo C):
+
+* ``"chain"`` (default): a vectorised Jacobian / recursive Newton–Euler kernel built from the
+  compiled MuJoCo model's own arrays (body poses, inertias, joint axes and anchors), for trees in
+  which every body carries at most one hinge joint. Any MJCF or URDF arm of that kind loads.
+* ``"mjx"``: MuJoCo MJX's ``kinematics → com_pos → crb → com_vel → rne`` pipeline, for anything
+  MJX supports; about 3-4x slower per evaluation on CPU (DESIGN §2).
+
+References: Cao et al. 2019, eq. (7); flexjax DESIGN §2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from flexjax.robot import Robot
+
+
+def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """(…, 4) unit quaternions w x y z → (…, 3, 3) rotation matrices (numpy, setup time)."""
+    q = np.asarray(quat, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def _axis_angle(axis: jax.Array, angle: jax.Array) -> jax.Array:
+    """Rodrigues: rotation matrix (3, 3) about the unit ``axis`` (3,) by ``angle`` [rad]."""
+    x, y, z = axis[0], axis[1], axis[2]
+    c, s = jnp.cos(angle), jnp.sin(angle)
+    C = 1 - c
+    return jnp.stack(
+        [
+            jnp.stack([c + x * x * C, x * y * C - z * s, x * z * C + y * s]),
+            jnp.stack([y * x * C + z * s, c + y * y * C, y * z * C - x * s]),
+            jnp.stack([z * x * C - y * s, z * y * C + x * s, c + z * z * C]),
+        ]
+    )
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ChainModel:
+    """Arrays of a tree of rigid bodies with at most one hinge per body (world body excluded).
+
+    nb bodies (world excluded), n hinge joints. Static structure lives in the meta fields.
+    """
+
+    body_pos: jax.Array  # (nb, 3) body frame origin in parent frame [m]
+    body_rot: jax.Array  # (nb, 3, 3) body frame orientation in parent frame
+    com: jax.Array  # (nb, 3) centre of mass in body frame [m]
+    inertia: jax.Array  # (nb, 3, 3) rotational inertia about the COM, body frame [kg m²]
+    mass: jax.Array  # (nb,) [kg]
+    axis: jax.Array  # (nb, 3) hinge axis in body frame (zeros where no joint)
+    anchor: jax.Array  # (nb, 3) hinge anchor in body frame [m]
+    armature: jax.Array  # (n,) rotor inertia added to diag(M) [kg m²]
+    gravity: jax.Array  # (3,) [m/s²]
+    tip_pos: jax.Array  # (3,) tip point in the tip body's frame [m]
+    parent: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))  # -1 = world
+    dof: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))  # -1 = welded
+    tip_body: int = dataclasses.field(metadata=dict(static=True))  # index into the nb bodies
+    n_joints: int = dataclasses.field(metadata=dict(static=True))
+
+
+def chain_model(robot: Robot, dtype: Any = None) -> ChainModel:
+    """Builds the chain kernel's arrays from the compiled MuJoCo model of ``robot``.
+
+    Raises:
+      ValueError: if a body carries more than one joint (use the ``mjx`` backend then).
+    """
+    m = robot.mj_model
+    dtype = dtype or jnp.zeros(()).dtype
+    nb = m.nbody - 1
+    dof = []
+    axis = np.zeros((nb, 3))
+    anchor = np.zeros((nb, 3))
+    for b in range(1, m.nbody):
+        nj = m.body_jntnum[b]
+        if nj > 1:
+            raise ValueError(f"body {b} has {nj} joints: the chain backend needs at most one")
+        if nj == 1:
+            j = m.body_jntadr[b]
+            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+                raise ValueError(f"joint {j} is not a hinge")
+            dof.append(int(m.jnt_dofadr[j]))
+            axis[b - 1] = m.jnt_axis[j]
+            anchor[b - 1] = m.jnt_pos[j]
+        else:
+            dof.append(-1)
+    irot = _quat_to_mat(m.body_iquat[1:])
+    inertia = np.einsum("bij,bj,bkj->bik", irot, m.body_inertia[1:], irot)
+    if robot.tip_site >= 0:
+        tip_pos = m.site_pos[robot.tip_site]
+    else:
+        tip_pos = np.zeros(3)
+    as_ = lambda a: jnp.asarray(a, dtype=dtype)  # noqa: E731
+    return ChainModel(
+        body_pos=as_(m.body_pos[1:]),
+        body_rot=as_(_quat_to_mat(m.body_quat[1:])),
+        com=as_(m.body_ipos[1:]),
+        inertia=as_(inertia),
+        mass=as_(m.body_mass[1:]),
+        axis=as_(axis),
+        anchor=as_(anchor),
+        armature=as_(m.dof_armature),
+        gravity=as_(m.opt.gravity),
+        tip_pos=as_(tip_pos),
+        parent=tuple(int(p) - 1 for p in m.body_parentid[1:]),
+        dof=tuple(dof),
+        tip_body=int(robot.tip_body) - 1,
+        n_joints=int(m.nv),
+    )
+
+
+def _forward_kinematics(cm: ChainModel, q: jax.Array):
+    """World poses of every body frame; joint axes and anchors in world.
+
+    Returns: (pos (nb,3), rot (nb,3,3), axis_w (nb,3), anchor_w (nb,3)).
+    """
+    nb = len(cm.parent)
+    pos, rot, axw, anw = [None] * nb, [None] * nb, [None] * nb, [None] * nb
+    eye = jnp.eye(3, dtype=cm.body_pos.dtype)
+    zero = jnp.zeros(3, dtype=cm.body_pos.dtype)
+    for b in range(nb):  # static, short loop: unrolled under jit
+        p = cm.parent[b]
+        ppos, prot = (zero, eye) if p < 0 else (pos[p], rot[p])
+        x = ppos + prot @ cm.body_pos[b]
+        r = prot @ cm.body_rot[b]
+        j = cm.dof[b]
+        if j >= 0:
+            a_w = r @ cm.axis[b]
+            o_w = x + r @ cm.anchor[b]
+            r = r @ _axis_angle(cm.axis[b], q[j])
+            x = o_w - r @ cm.anchor[b]
+        else:
+            a_w, o_w = zero, x
+        pos[b], rot[b], axw[b], anw[b] = x, r, a_w, o_w
+    return jnp.stack(pos), jnp.stack(rot), jnp.stack(axw), jnp.stack(anw)
+
+
+def _ancestor_mask(cm: ChainModel) -> np.ndarray:
+    """(nb, n) 1 where joint j moves body b (j on b's path to the world)."""
+    nb = len(cm.parent)
+    mask = np.zeros((nb, cm.n_joints))
+    for b in range(nb):
+        a = b
+        while a >= 0:
+            if cm.dof[a] >= 0:
+                mask[b, cm.dof[a]] = 1.0
+            a = cm.parent[a]
+    return mask
+
+
+def _joint_body(cm: ChainModel) -> np.ndarray:
+    """(n,) body index of each joint."""
+    out = np.zeros(cm.n_joints, dtype=int)
+    for b, j in enumerate(cm.dof):
+        if j >= 0:
+            out[j] = b
+    return out
+
+
+def chain_terms(cm: ChainModel, q: jax.Array, qd: jax.Array):
+    """M(q) (n, n) and bias C(q, q̇) q̇ + g(q) (n,) [Nm], MuJoCo's ``qM`` and ``qfrc_bias``.
+
+    Jacobian form: M = Σ_b m_b J_vᵀ J_v + J_ωᵀ I_b J_ω; the bias is the Newton–Euler joint torque
+    with q̈ = 0 and the base accelerated by −gravity.
+    """
+    pos, rot, axw, anw = _forward_kinematics(cm, q)
+    mask = jnp.asarray(_ancestor_mask(cm), dtype=pos.dtype)  # (nb, n)
+    jb = _joint_body(cm)
+    com_w = pos + jnp.einsum("bij,bj->bi", rot, cm.com)  # (nb, 3)
+    inertia_w = jnp.einsum("bij,bjk,blk->bil", rot, cm.inertia, rot)  # (nb, 3, 3)
+    a_j = axw[jb]  # (n, 3)
+    o_j = anw[jb]  # (n, 3)
+    # Jacobians of every body's COM and angular velocity with respect to every joint.
+    lever = com_w[:, None, :] - o_j[None, :, :]  # (nb, n, 3)
+    jv = jnp.cross(jnp.broadcast_to(a_j[None], lever.shape), lever) * mask[..., None]
+    jw = jnp.broadcast_to(a_j[None], lever.shape) * mask[..., None]
+    mass_matrix = jnp.einsum("bjx,bkx,b->jk", jv, jv, cm.mass) + jnp.einsum(
+        "bjx,bxy,bky->jk", jw, inertia_w, jw
+    )
+    mass_matrix = mass_matrix + jnp.diag(cm.armature)
+
+    # Velocity-product and gravity accelerations (q̈ = 0), recursively from the base.
+    nb = len(cm.parent)
+    zero = jnp.zeros(3, dtype=pos.dtype)
+    omega, alpha, acc = [None] * nb, [None] * nb, [None] * nb  # acc: of the body frame origin
+    for b in range(nb):
+        p = cm.parent[b]
+        if p < 0:
+            w_p, al_p, a_p, x_p = zero, zero, -cm.gravity, zero
+        else:
+            w_p, al_p, a_p, x_p = omega[p], alpha[p], acc[p], pos[p]
+        r_o = anw[b] - x_p
+        a_o = a_p + jnp.cross(al_p, r_o) + jnp.cross(w_p, jnp.cross(w_p, r_o))
+        j = cm.dof[b]
+        if j >= 0:
+            z = axw[b] * qd[j]
+            w = w_p + z
+            al = al_p + jnp.cross(w_p, z)
+        else:
+            w, al = w_p, al_p
+        r_x = pos[b] - anw[b]
+        omega[b], alpha[b] = w, al
+        acc[b] = a_o + jnp.cross(al, r_x) + jnp.cross(w, jnp.cross(w, r_x))
+    omega_s, alpha_s, acc_s = jnp.stack(omega), jnp.stack(alpha), jnp.stack(acc)
+    r_c = com_w - pos
+    acc_c = acc_s + jnp.cross(alpha_s, r_c) + jnp.cross(omega_s, jnp.cross(omega_s, r_c))
+    force = cm.mass[:, None] * acc_c  # (nb, 3)
+    iw = jnp.einsum("bij,bj->bi", inertia_w, omega_s)
+    torque = jnp.einsum("bij,bj->bi", inertia_w, alpha_s) + jnp.cross(omega_s, iw)  # about COM
+    bias = jnp.einsum("bjx,bx->j", jv, force) + jnp.einsum("bjx,bx->j", jw, torque)
+    return mass_matrix, bias
+
+
+def chain_tip_position(cm: ChainModel, q: jax.Array) -> jax.Array:
+    """World position (3,) [m] of the tip point at joint angles q (n,)."""
+    pos, rot, _, _ = _forward_kinematics(cm, q)
+    return pos[cm.tip_body] + rot[cm.tip_body] @ cm.tip_pos
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Dynamics:
+    """Backend-independent access to M, bias and tip kinematics. A pytree (model arrays are leaves).
+
+    Attributes:
+      backend: "chain" or "mjx" (static).
+      model: the ChainModel or the mjx.Model.
+      chain: a ChainModel always (tip kinematics use it with either backend).
+    """
+
+    backend: str
+    model: Any
+    chain: ChainModel
+
+    def terms(self, q: jax.Array, qd: jax.Array):
+        """(M (n,n), bias (n,)) at joint angles q (n,) [rad] and rates qd (n,) [rad/s]."""
+        if self.backend == "chain":
+            return chain_terms(self.chain, q, qd)
+        return _mjx_terms(self.model, q, qd)
+
+    def gravity(self, q: jax.Array) -> jax.Array:
+        """g(q) (n,) [Nm], the bias at zero velocity."""
+        return self.terms(q, jnp.zeros_like(q))[1]
+
+    def tip_position(self, q: jax.Array) -> jax.Array:
+        return chain_tip_position(self.chain, q)
+
+
+jax.tree_util.register_pytree_node(
+    Dynamics,
+    lambda d: ((d.model, d.chain), d.backend),
+    lambda backend, leaves: Dynamics(backend, leaves[0], leaves[1]),
+)
+
+
+def _mjx_terms(mx, q, qd):
+    from mujoco.mjx._src import smooth, support
+
+    d = _mjx_make_data(mx, q.dtype).replace(qpos=q, qvel=qd)
+    d = smooth.kinematics(mx, d)
+    d = smooth.com_pos(mx, d)
+    d = smooth.crb(mx, d)
+    d = smooth.com_vel(mx, d)
+    d = smooth.rne(mx, d)
+    return support.full_m(mx, d), d.qfrc_bias
+
+
+def _mjx_make_data(mx, dtype):
+    from mujoco import mjx
+
+    d = mjx.make_data(mx)
+    return jax.tree_util.tree_map(
+        lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, d
+    )
+
+
+def make_dynamics(robot: Robot, backend: str = "chain", dtype: Any = None) -> Dynamics:
+    """Dynamics for ``robot`` on the chosen backend ("chain" or "mjx")."""
+    chain = chain_model(robot, dtype)
+    if backend == "chain":
+        return Dynamics("chain", None, chain)
+    if backend == "mjx":
+        from mujoco import mjx
+
+        mx = mjx.put_model(robot.mj_model)
+        if dtype is not None:
+            mx = jax.tree_util.tree_map(
+                lambda x: x.astype(dtype)
+                if hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.floating)
+                else x,
+                mx,
+            )
+        return Dynamics("mjx", mx, chain)
+    raise ValueError(f"unknown dynamics backend {backend!r}: use 'chain' or 'mjx'")

@@ -1,0 +1,160 @@
+"""Two-stage Gauss–Legendre (order 4) integration of the deflection dynamics, in ``lax.scan``.
+
+The state is the joint deflection x = (δ, δ̇), δ = θ − q, with the motor angle θ(t) prescribed by
+the commanded trajectory (DESIGN §2):
+
+    δ̈ = θ̈ − M(q)⁻¹ (K δ + D δ̇ − C(q, q̇) q̇ − g(q)),   q = θ − δ,  q̇ = θ̇ − δ̇.
+
+Stage equations. Because δ' = δ̇ is linear, the stage slopes of δ are eliminated exactly and only
+the two stage accelerations a_i = δ̈(t_n + c_i h) are unknown (2n unknowns rather than 4n):
+
+    δ_i = δ_n + c_i h δ̇_n + h² Σ_j (A²)_ij a_j,    δ̇_i = δ̇_n + h Σ_j A_ij a_j,
+    r_i(a) = M(q_i)(θ̈_i − a_i) − (K δ_i + D δ̇_i − bias(q_i, q̇_i)) = 0   [Nm].
+
+Simplified Newton with a frozen matrix N = I⊗M̄ + h² A²⊗K + h A⊗D (its stiff part exact, the
+slowly varying M̄ taken from the previous step, the small ∂bias/∂(q, q̇) neglected), factorised once
+per step; a fixed number of iterations, so a vmapped batch does no lane-divergent looping. The
+force residual of the last iteration is returned so divergence is seen, never silent.
+
+References: Cao et al. 2019, eqs. (9)–(10) (the paper's tableau is garbled; DESIGN §3 gives the
+standard one used here); Hairer & Wanner, Solving ODEs II, §IV.8 (simplified Newton).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.scipy.linalg import lu_factor, lu_solve
+
+from flexjax.dynamics import Dynamics
+
+
+@dataclasses.dataclass(frozen=True)
+class ButcherTableau:
+    """An implicit Runge–Kutta tableau, checked on construction."""
+
+    a: np.ndarray  # (s, s)
+    b: np.ndarray  # (s,)
+    c: np.ndarray  # (s,)
+    order: int
+
+    def __post_init__(self):
+        a, b, c = np.asarray(self.a), np.asarray(self.b), np.asarray(self.c)
+        if a.shape != (b.size, b.size) or c.shape != b.shape:
+            raise ValueError("tableau shapes disagree")
+        if not np.isclose(b.sum(), 1.0, atol=1e-14):
+            raise ValueError("b must sum to 1")
+        if not np.allclose(a.sum(axis=1), c, atol=1e-14):
+            raise ValueError("rows of a must sum to c")
+
+
+_R3 = np.sqrt(3.0)
+#: The 2-stage Gauss–Legendre tableau (order 4, A-stable, symplectic).
+GAUSS_LEGENDRE_2 = ButcherTableau(
+    a=np.array([[0.25, 0.25 - _R3 / 6], [0.25 + _R3 / 6, 0.25]]),
+    b=np.array([0.5, 0.5]),
+    c=np.array([0.5 - _R3 / 6, 0.5 + _R3 / 6]),
+    order=4,
+)
+
+
+class DeflectionState(NamedTuple):
+    """Integrator carry."""
+
+    deflection: jax.Array  # (n,) δ [rad]
+    deflection_rate: jax.Array  # (n,) δ̇ [rad/s]
+    stage_accel: jax.Array  # (2, n) last step's stage accelerations: the Newton predictor [rad/s²]
+    frozen_mass: jax.Array  # (n, n) M̄ for the Newton matrix [kg m²]
+
+
+class StageDrive(NamedTuple):
+    """Motor angle θ and its derivatives at the two stage times of one step, (2, n) each."""
+
+    pos: jax.Array  # [rad]
+    vel: jax.Array  # [rad/s]
+    acc: jax.Array  # [rad/s²]
+
+
+def initial_state(dyn: Dynamics, deflection: jax.Array, motor_pos: jax.Array) -> DeflectionState:
+    """Carry for an arm at rest: δ̇ = 0, M̄ = M(θ − δ)."""
+    q = motor_pos - deflection
+    mass, _ = dyn.terms(q, jnp.zeros_like(q))
+    n = deflection.shape[0]
+    return DeflectionState(
+        deflection=deflection,
+        deflection_rate=jnp.zeros_like(deflection),
+        stage_accel=jnp.zeros((2, n), deflection.dtype),
+        frozen_mass=mass,
+    )
+
+
+def gl2_step(
+    dyn: Dynamics,
+    stiffness: jax.Array,
+    damping: jax.Array,
+    h: float,
+    state: DeflectionState,
+    drive: StageDrive,
+    newton_iterations: int,
+) -> tuple[DeflectionState, jax.Array]:
+    """One Gauss–Legendre step of size h [s].
+
+    Args:
+      stiffness, damping: (n,) K [Nm/rad] and D [Nm s/rad].
+      drive: θ, θ̇, θ̈ at t_n + c_i h.
+      newton_iterations: fixed count (static).
+
+    Returns:
+      (new state, residual) where residual is max |r_i| [Nm] of the last Newton iteration.
+    """
+    tab = GAUSS_LEGENDRE_2
+    dtype = state.deflection.dtype
+    a = jnp.asarray(tab.a, dtype)
+    a2 = jnp.asarray(tab.a @ tab.a, dtype)
+    c = jnp.asarray(tab.c, dtype)
+    ba = jnp.asarray(tab.b @ tab.a, dtype)
+    b = jnp.asarray(tab.b, dtype)
+    n = stiffness.shape[0]
+    d0, v0 = state.deflection, state.deflection_rate
+
+    # Frozen Newton matrix (2n, 2n) = I⊗M̄ + h² A²⊗K + h A⊗D.
+    eye2 = jnp.eye(2, dtype=dtype)
+    newton_matrix = (
+        jnp.kron(eye2, state.frozen_mass)
+        + h * h * jnp.kron(a2, jnp.diag(stiffness))
+        + h * jnp.kron(a, jnp.diag(damping))
+    )
+    lu = lu_factor(newton_matrix)
+
+    def stage_residual(acc):
+        delta = d0[None, :] + h * c[:, None] * v0[None, :] + h * h * (a2 @ acc)
+        delta_rate = v0[None, :] + h * (a @ acc)
+        q = drive.pos - delta
+        qd = drive.vel - delta_rate
+        mass, bias = jax.vmap(dyn.terms)(q, qd)
+        spring = stiffness[None, :] * delta + damping[None, :] * delta_rate
+        r = jnp.einsum("sij,sj->si", mass, drive.acc - acc) - (spring - bias)
+        return r, mass
+
+    def newton(acc, _):
+        r, mass = stage_residual(acc)
+        acc = acc + lu_solve(lu, r.reshape(2 * n)).reshape(2, n)
+        return acc, (jnp.max(jnp.abs(r)), mass)
+
+    acc, (residuals, masses) = jax.lax.scan(
+        newton, state.stage_accel, None, length=newton_iterations
+    )
+    new_d = d0 + h * v0 + h * h * (ba @ acc)
+    new_v = v0 + h * (b @ acc)
+    new_state = DeflectionState(new_d, new_v, acc, masses[-1, 1])
+    return new_state, residuals[-1]
+
+
+def stage_times(t0: float, h: float, n_steps: int) -> np.ndarray:
+    """(n_steps, 2) times t_n + c_i h [s], numpy float64."""
+    t = t0 + h * np.arange(n_steps)[:, None]
+    return t + h * GAUSS_LEGENDRE_2.c[None, :]

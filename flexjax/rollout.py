@@ -1,0 +1,261 @@
+"""A commanded trajectory, simulated: the problem setup and the residual-vibration metrics.
+
+``make_problem`` turns a robot, waypoints and a time grid into device arrays once (basis matrices
+of the spline at every stage time, the static equilibria at start and target); ``simulate`` is a
+pure function of (problem, waypoint increments), so it jits, vmaps over a swarm and differentiates.
+
+References: Cao et al. 2019, section II.C–D and IV.A; flexjax DESIGN §2–5.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flexjax import trajectory as traj
+from flexjax.dynamics import Dynamics, make_dynamics
+from flexjax.energy import elastic_energy, static_deflection, vibration_energy
+from flexjax.integrate import (
+    DeflectionState,
+    StageDrive,
+    gl2_step,
+    initial_state,
+    stage_times,
+)
+from flexjax.robot import Robot
+
+TRAJECTORY_KINDS = ("spline", "quintic", "cycloid")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Problem:
+    """Everything a simulation needs, as device arrays (leaves) and static sizes (meta).
+
+    n joints, N interior waypoints (N = 0 for the point-to-point baselines), S motion steps.
+    """
+
+    dynamics: Dynamics
+    stiffness: jax.Array  # (n,) K [Nm/rad]
+    damping: jax.Array  # (n,) D [Nm s/rad]
+    basis_pos: jax.Array  # (S, 2, N+2) θ at stage times = basis_pos @ W
+    basis_vel: jax.Array  # (S, 2, N+2)
+    basis_acc: jax.Array  # (S, 2, N+2)
+    base_waypoints: jax.Array  # (N+2, n) [rad]; rows start, interior, target
+    start_deflection: jax.Array  # (n,) static δ at the start [rad]
+    target_deflection: jax.Array  # (n,) static δ* at the target [rad]
+    step: float = dataclasses.field(metadata=dict(static=True))  # h [s]
+    n_steps: int = dataclasses.field(metadata=dict(static=True))  # S
+    n_settle: int = dataclasses.field(metadata=dict(static=True))  # steps after T
+    newton_iterations: int = dataclasses.field(metadata=dict(static=True))
+    duration: float = dataclasses.field(metadata=dict(static=True))  # T [s]
+
+    @property
+    def n_joints(self) -> int:
+        return self.base_waypoints.shape[1]
+
+    @property
+    def n_waypoints(self) -> int:
+        return self.base_waypoints.shape[0] - 2
+
+    @property
+    def target(self) -> jax.Array:
+        return self.base_waypoints[-1]
+
+
+def make_problem(
+    robot: Robot,
+    waypoints,
+    duration: float,
+    dt: float = 0.002,
+    settle: float = 1.0,
+    kind: str = "spline",
+    newton_iterations: int = 2,
+    dtype=None,
+    backend: str = "chain",
+    stiffness=None,
+) -> Problem:
+    """Sets up the simulation of one commanded trajectory.
+
+    Args:
+      robot: the arm.
+      waypoints: (N+2, n) [rad] start, interior waypoints, target (for ``quintic``/``cycloid``
+        only the first and last rows are used).
+      duration: T [s]; the step is T / round(T / dt) so that a step ends exactly at T.
+      settle: window after T [s] over which the peak residual torque and tip amplitude are taken.
+      kind: ``spline`` (paper IV.A), ``quintic`` or ``cycloid`` (baselines, DESIGN §4).
+      dtype: float dtype of the device arrays (default: JAX's default float).
+      stiffness: (n,) override of the robot's K [Nm/rad].
+    """
+    if kind not in TRAJECTORY_KINDS:
+        raise ValueError(f"trajectory kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
+    dtype = dtype or jnp.zeros(()).dtype
+    w = np.asarray(waypoints, dtype=np.float64)
+    if kind != "spline":
+        w = w[[0, -1]]
+    n_steps = max(1, int(round(duration / dt)))
+    h = duration / n_steps
+    n_settle = int(round(settle / h))
+    times = stage_times(0.0, h, n_steps).reshape(-1)
+    if kind == "spline":
+        basis = traj.spline_basis(times, duration, w.shape[0] - 2)
+    elif kind == "quintic":
+        basis = traj.quintic_basis(times, duration)
+    else:
+        basis = traj.cycloid_basis(times, duration)
+    shape = (n_steps, 2, w.shape[0])
+    dyn = make_dynamics(robot, backend, dtype)
+    k = jnp.asarray(robot.stiffness if stiffness is None else stiffness, dtype)
+    as_ = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    start, target = as_(w[0]), as_(w[-1])
+    return Problem(
+        dynamics=dyn,
+        stiffness=k,
+        damping=as_(robot.damping),
+        basis_pos=as_(basis.pos.reshape(shape)),
+        basis_vel=as_(basis.vel.reshape(shape)),
+        basis_acc=as_(basis.acc.reshape(shape)),
+        base_waypoints=as_(w),
+        start_deflection=static_deflection(dyn, k, start),
+        target_deflection=static_deflection(dyn, k, target),
+        step=float(h),
+        n_steps=n_steps,
+        n_settle=n_settle,
+        newton_iterations=int(newton_iterations),
+        duration=float(duration),
+    )
+
+
+class Metrics(NamedTuple):
+    """What a simulated trajectory leaves behind. Scalars (or batched leading axes)."""
+
+    residual_elastic_energy: jax.Array  # V_d = ½ δ(T)ᵀ K δ(T) [J], paper eq. 12
+    residual_vibration_energy: jax.Array  # E_vib at T [J], DESIGN §5
+    peak_residual_torque: jax.Array  # max_t∈[T, T+settle], j |K_j (δ_j − δ*_j)| [Nm]
+    tip_amplitude: jax.Array  # max_t∈[T, T+settle] |p_tip(q) − p_tip(q*)| [m]
+    newton_residual: jax.Array  # max over steps of the last Newton force residual [Nm]
+    ok: jax.Array  # bool: every quantity finite
+
+
+class Rollout(NamedTuple):
+    """Time series of one simulation (``record=True``), sampled at every step end."""
+
+    time: jax.Array  # (S + S_settle + 1,) [s]
+    deflection: jax.Array  # (S + S_settle + 1, n) δ [rad]
+    deflection_rate: jax.Array  # (S + S_settle + 1, n) δ̇ [rad/s]
+
+
+def waypoints(problem: Problem, increments: jax.Array) -> jax.Array:
+    """(N+2, n) waypoints: the base ones with increments (N, n) [rad] added to the interior."""
+    if problem.n_waypoints == 0:
+        return problem.base_waypoints
+    return traj.waypoints_from_increments(problem.base_waypoints, increments)
+
+
+def _motion_scan(problem: Problem, w: jax.Array, record: bool):
+    dyn = problem.dynamics
+    state0 = initial_state(dyn, problem.start_deflection, w[0])
+
+    def body(state: DeflectionState, rows):
+        bp, bv, ba = rows
+        drive = StageDrive(bp @ w, bv @ w, ba @ w)
+        state, res = gl2_step(
+            dyn, problem.stiffness, problem.damping, problem.step, state, drive,
+            problem.newton_iterations,
+        )
+        out = (state.deflection, state.deflection_rate) if record else None
+        return state, (res, out)
+
+    rows = (problem.basis_pos, problem.basis_vel, problem.basis_acc)
+    return jax.lax.scan(body, state0, rows)
+
+
+def _settle_scan(problem: Problem, state: DeflectionState, target: jax.Array, record: bool):
+    dyn = problem.dynamics
+    zeros = jnp.zeros((2, problem.n_joints), target.dtype)
+    drive = StageDrive(jnp.broadcast_to(target, (2, problem.n_joints)), zeros, zeros)
+    static = problem.target_deflection
+    tip_star = dyn.tip_position(target - static)
+
+    def peaks(state):
+        torque = jnp.max(jnp.abs(problem.stiffness * (state.deflection - static)))
+        tip = jnp.linalg.norm(dyn.tip_position(target - state.deflection) - tip_star)
+        return torque, tip
+
+    def body(carry, _):
+        state, torque_max, tip_max, res_max = carry
+        state, res = gl2_step(
+            dyn, problem.stiffness, problem.damping, problem.step, state, drive,
+            problem.newton_iterations,
+        )
+        torque, tip = peaks(state)
+        carry = (state, jnp.maximum(torque_max, torque), jnp.maximum(tip_max, tip),
+                 jnp.maximum(res_max, res))
+        out = (state.deflection, state.deflection_rate) if record else None
+        return carry, out
+
+    torque0, tip0 = peaks(state)
+    zero = jnp.zeros((), target.dtype)
+    return jax.lax.scan(body, (state, torque0, tip0, zero), None, length=problem.n_settle)
+
+
+def simulate(problem: Problem, increments: jax.Array, record: bool = False):
+    """Simulates the trajectory with waypoint increments (N, n) [rad] from rest at the start.
+
+    Returns:
+      ``Metrics`` (and a ``Rollout`` when ``record``; ``record`` is static).
+    """
+    w = waypoints(problem, increments)
+    target = w[-1]
+    state_T, (res_motion, rec_motion) = _motion_scan(problem, w, record)
+    d_T, v_T = state_T.deflection, state_T.deflection_rate
+    k = problem.stiffness
+    v_d = elastic_energy(k, d_T)
+    e_vib = vibration_energy(problem.dynamics, k, target, d_T, v_T, problem.target_deflection)
+    (state_end, torque_max, tip_max, res_settle), rec_settle = _settle_scan(
+        problem, state_T, target, record
+    )
+    newton_residual = jnp.maximum(jnp.max(res_motion), res_settle)
+    values = (v_d, e_vib, torque_max, tip_max, newton_residual)
+    ok = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]))
+    metrics = Metrics(v_d, e_vib, torque_max, tip_max, newton_residual, ok)
+    if not record:
+        return metrics
+    h = problem.step
+    n_total = problem.n_steps + problem.n_settle
+    time = h * jnp.arange(n_total + 1, dtype=d_T.dtype)
+    d0 = problem.start_deflection[None, :]
+    parts_d = [d0, rec_motion[0]]
+    parts_v = [jnp.zeros_like(d0), rec_motion[1]]
+    if problem.n_settle:
+        parts_d.append(rec_settle[0])
+        parts_v.append(rec_settle[1])
+    rollout = Rollout(time, jnp.concatenate(parts_d), jnp.concatenate(parts_v))
+    return metrics, rollout
+
+
+def commanded(problem: Problem, increments: jax.Array, times) -> tuple[np.ndarray, ...]:
+    """θ, θ̇, θ̈ (len(times), n) of the commanded trajectory at arbitrary times [s] (numpy)."""
+    w = np.asarray(waypoints(problem, increments), dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    if problem.n_waypoints == 0 and problem.basis_pos.shape[-1] == 2:
+        raise ValueError("use commanded_baseline for point-to-point baselines")
+    basis = traj.spline_basis(times, problem.duration, problem.n_waypoints)
+    return tuple(np.asarray(x) for x in traj.evaluate(basis, w))
+
+
+def commanded_of_kind(kind: str, waypoints_: np.ndarray, duration: float, times) -> tuple:
+    """θ, θ̇, θ̈ of a trajectory kind at times [s] (numpy): spline, quintic or cycloid."""
+    w = np.asarray(waypoints_, dtype=np.float64)
+    times = np.asarray(times, dtype=np.float64)
+    if kind == "spline":
+        basis = traj.spline_basis(times, duration, w.shape[0] - 2)
+    elif kind == "quintic":
+        basis, w = traj.quintic_basis(times, duration), w[[0, -1]]
+    else:
+        basis, w = traj.cycloid_basis(times, duration), w[[0, -1]]
+    return tuple(np.asarray(x) for x in traj.evaluate(basis, w))

@@ -95,18 +95,11 @@ def make_problem(
         raise ValueError(f"trajectory kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
     dtype = dtype or jnp.zeros(()).dtype
     w = np.asarray(waypoints, dtype=np.float64)
-    if kind != "spline":
-        w = w[[0, -1]]
     n_steps = max(1, int(round(duration / dt)))
     h = duration / n_steps
     n_settle = int(round(settle / h))
     times = stage_times(0.0, h, n_steps).reshape(-1)
-    if kind == "spline":
-        basis = traj.spline_basis(times, duration, w.shape[0] - 2)
-    elif kind == "quintic":
-        basis = traj.quintic_basis(times, duration)
-    else:
-        basis = traj.cycloid_basis(times, duration)
+    basis = _basis(kind, times, duration, w.shape[0] - 2)
     shape = (n_steps, 2, w.shape[0])
     dyn = make_dynamics(robot, backend, dtype)
     k = jnp.asarray(robot.stiffness if stiffness is None else stiffness, dtype)
@@ -120,14 +113,34 @@ def make_problem(
         basis_vel=as_(basis.vel.reshape(shape)),
         basis_acc=as_(basis.acc.reshape(shape)),
         base_waypoints=as_(w),
-        start_deflection=static_deflection(dyn, k, start),
-        target_deflection=static_deflection(dyn, k, target),
+        start_deflection=_static_deflection(dyn, k, start),
+        target_deflection=_static_deflection(dyn, k, target),
         step=float(h),
         n_steps=n_steps,
         n_settle=n_settle,
         newton_iterations=int(newton_iterations),
         duration=float(duration),
     )
+
+
+def _basis(kind: str, times: np.ndarray, duration: float, n_waypoints: int) -> traj.Basis:
+    """Basis over all N+2 waypoint rows; the point-to-point baselines use only the first and
+    last, so every kind shares one array layout (and one compiled simulation)."""
+    if kind == "spline":
+        return traj.spline_basis(times, duration, n_waypoints)
+    ptp = traj.quintic_basis(times, duration) if kind == "quintic" else traj.cycloid_basis(
+        times, duration
+    )
+
+    def embed(b):
+        out = np.zeros((b.shape[0], n_waypoints + 2))
+        out[:, 0], out[:, -1] = b[:, 0], b[:, 1]
+        return out
+
+    return traj.Basis(embed(ptp.pos), embed(ptp.vel), embed(ptp.acc))
+
+
+_static_deflection = jax.jit(static_deflection, static_argnames="iterations")
 
 
 class Metrics(NamedTuple):
@@ -238,24 +251,9 @@ def simulate(problem: Problem, increments: jax.Array, record: bool = False):
     return metrics, rollout
 
 
-def commanded(problem: Problem, increments: jax.Array, times) -> tuple[np.ndarray, ...]:
-    """θ, θ̇, θ̈ (len(times), n) of the commanded trajectory at arbitrary times [s] (numpy)."""
-    w = np.asarray(waypoints(problem, increments), dtype=np.float64)
-    times = np.asarray(times, dtype=np.float64)
-    if problem.n_waypoints == 0 and problem.basis_pos.shape[-1] == 2:
-        raise ValueError("use commanded_baseline for point-to-point baselines")
-    basis = traj.spline_basis(times, problem.duration, problem.n_waypoints)
-    return tuple(np.asarray(x) for x in traj.evaluate(basis, w))
-
-
-def commanded_of_kind(kind: str, waypoints_: np.ndarray, duration: float, times) -> tuple:
-    """θ, θ̇, θ̈ of a trajectory kind at times [s] (numpy): spline, quintic or cycloid."""
+def commanded(kind: str, waypoints_, duration: float, times) -> tuple[np.ndarray, ...]:
+    """θ, θ̇, θ̈ (len(times), n) [rad, rad/s, rad/s²] of a trajectory kind at times [s] (numpy)."""
     w = np.asarray(waypoints_, dtype=np.float64)
     times = np.asarray(times, dtype=np.float64)
-    if kind == "spline":
-        basis = traj.spline_basis(times, duration, w.shape[0] - 2)
-    elif kind == "quintic":
-        basis, w = traj.quintic_basis(times, duration), w[[0, -1]]
-    else:
-        basis, w = traj.cycloid_basis(times, duration), w[[0, -1]]
+    basis = _basis(kind, times, duration, w.shape[0] - 2)
     return tuple(np.asarray(x) for x in traj.evaluate(basis, w))

@@ -419,21 +419,59 @@ def dka_evaluate(plan: DKAPlan, t, fallback_pos, fallback_vel, fallback_acc):
     )
 
 
-# Layout of the packed output of the compiled planner: float fields of DKAPlan, then status.
+# Rows of the packed (30, n) output of the compiled planner: DKAPlan's fields, status last.
 _PACKED_FIELDS = (
     ("t_sd0", 1), ("t_sd2", 1), ("t_sd3", 1), ("t_lvk0", 1), ("t_a0", 1), ("t_end", 1),
     ("dec_coef", 14), ("pos_lvk0", 1), ("vel_low", 1), ("acc_coef", 6), ("target", 1),
     ("status", 1),
 )  # fmt: skip
-_PACKED_WIDTH = sum(w for _, w in _PACKED_FIELDS)
+_PACKED_ROWS = sum(w for _, w in _PACKED_FIELDS)
+_PACK_CHUNK = 8  # rows per fused block, see _packed_plan
+
+
+def _packed_index():
+    """(row index or slice, is_block) of each float field in _PACKED_FIELDS, in order."""
+    index, row = [], 0
+    for name, width in _PACKED_FIELDS[:-1]:
+        index.append((row, False) if width == 1 else (slice(row, row + width), True))
+        row += width
+    return tuple(index)
+
+
+_PACKED_INDEX = _packed_index()
+
+
+def _packed_plan(inputs, factors, min_time, min_speed):
+    """dka_plan on a packed (6, n) input [t_sd0, T, pos0, vel0, acc0, target] -> (30, n).
+
+    Shaped for XLA:CPU latency, measured on a 2-core machine: rows are built in blocks of
+    ``_PACK_CHUNK`` behind optimization barriers, so the program is a handful of fused loops.
+    XLA's thunk executor runs a program sequentially only if it has <= 8 thunks (or all its
+    buffers are <= 512 bytes); otherwise it spreads independent kernels over its thread pool,
+    and for n = 7 the hand-offs cost 4x the arithmetic (37 us instead of 8 us).
+    """
+    plan = dka_plan(*(inputs[i] for i in range(6)), *factors, min_time=min_time, min_speed=min_speed)
+    rows = []
+    for name, width in _PACKED_FIELDS:
+        x = getattr(plan, name).astype(inputs.dtype)
+        rows += [x] if width == 1 else [x[..., i] for i in range(width)]
+    blocks = [
+        jax.lax.optimization_barrier(jnp.stack(rows[i : i + _PACK_CHUNK]))
+        for i in range(0, len(rows), _PACK_CHUNK)
+    ]
+    return jax.lax.optimization_barrier(jnp.concatenate(blocks))
 
 
 class DKAPlanner:
     """Low-latency numpy-in / numpy-out DKA planning for a fixed number of joints.
 
-    The factors are fixed at construction; the plan function is compiled ahead of time
-    (``jax.jit(...).lower(...).compile()``) for one packed (6, n) input and one packed (n, 29)
-    output, so a call costs one transfer each way and no tracing or cache lookup.
+    The factors are fixed at construction; the plan is compiled ahead of time
+    (``jax.jit(...).lower(...).compile()``) for one packed (6, n) input and one packed (30, n)
+    output, so a call is one transfer each way, with no tracing and no cache lookup.
+
+    For a 1 kHz loop, start JAX with ``jax.config.update("jax_cpu_enable_async_dispatch",
+    False)`` (before the first computation): otherwise XLA:CPU runs any program it estimates
+    above 1000 flops (7 joints are) on a worker thread, and the round trip dominates the call.
 
     Example::
 
@@ -463,35 +501,27 @@ class DKAPlanner:
         self.min_time, self.min_speed = float(min_time), float(min_speed)
         self.dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
 
-        def packed_plan(inputs):
-            plan = dka_plan(
-                *(inputs[i] for i in range(6)),
-                *self.factors,
-                min_time=self.min_time,
-                min_speed=self.min_speed,
-            )
-            cols = []
-            for name, width in _PACKED_FIELDS:
-                x = getattr(plan, name).astype(self.dtype)
-                cols.append(x if width > 1 else x[:, None])
-            return jnp.concatenate(cols, axis=1)
+        def packed(inputs):
+            return _packed_plan(inputs, self.factors, self.min_time, self.min_speed)
 
         spec = jax.ShapeDtypeStruct((6, self.n_joints), self.dtype)
-        self._compiled = jax.jit(packed_plan).lower(spec).compile()
+        self._compiled = jax.jit(packed).lower(spec).compile()
         self._inputs = np.empty((6, self.n_joints), dtype=self.dtype)
 
     def __call__(self, t_sd0, T, pos0, vel0, acc0, target) -> DKAPlan:
-        """Plans from numpy inputs (times scalar or (n,), states (n,)); returns numpy fields."""
+        """Plans from numpy inputs (times scalar or (n,), states (n,)); returns numpy fields.
+
+        Field shapes as in :class:`DKAPlan` with J = (n,); the arrays are views of one buffer.
+        """
         inputs = self._inputs
         inputs[0], inputs[1] = t_sd0, T
         inputs[2], inputs[3], inputs[4], inputs[5] = pos0, vel0, acc0, target
-        # jax may alias a numpy buffer on CPU; hand it a copy so the next call can refill ours.
-        packed = np.asarray(self._compiled(inputs.copy()))
-        fields = {}
-        col = 0
-        for name, width in _PACKED_FIELDS:
-            fields[name] = packed[:, col] if width == 1 else packed[:, col : col + width]
-            col += width
-        status = fields["status"].astype(np.int32)
-        fields["status"] = status
-        return DKAPlan(**fields, overall_status=np.int32(status.max()))
+        # Refilling the buffer next call is safe even if jax aliased it: np.asarray waits for
+        # the result, and the computation reads its input only before producing it.
+        packed = np.asarray(self._compiled(inputs))
+        status = packed[-1].astype(np.int32)
+        return DKAPlan(
+            *(packed[rows].T if block else packed[rows] for rows, block in _PACKED_INDEX),
+            status=status,
+            overall_status=status.max(),
+        )

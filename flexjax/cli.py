@@ -1,0 +1,177 @@
+"""``flexjax`` command line: simulate, optimize, online, reproduce, bench.
+
+Bad input is reported as one line ``flexjax: error: <field>: <what is allowed>`` with exit
+status 2 and no traceback; nothing that looks like a finished result is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="flexjax",
+        description="Vibration suppression of elastic-joint robot arms (Cao et al. 2019), in JAX.",
+    )
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(sp, default_config):
+        sp.add_argument(
+            "config", nargs="?", default=None,
+            help=f"TOML config file or built-in name (default: {default_config})",
+        )
+        sp.add_argument("--out", default=None, help="output directory (default: runs/<name>)")
+        sp.add_argument(
+            "--set", action="append", default=[], metavar="KEY=VALUE",
+            help="override a config value, e.g. --set optimizer.iterations=50",
+        )
+        sp.add_argument("--quiet", action="store_true", help="no progress display")
+        sp.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+
+    s = sub.add_parser("simulate", help="simulate one trajectory of a config")
+    common(s, "fast_a")
+    s.add_argument("--trajectory", default="initial", choices=["initial", "quintic", "cycloid"])
+
+    o = sub.add_parser("optimize", help="CP-PSO trajectory optimisation (experiments A, B)")
+    common(o, "fast_a")
+    o.add_argument("--seed", type=int, default=None, help="PRNG seed (overrides the config)")
+    o.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
+
+    n = sub.add_parser("online", help="closed-loop vibration prediction and DKA (experiment C)")
+    common(n, "paper_c")
+
+    r = sub.add_parser("reproduce", help="run experiments A, B and C and write REPORT.md")
+    r.add_argument("--quick", action="store_true", help="small swarms, coarse steps (minutes)")
+    r.add_argument("--out", default="runs/reproduce", help="output directory")
+    r.add_argument("--quiet", action="store_true")
+
+    b = sub.add_parser("bench", help="run the benchmark scripts of benchmarks/")
+    b.add_argument("--quick", action="store_true")
+    b.add_argument("--out", default="benchmarks", help="where results.json goes")
+    return p
+
+
+def _load(args, default_name):
+    from flexjax.io import config as cfgmod
+
+    cfg = cfgmod.load_config(args.config if args.config is not None else default_name)
+    if args.set:
+        cfg = cfgmod.with_overrides(cfg, cfgmod.parse_overrides(args.set))
+    name = args.config if args.config is not None else default_name
+    name = os.path.splitext(os.path.basename(name))[0]
+    return cfg, name
+
+
+def _enable_x64():
+    import jax
+
+    # float64 is available to every config; a float32 config casts its arrays explicitly.
+    jax.config.update("jax_enable_x64", True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from flexjax.errors import ConfigError
+
+    args = _parser().parse_args(argv)
+    try:
+        return _dispatch(args)
+    except ConfigError as err:
+        print(f"flexjax: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("flexjax: interrupted (outputs not published; --resume continues an optimize)",
+              file=sys.stderr)
+        return 130
+
+
+def _dispatch(args) -> int:
+    from flexjax.errors import ConfigError
+
+    cmd = args.command
+    if cmd == "simulate":
+        cfg, name = _load(args, "fast_a")
+        _enable_x64()
+        from flexjax import experiments
+
+        out = args.out or os.path.join("runs", f"simulate-{name}-{args.trajectory}")
+        r = experiments.run_simulate(cfg, args.trajectory, out, figures=not args.no_figures)
+        _summary_simulate(r, out)
+        return 0 if r.get("ok", True) else 1
+    if cmd == "optimize":
+        cfg, name = _load(args, "fast_a")
+        if args.seed is not None and args.seed < 0:
+            raise ConfigError("--seed", "must be an integer >= 0")
+        _enable_x64()
+        from flexjax import experiments
+
+        out = args.out or os.path.join("runs", f"optimize-{name}")
+        r = experiments.run_optimize(cfg, out, seed=args.seed, resume=args.resume,
+                                     progress=not args.quiet, figures=not args.no_figures)
+        _summary_optimize(r, out)
+        return 0 if r["trajectories"]["optimized"]["ok"] else 1
+    if cmd == "online":
+        cfg, name = _load(args, "paper_c")
+        _enable_x64()
+        from flexjax.online import loop
+
+        out = args.out or os.path.join("runs", f"online-{name}")
+        r = loop.run_online(cfg, out, figures=not args.no_figures)
+        print(f"flexjax: online run written to {out}/result.json "
+              f"(triggers at {', '.join(f'{t:.3f}' for t in r['trigger_times_s']) or 'none'} s)")
+        return 0
+    if cmd == "reproduce":
+        _enable_x64()
+        from flexjax import reproduce
+
+        path = reproduce.run_reproduce(args.out, quick=args.quick, progress=not args.quiet)
+        print(f"flexjax: report written to {path}")
+        return 0
+    if cmd == "bench":
+        _enable_x64()
+        from flexjax import bench
+
+        return bench.run_bench(args.out, quick=args.quick)
+    raise ConfigError("command", f"unknown command {cmd!r}")
+
+
+def _fmt(x, unit=""):
+    return "n/a" if x is None else f"{x:.4g}{unit}"
+
+
+def _summary_simulate(r, out):
+    print(
+        f"flexjax: {r['trajectory']} trajectory: V_d = {_fmt(r['residual_elastic_energy_J'], ' J')}, "
+        f"E_vib = {_fmt(r['residual_vibration_energy_J'], ' J')}, "
+        f"peak residual torque = {_fmt(r['peak_residual_torque_Nm'], ' Nm')}, "
+        f"tip amplitude = {_fmt(r['tip_amplitude_mm'], ' mm')} -> {out}/result.json"
+    )
+    if not r.get("ok", True):
+        print(f"flexjax: warning: {r.get('error')}", file=sys.stderr)
+
+
+def _summary_optimize(r, out):
+    t = r["trajectories"]
+    lines = [f"{'trajectory':<10} {'E_vib [J]':>12} {'V_d [J]':>12} {'torque [Nm]':>12} "
+             f"{'tip [mm]':>10}"]
+    for k in ("initial", "quintic", "cycloid", "optimized"):
+        m = t[k]
+        lines.append(
+            f"{k:<10} {_fmt(m['residual_vibration_energy_J']):>12} "
+            f"{_fmt(m['residual_elastic_energy_J']):>12} {_fmt(m['peak_residual_torque_Nm']):>12} "
+            f"{_fmt(m['tip_amplitude_mm']):>10}"
+        )
+    print("\n".join(lines))
+    ratio = r.get("vibration_energy_ratio")
+    print(
+        f"flexjax: optimised E_vib = {_fmt(100 * ratio if ratio is not None else None, '%')} of "
+        f"the initial trajectory's; constraints satisfied: {r['constraints_satisfied']}; "
+        f"{r['evaluations']} simulations in {r['wall_time_s']:.1f} s "
+        f"(compile {r['compile_time_s']:.1f} s) -> {out}/result.json"
+    )
+
+
+if __name__ == "__main__":
+    sys.exit(main())

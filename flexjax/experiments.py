@@ -1,0 +1,533 @@
+"""The paper's experiments, driven by configs: simulate a trajectory, optimise one with CP-PSO.
+
+Files are read and written only here and in ``cli``/``io``; the numerical core stays pure.
+
+References: Cao et al. 2019, §IV.A–B; flexjax DESIGN §5, §6, §8.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flexjax import objective as obj
+from flexjax import rollout
+from flexjax import trajectory as traj
+from flexjax.errors import ConfigError
+from flexjax.io import config as cfgmod
+from flexjax.io import results as res
+from flexjax.optim import pso
+from flexjax.robot import Robot, export_mjcf, load_robot
+
+TRAJECTORY_LABELS = ("initial", "quintic", "cycloid")
+_KIND = {"initial": "spline", "quintic": "quintic", "cycloid": "cycloid", "optimized": "spline"}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Setup:
+    """A config turned into a robot and waypoints (host side, once)."""
+
+    cfg: cfgmod.Config
+    robot: Robot
+    waypoints: np.ndarray  # (N+2, n) [rad] initial waypoints
+    control_points: np.ndarray | None  # (P, 3) [m] Cartesian control positions (circle tasks)
+    dtype: Any
+
+    @property
+    def duration(self) -> float:
+        return self.cfg.task.duration_s
+
+
+def make_setup(cfg: cfgmod.Config, task: cfgmod.TaskConfig | None = None) -> Setup:
+    """Loads the robot and builds the initial waypoints of ``task`` (default ``cfg.task``).
+
+    Raises:
+      ConfigError: for a robot that cannot be loaded or a circle that cannot be reached.
+    """
+    r = cfg.robot
+    robot = load_robot(r.model, r.stiffness, r.damping, r.joints, r.tip)
+    task = task or cfg.task
+    dtype = jnp.float64 if cfg.simulation.dtype == "float64" else jnp.float32
+    control_points = None
+    if task.circle is not None:
+        from flexjax import kinematics
+        from flexjax.dynamics import make_dynamics
+
+        dyn = make_dynamics(robot, "chain", jnp.float64)
+        posture = kinematics.DEFAULT_IK_POSTURE.get(robot.name)
+        if posture is None:
+            posture = np.zeros(robot.n_joints)
+        w, control_points = kinematics.circle_waypoints(dyn, task.circle, np.asarray(posture))
+        w = np.asarray(w, dtype=np.float64)
+        control_points = np.asarray(control_points, dtype=np.float64)
+    else:
+        if len(task.start_deg) != robot.n_joints:
+            raise ConfigError(
+                "task.start_deg", f"needs {robot.n_joints} angles, got {len(task.start_deg)}"
+            )
+        if len(task.target_deg) != robot.n_joints:
+            raise ConfigError(
+                "task.target_deg", f"needs {robot.n_joints} angles, got {len(task.target_deg)}"
+            )
+        w = traj.initial_waypoints(
+            np.deg2rad(task.start_deg), np.deg2rad(task.target_deg), task.waypoints
+        )
+    return Setup(cfg, robot, w, control_points, dtype)
+
+
+def make_problem(setup: Setup, kind: str = "spline", stiffness=None) -> rollout.Problem:
+    s = setup.cfg.simulation
+    return rollout.make_problem(
+        setup.robot,
+        setup.waypoints,
+        setup.duration,
+        dt=s.dt,
+        settle=s.settle_s,
+        kind=kind,
+        newton_iterations=s.newton_iterations,
+        dtype=setup.dtype,
+        stiffness=stiffness,
+    )
+
+
+def metrics_dict(m: rollout.Metrics) -> dict[str, Any]:
+    """Metrics in SI units with names carrying the unit; failures as null plus a message."""
+    ok = bool(m.ok)
+    out = {
+        "residual_elastic_energy_J": float(m.residual_elastic_energy),
+        "residual_vibration_energy_J": float(m.residual_vibration_energy),
+        "peak_residual_torque_Nm": float(m.peak_residual_torque),
+        "tip_amplitude_mm": 1e3 * float(m.tip_amplitude),
+        "newton_residual_Nm": float(m.newton_residual),
+        "ok": ok,
+    }
+    if not ok:
+        out["error"] = "numerical failure: non-finite result (Newton divergence or NaN)"
+        for k in list(out):
+            if isinstance(out[k], float) and not math.isfinite(out[k]):
+                out[k] = None
+    return out
+
+
+_simulate_recorded = jax.jit(lambda p, inc: rollout.simulate(p, inc, record=True))
+_simulate = jax.jit(rollout.simulate)
+
+
+def _zero_increments(problem: rollout.Problem) -> jax.Array:
+    return jnp.zeros((problem.n_waypoints, problem.n_joints), problem.stiffness.dtype)
+
+
+def recorded_run(problem: rollout.Problem, increments) -> tuple[rollout.Metrics, rollout.Rollout]:
+    m, r = _simulate_recorded(problem, jnp.asarray(increments, problem.stiffness.dtype))
+    return jax.device_get(m), jax.device_get(r)
+
+
+def _write_common(out: res.OutputDir, setup: Setup, problem, kind, increments, rollout_):
+    """trajectory.csv (the commanded θ, θ̇, θ̈ at every step) and model.xml."""
+    w = np.asarray(rollout.waypoints(problem, jnp.asarray(increments)), dtype=np.float64)
+    t = np.asarray(rollout_.time, dtype=np.float64)
+    pos, vel, acc = rollout.commanded(kind, w, setup.duration, t)
+    res.write_trajectory_csv(out.path("trajectory.csv"), t, pos, vel, acc)
+    robot = setup.robot
+    with open(out.path("model.xml"), "w") as f:
+        f.write(export_mjcf(robot))
+    return t, pos, vel, acc
+
+
+def residual_torque(problem: rollout.Problem, rollout_: rollout.Rollout) -> np.ndarray:
+    """K (δ − δ*) (S, n) [Nm] along a recorded rollout."""
+    k = np.asarray(problem.stiffness, dtype=np.float64)
+    return k * (np.asarray(rollout_.deflection) - np.asarray(problem.target_deflection))
+
+
+def run_simulate(cfg: cfgmod.Config, trajectory: str, out_dir: str, figures: bool = True) -> dict:
+    """``flexjax simulate``: one trajectory of the config, with metrics, CSV, MJCF and figures."""
+    if trajectory not in TRAJECTORY_LABELS:
+        raise ConfigError("--trajectory", f"must be one of {', '.join(TRAJECTORY_LABELS)}")
+    setup = make_setup(cfg)
+    kind = _KIND[trajectory]
+    problem = make_problem(setup, kind)
+    inc = _zero_increments(problem)
+    with res.output_dir(out_dir) as out:
+        t0 = time.perf_counter()
+        m, r = recorded_run(problem, inc)
+        wall = time.perf_counter() - t0
+        t, pos, vel, acc = _write_common(out, setup, problem, kind, inc, r)
+        result = {
+            "command": "simulate",
+            "trajectory": trajectory,
+            **metrics_dict(m),
+            "dt_s": problem.step,
+            "newton_residual": float(m.newton_residual),
+            "duration_s": setup.duration,
+            "settle_s": problem.n_settle * problem.step,
+            "wall_time_s": wall,
+            "joint_names": list(setup.robot.joint_names),
+            "versions": res.versions(),
+            "config": cfgmod.config_to_dict(cfg),
+        }
+        if figures:
+            _figures_simulate(out, setup, problem, t, {trajectory: (pos, vel, acc)}, r)
+        res.write_json(out.path("result.json"), result)
+    return result
+
+
+def _figures_simulate(out, setup, problem, t, trajectories, r):
+    try:
+        from flexjax.io import plots
+    except ImportError:  # figures are optional output
+        return
+    names = list(setup.robot.joint_names)
+    plots.plot_joint_trajectories(out.path("joints"), t, trajectories, names)
+    label = next(iter(trajectories))
+    plots.plot_residual_torque(
+        out.path("residual_torque.png"), t, {label: residual_torque(problem, r)}, names,
+        setup.duration,
+    )
+
+
+# ----------------------------------------------------------------------------------------------
+# CP-PSO
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Optimisation:
+    """A configured CP-PSO problem: fitness, PSO parameters and the constraint checker."""
+
+    setup: Setup
+    problem: rollout.Problem
+    params: pso.PSOParams
+    fitness: Any  # (S, D) -> (S,)
+    margins: Any  # (..., N, n) increments -> (..., m) constraint margins (≥ 0 satisfied)
+    n_increment_constraints: int
+
+
+def _endpoint_fn(setup: Setup):
+    from flexjax import kinematics
+
+    cps = jnp.asarray(setup.control_points, setup.dtype)
+
+    def errors(problem, increments):
+        w = rollout.waypoints(problem, increments)
+        return kinematics.endpoint_errors(problem.dynamics, w, cps)
+
+    return errors
+
+
+def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> Optimisation:
+    """Fitness F = f + K_penalty Σ min(0, g_j)² (paper eq. 15) of a whole swarm, vmapped."""
+    cfg = setup.cfg
+    o, c = cfg.optimizer, cfg.constraints
+    problem = problem or make_problem(setup, "spline")
+    n, N = problem.n_joints, problem.n_waypoints
+    dtype = setup.dtype
+    joints = cfgmod.constraint_joint_indices(cfg, setup.robot.joint_names)
+    joint_idx = np.asarray(joints if joints else range(n), dtype=int)
+    max_inc = None if c.max_increment_deg is None else math.radians(c.max_increment_deg)
+    max_err = None if c.max_endpoint_error_mm is None else 1e-3 * c.max_endpoint_error_mm
+    endpoint = _endpoint_fn(setup) if max_err is not None else None
+    if max_err is not None and setup.control_points is None:
+        raise ConfigError("constraints.max_endpoint_error_mm", "needs a [task.circle] task")
+
+    def margins(increments):
+        parts = []
+        if max_inc is not None:
+            parts.append(obj.increment_margins(increments[..., joint_idx], max_inc))
+        if endpoint is not None:
+            errs = endpoint(problem, increments) if increments.ndim == 2 else jax.vmap(
+                lambda x: endpoint(problem, x)
+            )(increments)
+            parts.append(obj.endpoint_margins(errs, max_err))
+        if not parts:
+            return jnp.zeros(increments.shape[:-2] + (0,), dtype)
+        return jnp.concatenate(parts, axis=-1)
+
+    def penalty(m):
+        if m.shape[-1] == 0:
+            return jnp.zeros(m.shape[:-1], dtype)
+        if o.penalty_kind == "sign":
+            return obj.sign_penalty(m, o.penalty)
+        scale = []
+        if max_inc is not None:
+            scale.append(np.full(N * len(joint_idx), max_inc))
+        if endpoint is not None:
+            scale.append(np.full(setup.control_points.shape[0], max_err))
+        return obj.smooth_penalty(m, o.penalty, jnp.asarray(np.concatenate(scale), dtype))
+
+    energy_field = o.objective  # a Metrics field name
+
+    def fitness(x):
+        inc = x.reshape(x.shape[0], N, n)
+        m = jax.vmap(rollout.simulate, in_axes=(None, 0))(problem, inc)
+        f = getattr(m, energy_field)
+        total = f + penalty(margins(inc))
+        return jnp.where(m.ok, total, jnp.inf)
+
+    half = math.radians(o.search_deg)
+    vmax = math.radians(o.velocity_clamp_deg)
+    D = N * n
+    params = pso.make_params(
+        -half * np.ones(D), half * np.ones(D), vmax * np.ones(D), c1=o.c1, c2=o.c2, dtype=dtype
+    )
+    return Optimisation(
+        setup, problem, params, fitness, margins,
+        N * len(joint_idx) if max_inc is not None else 0,
+    )
+
+
+class _Progress:
+    """A tqdm bar on stderr (quiet when disabled)."""
+
+    def __init__(self, total: int, enabled: bool, initial: int = 0):
+        self.bar = None
+        if enabled:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, desc="CP-PSO", unit="it",
+                            dynamic_ncols=True)
+
+    def update(self, n, best, evals_per_s):
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"best={best:.4g} evals/s={evals_per_s:.0f}")
+            self.bar.update(n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_pso(opt: Optimisation, seed: int, checkpoint_dir: str | None = None,
+            resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict:
+    """Runs CP-PSO in chunks of ``optimizer.chunk`` iterations, checkpointing as configured.
+
+    Returns a dict with the final ``state``, the ``history`` (best fitness per iteration, the
+    initial swarm's first), ``evaluations``, ``wall_time_s`` and ``compile_time_s``.
+    ``stop_after`` ends early after that many iterations (tests of resumption).
+    """
+    o = opt.setup.cfg.optimizer
+    ck = opt.setup.cfg.checkpoint
+    S, D = o.swarm, opt.params.lower.shape[0]
+    chunk = o.chunk
+    every = max(chunk, int(math.ceil(ck.every / chunk)) * chunk)
+    include = jnp.zeros((1, D), opt.setup.dtype)  # the initial trajectory itself
+
+    t0 = time.perf_counter()
+    init_c = jax.jit(lambda key: pso.init(key, opt.params, opt.fitness, S, include=include))
+    key = jax.random.PRNGKey(seed)
+    state_shape = jax.eval_shape(init_c, key)
+    run_c = {}
+
+    def runner(n):
+        if n not in run_c:
+            run_c[n] = jax.jit(lambda s: pso.run(opt.params, s, opt.fitness, n)).lower(
+                state_shape).compile()
+        return run_c[n]
+
+    checkpointer = None
+    history: list[float] = []
+    state = None
+    if checkpoint_dir is not None:
+        from flexjax.io.checkpoint import Checkpointer
+
+        checkpointer = Checkpointer(checkpoint_dir, keep=ck.keep)
+        if resume and checkpointer.latest_step() is not None:
+            state, meta = checkpointer.restore(None, state_shape)
+            if meta.get("seed") != seed:
+                raise ConfigError("--resume", f"checkpoint has seed {meta.get('seed')}, not {seed}")
+            history = list(meta["history"])
+    compile_time = 0.0
+    if state is None:
+        c0 = time.perf_counter()
+        init_compiled = init_c.lower(key).compile()
+        compile_time += time.perf_counter() - c0
+        state = init_compiled(key)
+        history = [float(state.global_best_fitness)]
+    done = int(state.iteration)
+    c0 = time.perf_counter()
+    runner(min(chunk, max(1, o.iterations - done)))
+    compile_time += time.perf_counter() - c0
+    bar = _Progress(o.iterations, progress, initial=done)
+    run_start = time.perf_counter()
+    try:
+        while done < o.iterations:
+            n = min(chunk, o.iterations - done)
+            c0 = time.perf_counter()
+            fn = runner(n)
+            compile_time += time.perf_counter() - c0 if n not in run_c else 0.0
+            t_chunk = time.perf_counter()
+            state, hist = fn(state)
+            hist = np.asarray(hist)
+            dt = time.perf_counter() - t_chunk
+            history.extend(float(h) for h in hist)
+            done += n
+            bar.update(n, float(state.global_best_fitness), n * S / max(dt, 1e-9))
+            if checkpointer is not None and (done % every == 0 or done == o.iterations):
+                checkpointer.save(done, state, {"seed": seed, "history": history})
+            if stop_after is not None and done >= stop_after:
+                break
+    finally:
+        bar.close()
+        if checkpointer is not None:
+            checkpointer.close()
+    return {
+        "state": state,
+        "history": history,
+        "evaluations": int(state.evaluations),
+        "wall_time_s": time.perf_counter() - t0,
+        "run_time_s": time.perf_counter() - run_start,
+        "compile_time_s": compile_time,
+        "iterations_done": done,
+    }
+
+
+def constraint_report(opt: Optimisation, increments: np.ndarray) -> dict:
+    """Constraints re-checked on the output trajectory, with the worst margin."""
+    inc = jnp.asarray(increments, opt.setup.dtype)
+    m = np.asarray(opt.margins(inc), dtype=np.float64)
+    c = opt.setup.cfg.constraints
+    out: dict[str, Any] = {"constraints_satisfied": bool(np.all(m >= 0))}
+    k = opt.n_increment_constraints
+    if c.max_increment_deg is not None:
+        out["max_increment_deg"] = c.max_increment_deg
+        out["worst_increment_margin_deg"] = float(np.degrees(m[:k].min()))
+    if c.max_endpoint_error_mm is not None:
+        out["max_endpoint_error_mm_bound"] = c.max_endpoint_error_mm
+        out["worst_endpoint_margin_mm"] = float(1e3 * m[k:].min())
+    return out
+
+
+def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resume: bool = False,
+                 progress: bool = True, figures: bool = True, stop_after: int | None = None):
+    """``flexjax optimize``: CP-PSO on the config's task, with the paper's comparison set."""
+    if seed is not None:
+        cfg = cfgmod.with_overrides(cfg, {"optimizer.seed": seed})
+    seed = cfg.optimizer.seed
+    setup = make_setup(cfg)
+    opt = make_optimisation(setup)
+    ckdir = os.path.join(os.path.abspath(out_dir), "checkpoints")
+    if resume and not os.path.isdir(ckdir):
+        raise ConfigError("--resume", f"no checkpoints in {ckdir}")
+    if not resume and os.path.isdir(ckdir):
+        import shutil
+
+        shutil.rmtree(ckdir)  # a fresh run must not pick up another run's checkpoints
+    with res.output_dir(out_dir) as out:
+        run = run_pso(opt, seed, ckdir, resume, progress, stop_after)
+        if run["iterations_done"] < cfg.optimizer.iterations:
+            raise _Stopped()
+        state = run["state"]
+        best = np.asarray(state.global_best_position, dtype=np.float64).reshape(
+            opt.problem.n_waypoints, opt.problem.n_joints
+        )
+        result = evaluate_and_write(out, opt, best, run, figures)
+    return result
+
+
+class _Stopped(Exception):
+    """Internal: a run stopped early on purpose (tests); leaves only checkpoints."""
+
+
+def evaluate_and_write(out, opt: Optimisation, best: np.ndarray, run: dict, figures: bool):
+    setup = opt.setup
+    cfg = setup.cfg
+    problems = {
+        "initial": opt.problem,
+        "quintic": make_problem(setup, "quintic"),
+        "cycloid": make_problem(setup, "cycloid"),
+        "optimized": opt.problem,
+    }
+    zero = np.zeros_like(best)
+    incs = {"initial": zero, "quintic": zero, "cycloid": zero, "optimized": best}
+    runs = {k: recorded_run(problems[k], incs[k]) for k in problems}
+    table = {k: metrics_dict(v[0]) for k, v in runs.items()}
+    t_opt = runs["optimized"][1]
+    _write_common(out, setup, opt.problem, "spline", best, t_opt)
+    result: dict[str, Any] = {
+        "command": "optimize",
+        "trajectories": table,
+        "waypoint_increments_deg": np.degrees(best),
+        **constraint_report(opt, best),
+        "fitness_history": run["history"],
+        "evaluations": run["evaluations"],
+        "iterations": int(run["state"].iteration),
+        "wall_time_s": run["wall_time_s"],
+        "compile_time_s": run["compile_time_s"],
+        "dt_s": opt.problem.step,
+        "joint_names": list(setup.robot.joint_names),
+        "seed": cfg.optimizer.seed,
+        "versions": res.versions(),
+        "config": cfgmod.config_to_dict(cfg),
+    }
+    if setup.control_points is not None:
+        from flexjax import kinematics
+
+        dyn = opt.problem.dynamics
+        w_opt = rollout.waypoints(opt.problem, jnp.asarray(best, setup.dtype))
+        errs = np.asarray(kinematics.endpoint_errors(dyn, w_opt,
+                                                     jnp.asarray(setup.control_points)))
+        result["endpoint_errors_mm"] = 1e3 * errs
+        result["max_endpoint_error_mm"] = float(1e3 * errs.max())
+    init_e = table["initial"]["residual_vibration_energy_J"]
+    opt_e = table["optimized"]["residual_vibration_energy_J"]
+    if init_e and opt_e is not None:
+        result["vibration_energy_ratio"] = opt_e / init_e
+    if figures:
+        _figures_optimize(out, opt, problems, incs, runs, result)
+    res.write_json(out.path("result.json"), result)
+    return result
+
+
+def _figures_optimize(out, opt, problems, incs, runs, result):
+    try:
+        from flexjax.io import plots
+    except ImportError:
+        return
+    setup = opt.setup
+    names = list(setup.robot.joint_names)
+    t = np.asarray(runs["initial"][1].time, dtype=np.float64)
+    mask = t <= setup.duration + 1e-12
+    trajs, wps = {}, {}
+    for k in problems:
+        w = np.asarray(rollout.waypoints(problems[k], jnp.asarray(incs[k])), dtype=np.float64)
+        pos, vel, acc = rollout.commanded(_KIND[k], w, setup.duration, t[mask])
+        trajs[k] = (pos, vel, acc)
+        if k in ("initial", "optimized"):
+            wps[k] = w
+    plots.plot_joint_trajectories(
+        out.path("fig_joint"), t[mask], trajs, names,
+        waypoint_times=traj.waypoint_times(setup.duration, opt.problem.n_waypoints),
+        waypoints=wps,
+    )
+    plots.plot_fitness_history(
+        out.path("fig_fitness.png"), np.asarray(result["fitness_history"]),
+        ylabel=f"best fitness ({setup.cfg.optimizer.objective}) [J]",
+        initial_value=result["trajectories"]["initial"][
+            "residual_vibration_energy_J"
+            if setup.cfg.optimizer.objective == "residual_vibration_energy"
+            else "residual_elastic_energy_J"],
+    )
+    torques = {k: residual_torque(problems[k], runs[k][1]) for k in ("initial", "optimized")}
+    plots.plot_residual_torque(out.path("fig_residual_torque.png"), t, torques, names,
+                               setup.duration)
+    if setup.control_points is not None:
+        dyn = opt.problem.dynamics
+        paths = {}
+        for k in ("initial", "optimized"):
+            w = rollout.waypoints(problems[k], jnp.asarray(incs[k], setup.dtype))
+            pos, _, _ = rollout.commanded("spline", np.asarray(w, dtype=np.float64),
+                                          setup.duration, t[mask][::5])
+            q = jnp.asarray(pos, setup.dtype)
+            paths[k] = np.asarray(jax.vmap(dyn.tip_position)(q))
+        w_opt = np.asarray(rollout.waypoints(opt.problem, jnp.asarray(incs["optimized"],
+                                                                      setup.dtype)))
+        cp_opt = np.asarray(jax.vmap(dyn.tip_position)(jnp.asarray(w_opt[:-1], setup.dtype)))
+        plots.plot_tip_path(out.path("fig_tip_path.png"), paths, setup.control_points, cp_opt,
+                            radius_mm=setup.cfg.constraints.max_endpoint_error_mm or 10.0,
+                            title="tip path (top view)")

@@ -230,6 +230,13 @@ def chain_terms(cm: ChainModel, q: jax.Array, qd: jax.Array):
     return mass_matrix, bias
 
 
+def chain_potential(cm: ChainModel, q: jax.Array) -> jax.Array:
+    """Gravitational potential energy V_g(q) = −Σ_b m_b gᵀ c_b(q) [J] (zero at the world origin)."""
+    pos, rot, _, _ = _forward_kinematics(cm, q)
+    com_w = pos + jnp.einsum("bij,bj->bi", rot, cm.com)
+    return -jnp.sum(cm.mass * (com_w @ cm.gravity))
+
+
 def chain_tip_position(cm: ChainModel, q: jax.Array) -> jax.Array:
     """World position (3,) [m] of the tip point at joint angles q (n,)."""
     pos, rot, _, _ = _forward_kinematics(cm, q)
@@ -259,6 +266,15 @@ class Dynamics:
     def gravity(self, q: jax.Array) -> jax.Array:
         """g(q) (n,) [Nm], the bias at zero velocity."""
         return self.terms(q, jnp.zeros_like(q))[1]
+
+    def potential(self, q: jax.Array) -> jax.Array:
+        """Gravitational potential V_g(q) [J]; its gradient is ``gravity``."""
+        return chain_potential(self.chain, q)
+
+    def gravity_curvature(self, q: jax.Array) -> jax.Array:
+        """G(q) = ∂g/∂q = ∇²V_g (n, n) [Nm/rad], by forward-over-forward differentiation of the
+        (cheap, kinematics-only) potential."""
+        return jax.hessian(self.potential)(q)
 
     def tip_position(self, q: jax.Array) -> jax.Array:
         return chain_tip_position(self.chain, q)

@@ -20,12 +20,10 @@ def static_deflection(
     Solves K δ = g(θ − δ) by Newton's method (Jacobian K + ∂g/∂q); the spring is far stiffer than
     gravity's gradient, so a handful of iterations reach round-off.
     """
-    grav_jac = jax.jacfwd(dyn.gravity)
-
     def body(delta, _):
         q = motor_pos - delta
         r = stiffness * delta - dyn.gravity(q)
-        jac = jnp.diag(stiffness) + grav_jac(q)
+        jac = jnp.diag(stiffness) + dyn.gravity_curvature(q)
         return delta - jnp.linalg.solve(jac, r), None
 
     delta0 = dyn.gravity(motor_pos) / stiffness
@@ -73,9 +71,16 @@ def vibration_energy(
     kinetic = 0.5 * qd @ (mass @ qd)
     e = deflection - static
     q_star = motor_pos - static
-    grav_jac = jax.jacfwd(dyn.gravity)
+
+    def potential_along(s):  # V_g(q* − s e)
+        return dyn.potential(q_star - s * e)
+
+    def curvature(s):  # d²/ds² V_g(q* − s e) = eᵀ G(q* − s e) e
+        first = lambda u: jax.jvp(potential_along, (u,), (jnp.ones_like(u),))[1]  # noqa: E731
+        return jax.jvp(first, (s,), (jnp.ones_like(s),))[1]
+
     nodes = jnp.asarray(_GL3_NODES, e.dtype)
     weights = jnp.asarray(_GL3_WEIGHTS, e.dtype)
-    curv = jax.vmap(lambda s: e @ (grav_jac(q_star - s * e) @ e))(nodes)
+    curv = jax.vmap(curvature)(nodes)
     gravity_dev = jnp.sum(weights * (1.0 - nodes) * curv)
     return kinetic + 0.5 * jnp.sum(stiffness * e * e) + gravity_dev

@@ -265,7 +265,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
 
     def fitness(x):
         inc = x.reshape(x.shape[0], N, n)
-        m = jax.vmap(rollout.simulate, in_axes=(None, 0))(problem, inc)
+        m = jax.vmap(lambda x: rollout.simulate(problem, x, tip=False))(inc)
         f = getattr(m, energy_field)
         total = f + penalty(margins(inc))
         return jnp.where(m.ok, total, jnp.inf)

@@ -58,7 +58,19 @@ def default_ik_posture(robot_name: str) -> np.ndarray:
     ``q2 = 45°`` and the elbow bent "up" by ``q4 = −90°`` (positive q2 tilts the upper arm towards
     +x, negative q4 bends the forearm further forward and down), so the elbow sits above the
     shoulder–tip line and the tip lies in front of the arm, near the middle of experiment B's
-    circle. ``iiwa7dof`` bends the wrist by ``q6 = 45°`` so that the flange points straight down.
+    circle (lbr4 tip at (0.669, 0, 0.285) m). ``iiwa7dof`` bends the wrist by ``q6 = 45°`` so
+    that the flange points straight down. ``single``: 0.
+
+    Experiment B on ``lbr4`` (wrist locked straight): the tip's distance d from the shoulder
+    (z = 0.36 m) fixes the elbow, d² = a² + b² + 2ab cos q4 with a = 0.42 m, b = 0.526 m, so the
+    circle (centre [0.7, 0], r = 0.2 m) needs |q4| from ~36° at its far point 0 (0.9 m out) to
+    ~117° at its near point 6 (0.5 m out), whatever the redundancy does. Its plane is reachable
+    for 0.069 m <= z <= 0.651 m; conditioning is best at shoulder height (smallest singular value
+    of the position Jacobian over the lap 0.126 m/rad at z = 0.36, 0.125 at z = 0.4, 0.105 at 0.2,
+    0.057 at 0.1; always smallest at the far point, nearest the stretched-arm singularity). At the
+    configs' 0.4 m the near point's |q4| = 117.1° is 2.9° inside the LBR iiwa's ±120° limit
+    (joint limits are not modelled); z = 0.26 or 0.46 m gives 4.1° for a 6% lower minimum
+    singular value.
 
     Raises:
       ConfigError: (field ``robot.model``) if the name is not a built-in.

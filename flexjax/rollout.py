@@ -19,13 +19,7 @@ import numpy as np
 from flexjax import trajectory as traj
 from flexjax.dynamics import Dynamics, make_dynamics
 from flexjax.energy import elastic_energy, static_deflection, vibration_energy
-from flexjax.integrate import (
-    DeflectionState,
-    StageDrive,
-    gl2_step,
-    initial_state,
-    stage_times,
-)
+from flexjax.integrate import StageDrive, gl2_step, initial_state, stage_times
 from flexjax.robot import Robot
 
 TRAJECTORY_KINDS = ("spline", "quintic", "cycloid")
@@ -42,9 +36,9 @@ class Problem:
     dynamics: Dynamics
     stiffness: jax.Array  # (n,) K [Nm/rad]
     damping: jax.Array  # (n,) D [Nm s/rad]
-    basis_pos: jax.Array  # (S, 2, N+2) θ at stage times = basis_pos @ W
-    basis_vel: jax.Array  # (S, 2, N+2)
-    basis_acc: jax.Array  # (S, 2, N+2)
+    basis_pos: jax.Array  # (S + S_settle, 2, N+2) θ at stage times = basis_pos @ W
+    basis_vel: jax.Array  # (S + S_settle, 2, N+2)
+    basis_acc: jax.Array  # (S + S_settle, 2, N+2)
     base_waypoints: jax.Array  # (N+2, n) [rad]; rows start, interior, target
     start_deflection: jax.Array  # (n,) static δ at the start [rad]
     target_deflection: jax.Array  # (n,) static δ* at the target [rad]
@@ -98,9 +92,9 @@ def make_problem(
     n_steps = max(1, int(round(duration / dt)))
     h = duration / n_steps
     n_settle = int(round(settle / h))
-    times = stage_times(0.0, h, n_steps).reshape(-1)
+    times = stage_times(0.0, h, n_steps + n_settle).reshape(-1)
     basis = _basis(kind, times, duration, w.shape[0] - 2)
-    shape = (n_steps, 2, w.shape[0])
+    shape = (n_steps + n_settle, 2, w.shape[0])
     dyn = make_dynamics(robot, backend, dtype)
     k = jnp.asarray(robot.stiffness if stiffness is None else stiffness, dtype)
     as_ = lambda x: jnp.asarray(x, dtype)  # noqa: E731
@@ -169,70 +163,69 @@ def waypoints(problem: Problem, increments: jax.Array) -> jax.Array:
     return traj.waypoints_from_increments(problem.base_waypoints, increments)
 
 
-def _motion_scan(problem: Problem, w: jax.Array, record: bool):
+def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool):
+    """One scan over the motion and the settle window (the basis rows after T hold the target).
+
+    Carries the state at T (for the energies) and the running peaks over the settle window.
+    """
     dyn = problem.dynamics
     state0 = initial_state(dyn, problem.start_deflection, w[0])
+    target = w[-1]
+    static = problem.target_deflection
+    tip_star = dyn.tip_position(target - static)
+    n_motion = problem.n_steps
+    zero = jnp.zeros((), target.dtype)
 
-    def body(state: DeflectionState, rows):
-        bp, bv, ba = rows
+    def peaks(state):
+        torque = jnp.max(jnp.abs(problem.stiffness * (state.deflection - static)))
+        amp = (jnp.linalg.norm(dyn.tip_position(target - state.deflection) - tip_star)
+               if tip else zero)
+        return torque, amp
+
+    def body(carry, rows):
+        state, at_T, torque_max, tip_max, res_max = carry
+        index, bp, bv, ba = rows
         drive = StageDrive(bp @ w, bv @ w, ba @ w)
         state, res = gl2_step(
             dyn, problem.stiffness, problem.damping, problem.step, state, drive,
             problem.newton_iterations,
         )
-        out = (state.deflection, state.deflection_rate) if record else None
-        return state, (res, out)
-
-    rows = (problem.basis_pos, problem.basis_vel, problem.basis_acc)
-    return jax.lax.scan(body, state0, rows)
-
-
-def _settle_scan(problem: Problem, state: DeflectionState, target: jax.Array, record: bool):
-    dyn = problem.dynamics
-    zeros = jnp.zeros((2, problem.n_joints), target.dtype)
-    drive = StageDrive(jnp.broadcast_to(target, (2, problem.n_joints)), zeros, zeros)
-    static = problem.target_deflection
-    tip_star = dyn.tip_position(target - static)
-
-    def peaks(state):
-        torque = jnp.max(jnp.abs(problem.stiffness * (state.deflection - static)))
-        tip = jnp.linalg.norm(dyn.tip_position(target - state.deflection) - tip_star)
-        return torque, tip
-
-    def body(carry, _):
-        state, torque_max, tip_max, res_max = carry
-        state, res = gl2_step(
-            dyn, problem.stiffness, problem.damping, problem.step, state, drive,
-            problem.newton_iterations,
+        arrived = index + 1 == n_motion
+        at_T = jax.tree_util.tree_map(lambda new, old: jnp.where(arrived, new, old), state, at_T)
+        torque, amp = peaks(state)
+        settling = index + 1 >= n_motion
+        carry = (
+            state,
+            at_T,
+            jnp.where(settling, jnp.maximum(torque_max, torque), torque_max),
+            jnp.where(settling, jnp.maximum(tip_max, amp), tip_max),
+            jnp.maximum(res_max, res),
         )
-        torque, tip = peaks(state)
-        carry = (state, jnp.maximum(torque_max, torque), jnp.maximum(tip_max, tip),
-                 jnp.maximum(res_max, res))
         out = (state.deflection, state.deflection_rate) if record else None
         return carry, out
 
-    torque0, tip0 = peaks(state)
-    zero = jnp.zeros((), target.dtype)
-    return jax.lax.scan(body, (state, torque0, tip0, zero), None, length=problem.n_settle)
+    n_total = problem.basis_pos.shape[0]
+    rows = (jnp.arange(n_total), problem.basis_pos, problem.basis_vel, problem.basis_acc)
+    return jax.lax.scan(body, (state0, state0, zero, zero, zero), rows)
 
 
-def simulate(problem: Problem, increments: jax.Array, record: bool = False):
+def simulate(problem: Problem, increments: jax.Array, record: bool = False, tip: bool = True):
     """Simulates the trajectory with waypoint increments (N, n) [rad] from rest at the start.
 
+    Args:
+      record: also return the time series (static).
+      tip: compute the tip amplitude (static; the optimiser's fitness does not need it).
+
     Returns:
-      ``Metrics`` (and a ``Rollout`` when ``record``; ``record`` is static).
+      ``Metrics`` (and a ``Rollout`` when ``record``).
     """
     w = waypoints(problem, increments)
     target = w[-1]
-    state_T, (res_motion, rec_motion) = _motion_scan(problem, w, record)
+    (_, state_T, torque_max, tip_max, newton_residual), rec = _scan(problem, w, record, tip)
     d_T, v_T = state_T.deflection, state_T.deflection_rate
     k = problem.stiffness
     v_d = elastic_energy(k, d_T)
     e_vib = vibration_energy(problem.dynamics, k, target, d_T, v_T, problem.target_deflection)
-    (state_end, torque_max, tip_max, res_settle), rec_settle = _settle_scan(
-        problem, state_T, target, record
-    )
-    newton_residual = jnp.maximum(jnp.max(res_motion), res_settle)
     values = (v_d, e_vib, torque_max, tip_max, newton_residual)
     ok = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]))
     metrics = Metrics(v_d, e_vib, torque_max, tip_max, newton_residual, ok)
@@ -242,12 +235,11 @@ def simulate(problem: Problem, increments: jax.Array, record: bool = False):
     n_total = problem.n_steps + problem.n_settle
     time = h * jnp.arange(n_total + 1, dtype=d_T.dtype)
     d0 = problem.start_deflection[None, :]
-    parts_d = [d0, rec_motion[0]]
-    parts_v = [jnp.zeros_like(d0), rec_motion[1]]
-    if problem.n_settle:
-        parts_d.append(rec_settle[0])
-        parts_v.append(rec_settle[1])
-    rollout = Rollout(time, jnp.concatenate(parts_d), jnp.concatenate(parts_v))
+    rollout = Rollout(
+        time,
+        jnp.concatenate([d0, rec[0]]),
+        jnp.concatenate([jnp.zeros_like(d0), rec[1]]),
+    )
     return metrics, rollout
 
 

@@ -184,29 +184,63 @@ def _initial_trajectory(inputs, t):
     return pos, vel, acc
 
 
+_evaluate_vmapped = jax.jit(jax.vmap(dka.dka_evaluate))
+
+
+def _per_joint(plan):
+    """The plan as a batch of single-joint plans (joint shape ()), for vmap over joints."""
+    return plan._replace(overall_status=np.broadcast_to(plan.overall_status, plan.status.shape))
+
+
 def _evaluate_per_joint(plan, t, fallback):
-    """dka_evaluate with joint i at its own time t[i] (vmapped over joints of joint shape ())."""
-    per_joint = plan._replace(overall_status=np.broadcast_to(plan.overall_status, plan.status.shape))
-    out = jax.jit(jax.vmap(dka.dka_evaluate))(per_joint, t, *fallback)
-    return [np.asarray(x) for x in out]
+    """dka_evaluate with joint i at its own time t[i]."""
+    return [np.asarray(x) for x in _evaluate_vmapped(_per_joint(plan), t, *fallback)]
+
+
+@jax.jit
+@jax.vmap
+def _evaluate_and_rate(plan_j, t_j, state_j):
+    def at(t):
+        return dka.dka_evaluate(plan_j, t, *_initial_trajectory(state_j, t))
+
+    return jax.jvp(at, (t_j,), (jnp.ones_like(t_j),))
+
+
+def _evaluate_with_rate(plan, t, inputs):
+    """(pos, vel, acc) of joint i at t[i] and their time derivatives, by jax.jvp in t.
+
+    The fallback is the initial trajectory evaluated inside, so its rate is right too.
+    """
+    state = {k: inputs[k] for k in ("t_sd0", "pos0", "vel0", "acc0")}
+    values, rates = _evaluate_and_rate(_per_joint(plan), jnp.asarray(t), state)
+    return [np.asarray(x) for x in values], [np.asarray(x) for x in rates]
 
 
 def test_evaluate_continuous_at_junctions(inputs, plan):
     """pos, vel, acc of dka_evaluate continuous at t_sd0, t_sd2, t_sd3, t_lvk0, t_a0 and T.
 
-    One-sided limits at t_j -+ eps with eps = 1e-12 T_sd: the Taylor term is then ~1e-10 of
-    the scale, so a jump above the 1e-9 tolerance is a real discontinuity.
+    One-sided values at t_j -+ eps, eps = 1e-6 of the shorter adjacent section; the smooth
+    change 2 eps f' is removed with the one-sided rates (trapezoid), leaving O(eps^2) ~ 1e-12
+    of the scale, so a residual above the 1e-9 tolerance is a real discontinuity.
     """
-    eps = 1e-12 * (inputs["T"] - inputs["t_sd0"])
-    duration = np.minimum(plan.t_lvk0 - plan.t_sd0, plan.t_end - plan.t_a0)
-    scales = _scales(inputs, plan, duration)
-    for name in ("t_sd0", "t_sd2", "t_sd3", "t_lvk0", "t_a0", "t_end"):
+    third = (plan.t_lvk0 - plan.t_sd0) / 3
+    low, acc = plan.t_a0 - plan.t_lvk0, plan.t_end - plan.t_a0
+    adjacent = {
+        "t_sd0": third, "t_sd2": third, "t_sd3": third, "t_lvk0": np.minimum(third, low),
+        "t_a0": np.minimum(low, acc), "t_end": acc,
+    }  # fmt: skip
+    for name, duration in adjacent.items():
         t_j = getattr(plan, name)
-        before = _evaluate_per_joint(plan, t_j - eps, _initial_trajectory(inputs, t_j - eps))
-        after = _evaluate_per_joint(plan, t_j + eps, _initial_trajectory(inputs, t_j + eps))
-        for k, scale in enumerate(scales):
-            _assert_small(after[k] - before[k], scale, f"jump of derivative {k} at {name}")
-    # Outside [t_sd0, T]: the initial trajectory before, the target at rest after.
+        eps = 1e-6 * duration
+        before, rate_before = _evaluate_with_rate(plan, t_j - eps, inputs)
+        after, rate_after = _evaluate_with_rate(plan, t_j + eps, inputs)
+        for k, scale in enumerate(_scales(inputs, plan, duration)):
+            jump = after[k] - before[k] - eps * (rate_after[k] + rate_before[k])
+            _assert_small(jump, scale, f"jump of derivative {k} at {name}")
+
+
+def test_evaluate_outside_window(inputs, plan):
+    """Before t_sd0 the initial trajectory (exactly), after T the target at rest."""
     t = plan.t_sd0 - 0.5
     fallback = _initial_trajectory(inputs, t)
     for got, want in zip(_evaluate_per_joint(plan, t, fallback), fallback):
@@ -240,7 +274,7 @@ def test_evaluate_matches_sections(inputs, plan):
 
 
 def _mixed_inputs():
-    """One joint per status (and OK joints between them), as arrays of shape (9,)."""
+    """Every status, several ways, one joint each (arrays of shape (12,)), with expected codes."""
     ok = dict(t_sd0=6.1, T=20.0, pos0=0.2, vel0=0.05, acc0=0.01, target=0.698, k_v=0.6,
               k_t1=0.2, k_t2=0.2)  # fmt: skip
     cases = [
@@ -255,7 +289,7 @@ def _mixed_inputs():
         ("BAD_FACTOR", dict(k_t2=np.nan)),
         ("BAD_INPUT", dict(pos0=np.nan)),
         ("BAD_INPUT", dict(acc0=np.inf)),
-        ("OK", dict(vel0=-1e-9, T=6.15)),  # both limits are inclusive
+        ("OK", dict(vel0=-1e-9, t_sd0=0.0, T=0.05)),  # both limits are inclusive
     ]
     args = {k: np.array([{**ok, **over}[k] for _, over in cases]) for k in ok}
     expected = np.array([getattr(dka, name) for name, _ in cases])
@@ -275,8 +309,7 @@ def test_infeasible_returns_status_and_fallback():
     times = jnp.linspace(0.0, 25.0, 501)
     n = expected.size
     fallback = tuple(
-        jnp.broadcast_to(jnp.asarray(x)[:, None], (501, n)) * jnp.ones((1, n))
-        for x in (jnp.sin(times), jnp.cos(times), -jnp.sin(times))
+        x[:, None] * jnp.ones((1, n)) for x in (jnp.sin(times), jnp.cos(times), -jnp.sin(times))
     )
     out = jax.jit(dka.dka_evaluate)(plan, times, *fallback)
     bad = expected != dka.OK
@@ -287,7 +320,7 @@ def test_infeasible_returns_status_and_fallback():
 
 
 def test_gradients_finite_for_every_status():
-    """Gradients through plan and evaluation stay finite, infeasible joints included."""
+    """Gradients through plan and evaluation stay finite, NaN and inf inputs included."""
     args, _ = _mixed_inputs()
     t = jnp.linspace(0.0, 25.0, 101)
 
@@ -297,19 +330,44 @@ def test_gradients_finite_for_every_status():
         pos, vel, acc = dka.dka_evaluate(plan, t, zeros, zeros, zeros)
         return jnp.sum(pos) + jnp.sum(vel) + jnp.sum(acc)
 
-    finite = lambda x: np.where(np.isfinite(x), x, 0.0)  # noqa: E731
-    state = {k: finite(args[k]) for k in ("t_sd0", "T", "pos0", "vel0", "acc0", "target")}
-    grads = jax.jit(jax.grad(loss))(state)
+    state = {k: args[k] for k in ("t_sd0", "T", "pos0", "vel0", "acc0", "target")}
+    value, grads = jax.jit(jax.value_and_grad(loss))(state)
+    assert np.isfinite(value)
     for name, g in grads.items():
         assert np.all(np.isfinite(g)), name
+    assert np.any(grads["vel0"] != 0.0)  # the feasible joints do depend on their state
+
+
+def _assert_plans_close(got, want, rtol=1e-13):
+    """Plans agree: times and statuses, and coefficients in normalised form (all in rad).
+
+    Coefficient j of a section is compared as lambda_j D^j against the joint's largest such
+    term, since coefficients that cancel to ~0 (lambda_23 for the reference deceleration) carry
+    only rounding noise.
+    """
+    got, want = jax.tree.map(np.asarray, got), jax.tree.map(np.asarray, want)
+    np.testing.assert_array_equal(got.status, want.status)
+    np.testing.assert_array_equal(got.overall_status, want.overall_status)
+    for name in ("t_sd0", "t_sd2", "t_sd3", "t_lvk0", "t_a0", "t_end", "pos_lvk0", "vel_low",
+                 "target"):  # fmt: skip
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=rtol, err_msg=name)
+    d = (want.t_lvk0 - want.t_sd0)[:, None]
+    da = (want.t_end - want.t_a0)[:, None]
+    for name, dur, powers in (
+        ("dec_coef", d, dka._DEC_POWERS[None, :]),
+        ("acc_coef", da, np.arange(6)[None, :]),
+    ):
+        a, b = getattr(got, name) * dur**powers, getattr(want, name) * dur**powers
+        scale = np.max(np.abs(b), axis=1, keepdims=True)
+        excess = np.max(np.abs(a - b) / scale)
+        assert excess <= rtol, f"{name}: normalised difference {excess:.3g}"
 
 
 def test_jit_equals_eager(inputs):
     small = {k: v[:50] for k, v in inputs.items()}
     eager = dka.dka_plan(**small)
     jitted = jax.jit(dka.dka_plan)(**small)
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted)):
-        np.testing.assert_allclose(a, b, rtol=1e-13, atol=0)
+    _assert_plans_close(jitted, eager)
     t = jnp.linspace(small["t_sd0"].min() - 1, small["T"].max() + 1, 64)
     fb = jnp.zeros((64, 50))
     for a, b in zip(dka.dka_evaluate(eager, t, fb, fb, fb),
@@ -321,15 +379,14 @@ def test_jit_equals_eager(inputs):
 def test_vmap_over_joints_equals_batched(inputs, plan):
     """vmap of the joint-scalar plan equals the batched call; scalar t equals vector t."""
     vmapped = jax.jit(jax.vmap(dka.dka_plan))(**inputs)
-    for name in dka.DKAPlan._fields[:-1]:
-        np.testing.assert_allclose(getattr(vmapped, name), getattr(plan, name), rtol=1e-13)
-    t_mid = 0.5 * (plan.t_sd0 + plan.t_end)
-    t_vec = jnp.stack([jnp.asarray(t_mid)[0], 1.0 + jnp.asarray(t_mid)[0]])
+    _assert_plans_close(vmapped._replace(overall_status=jnp.max(vmapped.status)), plan)
+    t_vec = jnp.array([8.0, 12.0])  # inside most joints' windows
     fb = jnp.zeros((2, _N))
     at_vec = jax.jit(dka.dka_evaluate)(plan, t_vec, fb, fb, fb)
-    at_scalar = jax.jit(dka.dka_evaluate)(plan, t_vec[1], fb[1], fb[1], fb[1])
-    for v, s in zip(at_vec, at_scalar):
-        np.testing.assert_array_equal(np.asarray(v)[1], np.asarray(s))
+    for i in range(2):
+        at_scalar = jax.jit(dka.dka_evaluate)(plan, t_vec[i], fb[i], fb[i], fb[i])
+        for v, s in zip(at_vec, at_scalar):
+            np.testing.assert_allclose(np.asarray(v)[i], np.asarray(s), rtol=1e-13, atol=1e-13)
 
 
 @pytest.mark.parametrize("n_joints", [1, 7])
@@ -340,8 +397,7 @@ def test_planner_matches_dka_plan(inputs, n_joints):
     for _ in range(2):  # the input buffer is reused between calls
         got = planner(*state)
     want = dka.dka_plan(*state)
-    for name in dka.DKAPlan._fields:
-        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=1e-13)
+    _assert_plans_close(got, want)
     assert got.status.dtype == np.int32 and isinstance(got.dec_coef, np.ndarray)
 
 

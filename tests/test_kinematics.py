@@ -1,4 +1,4 @@
-"""Tests for flexjax.kinematics: FK against MuJoCo C, IK on experiment B's circle, endpoint errors."""
+"""Tests for flexjax.kinematics: FK against MuJoCo C, IK of experiment B's circle, tip errors."""
 
 import dataclasses
 
@@ -11,7 +11,7 @@ import pytest
 from flexjax import kinematics as kin
 from flexjax.dynamics import make_dynamics
 from flexjax.errors import ConfigError
-from flexjax.io.config import CircleConfig, load_config
+from flexjax.io.config import load_config
 from flexjax.robot import BUILTIN_MODELS, load_robot
 
 _FK_TOLERANCE = 1e-12  # [m] tip_position vs MuJoCo C site_xpos, both float64
@@ -21,6 +21,21 @@ _DENSE_POINTS = 120  # 3° of arc apart
 _MAX_DENSE_JUMP_DEG = 2.5  # measured 1.96°: no branch switch anywhere on the lap
 _BRANCH_TOLERANCE = 1e-8  # [rad] 12-point solutions vs the dense path's samples
 _CLOSURE_TOLERANCE = 1e-10  # [rad] control point 0 solved again after one lap
+
+# One compiled entry point per test module (STYLE: jit at the entry points); compiles per shape.
+_endpoint_errors = jax.jit(kin.endpoint_errors)
+
+
+def _mujoco_tips(robot, qs):
+    """(..., 3) tip positions from MuJoCo C (``mj_kinematics``) for joint angles (..., n)."""
+    qs = np.asarray(qs)
+    data = mujoco.MjData(robot.mj_model)
+    out = np.empty(qs.shape[:-1] + (3,))
+    for idx in np.ndindex(qs.shape[:-1]):
+        data.qpos[:] = qs[idx]
+        mujoco.mj_kinematics(robot.mj_model, data)
+        out[idx] = data.site_xpos[robot.tip_site]
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -45,15 +60,9 @@ def test_tip_position_matches_mujoco_site_xpos(name):
     """Independent reference: MuJoCo C forward kinematics of the same compiled model."""
     robot = load_robot(name)
     dyn = make_dynamics(robot)
-    m = robot.mj_model
-    data = mujoco.MjData(m)
-    rng = np.random.default_rng(1)
-    qs = rng.uniform(-np.pi, np.pi, size=(16, robot.n_joints))
+    qs = np.random.default_rng(1).uniform(-np.pi, np.pi, size=(16, robot.n_joints))
     ours = np.asarray(jax.jit(jax.vmap(dyn.tip_position))(jnp.asarray(qs)))
-    for q, tip in zip(qs, ours):
-        data.qpos[:] = q
-        mujoco.mj_kinematics(m, data)
-        np.testing.assert_allclose(tip, data.site_xpos[robot.tip_site], rtol=0, atol=_FK_TOLERANCE)
+    np.testing.assert_allclose(ours, _mujoco_tips(robot, qs), rtol=0, atol=_FK_TOLERANCE)
 
 
 def test_circle_points_uniform_counter_clockwise():
@@ -66,7 +75,8 @@ def test_circle_points_uniform_counter_clockwise():
     chords = np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1)
     np.testing.assert_allclose(chords, 2 * 0.2 * np.sin(np.pi / 12), atol=1e-15)
     # Counter-clockwise seen from above: positive z component of r_k × r_{k+1}.
-    cross_z = rel[:, 0] * np.roll(rel, -1, axis=0)[:, 1] - rel[:, 1] * np.roll(rel, -1, axis=0)[:, 0]
+    nxt = np.roll(rel, -1, axis=0)
+    cross_z = rel[:, 0] * nxt[:, 1] - rel[:, 1] * nxt[:, 0]
     assert np.all(cross_z > 0)
 
 
@@ -131,8 +141,8 @@ def test_ik_redundant_iiwa7dof(paper_circle):
     dyn = make_dynamics(robot)
     waypoints, points = kin.circle_waypoints(dyn, paper_circle, kin.default_ik_posture("iiwa7dof"))
     assert waypoints.shape == (13, 7)
-    errors = kin.endpoint_errors(dyn, jnp.asarray(waypoints), points)
-    assert float(errors.max()) < _IK_TOLERANCE
+    errors = np.linalg.norm(_mujoco_tips(robot, waypoints[:-1]) - points, axis=-1)
+    assert errors.max() < _IK_TOLERANCE
     assert np.rad2deg(np.abs(np.diff(waypoints, axis=0))).max() < _MAX_NEIGHBOUR_JUMP_DEG
 
 
@@ -151,7 +161,7 @@ def test_endpoint_errors_zero_at_ik_and_hand_computed_when_perturbed(lbr4, lbr4_
     z axis: the error is the chord 2 ρ sin(α/2), ρ the point's distance from the axis."""
     _, dyn = lbr4
     waypoints, points = lbr4_circle
-    errors = np.asarray(kin.endpoint_errors(dyn, jnp.asarray(waypoints), points))
+    errors = np.asarray(_endpoint_errors(dyn, jnp.asarray(waypoints), points))
     assert errors.shape == (12,)
     assert errors.max() < _IK_TOLERANCE
 
@@ -159,7 +169,7 @@ def test_endpoint_errors_zero_at_ik_and_hand_computed_when_perturbed(lbr4, lbr4_
     perturbed = waypoints.copy()
     perturbed[k, 0] += alpha
     perturbed[-1, 1] += 0.3  # the closing row P repeats row 0 and is not counted
-    errors = np.asarray(kin.endpoint_errors(dyn, jnp.asarray(perturbed), points))
+    errors = np.asarray(_endpoint_errors(dyn, jnp.asarray(perturbed), points))
     rho = np.hypot(points[k, 0], points[k, 1])
     np.testing.assert_allclose(errors[k], 2 * rho * np.sin(alpha / 2), rtol=1e-9)
     assert np.delete(errors, k).max() < _IK_TOLERANCE
@@ -168,24 +178,31 @@ def test_endpoint_errors_zero_at_ik_and_hand_computed_when_perturbed(lbr4, lbr4_
         kin.endpoint_errors(dyn, jnp.asarray(waypoints[:-1]), points)
 
 
-def test_endpoint_errors_same_eager_jit_vmap_and_finite_gradient(lbr4, lbr4_circle):
-    _, dyn = lbr4
+def test_endpoint_errors_batched_jit_vmap_against_mujoco(lbr4, lbr4_circle):
+    """A PSO-like swarm: leading batch axes and jax.vmap give the same, MuJoCo C's distances."""
+    robot, dyn = lbr4
     waypoints, points = lbr4_circle
     swarm = jnp.asarray(waypoints)[None] + 0.02 * jax.random.normal(
         jax.random.PRNGKey(0), (8,) + waypoints.shape
     )
-    batched = kin.endpoint_errors(dyn, swarm, points)  # leading axes handled directly
-    assert batched.shape == (8, 12)
-    eager = np.stack([np.asarray(kin.endpoint_errors(dyn, w, points)) for w in swarm])
-    jitted = jax.jit(kin.endpoint_errors)(dyn, swarm, jnp.asarray(points))
-    vmapped = jax.jit(jax.vmap(kin.endpoint_errors, in_axes=(None, 0, None)))(
-        dyn, swarm, jnp.asarray(points)
-    )
-    for other in (batched, jitted, vmapped):
-        np.testing.assert_allclose(np.asarray(other), eager, rtol=1e-13, atol=1e-15)
-    # Exactly on the control point the distance is 0 and its gradient must not be NaN.
-    exact = jnp.asarray(waypoints).at[0].set(jnp.zeros(4)).at[-1].set(jnp.zeros(4))
-    on_point = jnp.broadcast_to(dyn.tip_position(jnp.zeros(4)), (12, 3))
-    grad = jax.grad(lambda w: jnp.sum(kin.endpoint_errors(dyn, w, on_point)[:1]))(exact)
+    reference = np.linalg.norm(_mujoco_tips(robot, np.asarray(swarm)[:, :-1]) - points, axis=-1)
+    batched = _endpoint_errors(dyn, swarm, points)
+    vmapped = jax.jit(jax.vmap(kin.endpoint_errors, in_axes=(None, 0, None)))(dyn, swarm, points)
+    assert batched.shape == vmapped.shape == (8, 12)
+    np.testing.assert_allclose(np.asarray(batched), reference, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(np.asarray(vmapped), reference, rtol=1e-12, atol=1e-14)
+
+
+def test_endpoint_errors_gradient_finite_at_zero_distance(lbr4, lbr4_circle):
+    """Regression: |d| through sqrt has an infinite derivative at d = 0, which made the gradient
+    NaN exactly on a control point (the IK solution); it must be finite there."""
+    _, dyn = lbr4
+    waypoints, points = lbr4_circle
+    exact = jnp.asarray(waypoints)
+    # Put control point 0 exactly at the tip of waypoint 0, so its distance is exactly 0.
+    on_point = jnp.asarray(points).at[0].set(dyn.tip_position(exact[0]))
+    value, grad = jax.jit(
+        jax.value_and_grad(lambda w: kin.endpoint_errors(dyn, w, on_point)[0])
+    )(exact)
+    assert float(value) == 0.0
     assert np.all(np.isfinite(np.asarray(grad)))
-    assert float(kin.endpoint_errors(dyn, exact, on_point)[0]) == 0.0

@@ -194,11 +194,12 @@ def test_joint_trajectories(tmp_path):
 
 def test_joint_trajectories_without_waypoints_and_odd_joint_count(tmp_path):
     times, trajectories, _, _ = joint_data()
-    three = {k: tuple(a[:, :3] for a in v) for k, v in trajectories.items()}
+    pair = {k: trajectories[k] for k in ("initial", "optimised")}
+    three = {k: tuple(a[:, :3] for a in v) for k, v in pair.items()}
     for path in plots.plot_joint_trajectories(tmp_path / "b", times, three, JOINTS[:3]):
         assert_png(path)
-    five = {k: tuple(np.concatenate([a, a[:, :1]], axis=1) for a in v)
-            for k, v in trajectories.items()}
+    five = {k: tuple(np.concatenate([a, a[:, :1]], axis=1) for a in v) for k, v in pair.items()}
+    five["Cartesian line"] = five["initial"]  # a label outside the paper's set: palette colour
     for path in plots.plot_joint_trajectories(tmp_path / "c", times, five, [*JOINTS, "joint 5"]):
         assert_png(path)
 

@@ -33,7 +33,6 @@ matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
-from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
 DPI = 120
@@ -105,7 +104,7 @@ class _Styler:
 
 
 def _array(name: str, value, ndim: int, shape: tuple | None = None) -> np.ndarray:
-    """`value` as a float array with `ndim` dimensions; `shape` entries that are not None must match."""
+    """`value` as a float array of `ndim` dimensions; non-None entries of `shape` must match."""
     array = np.asarray(value, dtype=float)
     if array.ndim != ndim or (
         shape is not None and any(s is not None and s != a for s, a in zip(shape, array.shape))
@@ -134,7 +133,7 @@ def _grid_shape(count: int) -> tuple[int, int]:
 @contextlib.contextmanager
 def _figure(path, nrows: int = 1, ncols: int = 1, *, panel=(4.6, 3.0), legend_rows: int = 0,
             **subplot_kw) -> Iterator[tuple[plt.Figure, np.ndarray]]:
-    """A constrained-layout figure of `nrows` x `ncols` axes, written to `path` and always closed."""
+    """A constrained-layout grid of axes, written to `path` on success and always closed."""
     width = panel[0] * ncols
     height = panel[1] * nrows + 0.35 * legend_rows + 0.5
     fig, axes = plt.subplots(nrows, ncols, figsize=(width, height), squeeze=False,
@@ -202,8 +201,8 @@ def _legend_rows(count: int, max_columns: int = 6) -> int:
     return math.ceil(count / max_columns)
 
 
-def _joint_axes(fig, axes: np.ndarray, count: int) -> list:
-    """The first `count` axes of the grid; the rest are hidden. x labels go on each column's last."""
+def _joint_axes(axes: np.ndarray, count: int) -> list:
+    """The first `count` axes of the grid, the rest hidden; each column's last gets the x axis."""
     flat = list(axes.ravel())
     for ax in flat[count:]:
         ax.set_visible(False)
@@ -216,9 +215,8 @@ def _joint_axes(fig, axes: np.ndarray, count: int) -> list:
     return flat[:count]
 
 
-def _arrival_line(ax, arrival_time: float, label: bool = True) -> None:
-    ax.axvline(arrival_time, **_ARRIVAL, zorder=1,
-               label=f"arrival (t = {arrival_time:g} s)" if label else "_nolegend_")
+def _arrival_line(ax, arrival_time: float) -> None:
+    ax.axvline(arrival_time, **_ARRIVAL, zorder=1, label=f"arrival (t = {arrival_time:g} s)")
 
 
 def _trigger_lines(ax, trigger_times: Sequence[float]) -> None:
@@ -296,7 +294,7 @@ def plot_joint_trajectories(path_prefix, times, trajectories, joint_names, waypo
         styler = _Styler()
         with _figure(path, nrows, ncols, legend_rows=_legend_rows(entries), sharex=True) as (
                 fig, axes):
-            panels = _joint_axes(fig, axes, count)
+            panels = _joint_axes(axes, count)
             for joint, ax in enumerate(panels):
                 for label, arrays in series.items():
                     ax.plot(times, np.rad2deg(arrays[quantity][:, joint]), label=str(label),
@@ -426,7 +424,7 @@ def plot_residual_torque(path, times, torques, joint_names, arrival_time: float,
     styler = _Styler()
     with _figure(path, nrows, ncols, legend_rows=_legend_rows(len(series) + 2), sharex=True) as (
             fig, axes):
-        panels = _joint_axes(fig, axes, count)
+        panels = _joint_axes(axes, count)
         for joint, ax in enumerate(panels):
             ax.axhline(0.0, color="0.6", linewidth=0.8, zorder=1)
             for label, value in series.items():
@@ -700,7 +698,7 @@ def plot_comparison_bars(path, table, ylabel: str, log: bool = True,
             ax.set_ylim(finite.min() / 3.0, finite.max() * (12.0 if vertical else 4.0))
         elif finite.size:
             low = min(0.0, float(finite.min()))
-            ax.set_ylim(low * 1.2, max(float(finite.max()), 0.0) * (1.3 if vertical else 1.15)
+            ax.set_ylim(low * 1.2, max(float(finite.max()), 0.0) * (1.45 if vertical else 1.3)
                         or 1.0)
         ax.set_xticks(centres, groups)
         ax.set_ylabel(ylabel)

@@ -46,6 +46,7 @@ References:
 
 from __future__ import annotations
 
+from fractions import Fraction
 from typing import NamedTuple
 
 import jax
@@ -155,8 +156,23 @@ _DEC_INVERSE = np.linalg.inv(_DEC_MATRIX)
 # to rounding; the matrix is well conditioned (cond ~ 1e3), so this holds with a wide margin.
 assert np.linalg.cond(_DEC_MATRIX) < 1e5
 assert np.max(np.abs(_DEC_INVERSE @ _DEC_MATRIX - np.eye(14))) < 1e-12
-# Normalised coefficients = data @ _DEC_GAIN, data shape (..., 6).
-_DEC_GAIN = (_DEC_INVERSE @ _data_to_rhs()).T  # (6, 14)
+
+
+def _snap_rational(x: np.ndarray, max_denominator: int = 100) -> np.ndarray:
+    """Rounds entries that are small-denominator rationals to the nearest double, exactly.
+
+    The gains are exact rationals (denominators 2, 5, 15); snapping them makes structural zeros
+    exactly zero and removes the inversion's rounding. Checked: nothing moves by more than 1e-12.
+    """
+    snapped = np.array(
+        [float(Fraction(v).limit_denominator(max_denominator)) for v in x.ravel()]
+    ).reshape(x.shape)
+    assert np.max(np.abs(snapped - x)) < 1e-12
+    return snapped
+
+
+# Normalised coefficients = data @ _DEC_GAIN, data [D v0, D^2 a0, th2, th3, th_lvk0, D v_sdd].
+_DEC_GAIN = _snap_rational((_DEC_INVERSE @ _data_to_rhs()).T)  # (6, 14)
 
 
 class DKAPlan(NamedTuple):

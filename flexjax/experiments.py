@@ -350,6 +350,7 @@ def run_pso(opt: Optimisation, seed: int, checkpoint_dir: str | None = None,
         state = init_compiled(key)
         history = [float(state.global_best_fitness)]
     done = int(state.iteration)
+    resumed_from = done
     c0 = time.perf_counter()
     runner(min(chunk, max(1, o.iterations - done)))
     compile_time += time.perf_counter() - c0
@@ -384,6 +385,7 @@ def run_pso(opt: Optimisation, seed: int, checkpoint_dir: str | None = None,
         "run_time_s": time.perf_counter() - run_start,
         "compile_time_s": compile_time,
         "iterations_done": done,
+        "resumed_from_iteration": resumed_from,
     }
 
 
@@ -459,6 +461,7 @@ def evaluate_and_write(out, opt: Optimisation, best: np.ndarray, run: dict, figu
         "iterations": int(run["state"].iteration),
         "wall_time_s": run["wall_time_s"],
         "compile_time_s": run["compile_time_s"],
+        "resumed_from_iteration": run["resumed_from_iteration"],
         "dt_s": opt.problem.step,
         "joint_names": list(setup.robot.joint_names),
         "seed": cfg.optimizer.seed,

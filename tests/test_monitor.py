@@ -25,35 +25,42 @@ def _growing(t, gain=1.0):
 
 
 def _expected_peak_indices(n_samples, gain, threshold, smooth_samples):
-    """Sample indices of the peaks of |_growing| above threshold, in order (independent)."""
+    """Sample indices of the peaks of |moving average of _growing| above threshold, in order.
+
+    Independent of the monitor: each continuous peak t* is found by brentq on the analytic
+    derivative; the sampled peak is whichever of the two samples around t* is higher (after the
+    same centred average, computed with numpy); scipy's find_peaks must agree.
+    """
     w = 2 * np.pi * FREQ
 
     def slope(t):  # d/dt of (0.5 + 0.5 t) sin(w t)
         return 0.5 * np.sin(w * t) + (0.5 + 0.5 * t) * w * np.cos(w * t)
 
-    indices = []
-    half_period = 0.5 / FREQ
-    t_end = (n_samples - 1) * DT
-    for m in range(int(t_end / half_period)):
-        centre = (m + 0.5) * half_period
-        t_star = brentq(slope, centre - 0.2 * half_period, centre + 0.2 * half_period)
-        position = t_star / DT
-        nearest = round(position)
-        assert abs(position - nearest) < 0.3, "test signal: peak ambiguous between two samples"
-        # Margin: no peak within 0.5 % of the threshold, so smoothing cannot flip it.
-        amplitude = abs(_growing(nearest * DT, gain))
-        assert abs(amplitude - threshold) > 5e-3 * threshold
-        if amplitude > threshold and nearest < n_samples - smooth_samples:
-            indices.append(nearest)
-
-    # Cross-check of the rounding with scipy on the moving average the monitor uses.
     x = _growing(np.arange(n_samples) * DT, gain)
     r = (smooth_samples - 1) // 2
-    smoothed = np.abs(np.convolve(x, np.ones(smooth_samples) / smooth_samples, mode="valid"))
+    kernel = np.ones(smooth_samples) / smooth_samples
+    smoothed = np.zeros(n_samples)
+    smoothed[r : n_samples - r] = np.abs(np.convolve(x, kernel, mode="valid"))
+
+    indices = []
+    half_period = 0.5 / FREQ
+    for m in range(int((n_samples - 1) * DT / half_period)):
+        centre = (m + 0.5) * half_period
+        t_star = brentq(slope, centre - 0.2 * half_period, centre + 0.2 * half_period)
+        below, above = int(np.floor(t_star / DT)), int(np.ceil(t_star / DT))
+        if above + r + 1 >= n_samples:
+            break
+        assert abs(smoothed[below] - smoothed[above]) > 1e-9, "tie between two samples"
+        peak = below if smoothed[below] > smoothed[above] else above
+        # Margin: no peak within 0.5 % of the threshold, so the test is not a coin toss.
+        assert abs(smoothed[peak] - threshold) > 5e-3 * threshold
+        if smoothed[peak] > threshold:
+            indices.append(peak)
+
     found, _ = find_peaks(smoothed, height=threshold)
     common = min(len(found), len(indices))
     assert common >= 10 and abs(len(found) - len(indices)) <= 1
-    np.testing.assert_array_equal(found[:common] + r, indices[:common])
+    np.testing.assert_array_equal(found[:common], indices[:common])
     return indices
 
 
@@ -100,9 +107,10 @@ def test_white_noise_rarely_fires():
     assert np.mean(np.isfinite(fire_times)) < 0.01
 
 
-def test_raw_peak_definition_is_over_noise_budget():
-    """Why the peaks are taken on a 3-sample average: on raw samples the same noise fires too
-    often (about 1.3 %, see the module docstring); this guards the documented reason."""
+def test_raw_peaks_fire_on_noise_at_budget_scale():
+    """Why peaks are taken on a 3-sample average: on raw samples the same noise fires about as
+    often as the whole budget allows (1.3 % +- 0.1 % over 10,000 records, module docstring).
+    1,000 records estimate it to +- 0.35 %, so this asserts only that it is not negligible."""
     n_runs, n = 1000, 20_000
     params = mon.monitor_params(1)
     times = jnp.arange(n) * DT
@@ -119,8 +127,8 @@ def test_raw_peak_definition_is_over_noise_budget():
 
 @pytest.mark.parametrize("mode", ["any", "norm"])
 def test_seven_joint_noise_rarely_fires(mode):
-    """Seven noisy joints (sigma = 0.3 Nm each): < 1 % of 200 records fire, either mode."""
-    n_runs, n = 200, 20_000
+    """Seven noisy joints (sigma = 0.3 Nm each), 20 s: none of 100 records fires, either mode."""
+    n_runs, n = 100, 20_000
     params = mon.monitor_params(7)
     times = jnp.arange(n) * DT
 
@@ -130,7 +138,7 @@ def test_seven_joint_noise_rarely_fires(mode):
         return mon.monitor_scan(params, times, 0.3 * jax.random.normal(key, (n, 7)), mode=mode)[0]
 
     fire_times = np.asarray(run(jax.random.split(jax.random.key(7), n_runs)))
-    assert np.mean(np.isfinite(fire_times)) < 0.01
+    assert not np.any(np.isfinite(fire_times))
 
 
 @pytest.mark.parametrize("smooth_samples", [1, 3])
@@ -217,9 +225,12 @@ def test_reset_lets_it_fire_again():
     x = _growing(np.arange(n) * DT)[:, None]
     params = mon.monitor_params(1)
     times = jnp.arange(n) * DT
-    first, state = _scan(params, x)
+    first, _ = _scan(params, x)
     peaks = _expected_peak_indices(n, 1.0, 1.0, 3)
-    cut = round(float(first) / DT) + 1  # samples consumed up to and including the fire
+    assert float(first) == times[peaks[4] + 2]
+    cut = peaks[4] + 3  # samples consumed up to and including the one that fired
+    first, state = _scan(params, x[:cut])
+    assert float(first) == times[cut - 1]
     state = mon.monitor_reset(state)
     assert not bool(jnp.any(state.fired)) and int(state.count[0]) == 0
     second, state = _monitor_scan(params, times[cut:], jnp.asarray(x[cut:]), state=state)
@@ -242,7 +253,7 @@ def test_step_eager_jit_and_scan_agree():
     assert bool(fired)
     for a, b in zip(jax.tree.leaves(jitted), jax.tree.leaves(scanned)):
         np.testing.assert_array_equal(a, b)
-    partial, _ = _scan(params, x[:200])
+    _, partial = _scan(params, x[:200])
     for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(partial)):
         np.testing.assert_array_equal(a, b)
 

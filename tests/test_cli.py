@@ -1,0 +1,157 @@
+"""Command line: bad input gives one line naming the field, exit status 2, nothing left behind;
+simulate writes its three files; an optimize killed with SIGKILL resumes to the same result."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from flexjax.cli import main
+from flexjax.io.results import read_trajectory_csv
+
+QUICK = "quick_a"
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+BASE = """
+[robot]
+model = "lbr4"
+[task]
+start_deg = [-48.2, -20.4, 42.8, 66.9]
+target_deg = [-40.7, -33.1, 70.1, 62.5]
+duration_s = 2.0
+waypoints = 4
+[simulation]
+dt = 0.004
+"""
+
+BAD = {
+    "unknown robot": (BASE.replace('model = "lbr4"', 'model = "lbr5"'), "robot.model"),
+    "missing file": (BASE.replace('model = "lbr4"', 'model = "/nonexistent/arm.xml"'),
+                     "robot.model"),
+    "negative stiffness": (BASE.replace('model = "lbr4"',
+                                        'model = "lbr4"\nstiffness = [1e4, -1e4, 5e3, 5e3]'),
+                           "robot.stiffness"),
+    "wrong-length stiffness": (BASE.replace('model = "lbr4"',
+                                            'model = "lbr4"\nstiffness = [1e4, 1e4, 5e3]'),
+                               "robot.stiffness"),
+    "T <= 0": (BASE.replace("duration_s = 2.0", "duration_s = 0.0"), "task.duration_s"),
+    "wrong number of angles": (BASE.replace("[-48.2, -20.4, 42.8, 66.9]", "[-48.2, -20.4]"),
+                               "task.start_deg"),
+    "waypoints < 1": (BASE.replace("waypoints = 4", "waypoints = 0"), "task.waypoints"),
+    "unknown key": (BASE + "colour = 3\n", "simulation.colour"),
+    "bound <= 0": (BASE + "[constraints]\nmax_increment_deg = 0.0\n",
+                   "constraints.max_increment_deg"),
+    "swarm 0": (BASE + "[optimizer]\nswarm = 0\n", "optimizer.swarm"),
+    "iterations < 1": (BASE + "[optimizer]\niterations = 0\n", "optimizer.iterations"),
+    "constraint on a missing joint": (
+        BASE + "[constraints]\nmax_increment_deg = 2.0\njoints = [5]\n", "constraints.joints"),
+    "unreachable circle": (
+        BASE.replace("start_deg = [-48.2, -20.4, 42.8, 66.9]\n", "")
+        .replace("target_deg = [-40.7, -33.1, 70.1, 62.5]\n", "")
+        .replace("waypoints = 4\n", "waypoints = 11\n")
+        + "[task.circle]\ncenter_m = [2.5, 0.0]\nradius_m = 0.2\nheight_m = 0.4\n"
+        "control_points = 12\n",
+        "task.circle",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+@pytest.mark.parametrize("command", ["simulate", "optimize"])
+def test_bad_input_one_line_exit_2_nothing_left(case, command, tmp_path, capsys):
+    text, field = BAD[case]
+    cfg = _write(tmp_path, "bad.toml", text)
+    out = tmp_path / "out"
+    code = main([command, cfg, "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert len(err) == 1, err
+    assert err[0].startswith(f"flexjax: error: {field}"), err[0]
+    assert not out.exists()
+
+
+def test_bad_input_from_a_real_process(tmp_path):
+    """The same through the installed entry point: exit 2, one stderr line, no traceback."""
+    cfg = _write(tmp_path, "bad.toml", BAD["unknown robot"][0])
+    out = tmp_path / "out"
+    p = subprocess.run(
+        [sys.executable, "-m", "flexjax.cli", "simulate", cfg, "--out", str(out)],
+        capture_output=True, text=True, timeout=120,
+    )
+    lines = [line for line in p.stderr.splitlines() if "warp" not in line.lower()]
+    assert p.returncode == 2
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    assert "robot.model" in lines[0]
+    assert not out.exists()
+
+
+def test_simulate_writes_result_csv_and_replayable_model(tmp_path, capsys):
+    import mujoco
+
+    out = tmp_path / "sim"
+    assert main(["simulate", QUICK, "--out", str(out), "--no-figures"]) == 0
+    r = json.loads((out / "result.json").read_text())
+    for key in ("residual_elastic_energy_J", "residual_vibration_energy_J",
+                "peak_residual_torque_Nm", "tip_amplitude_mm", "dt_s", "newton_residual",
+                "versions", "config"):
+        assert key in r
+    assert r["residual_vibration_energy_J"] > 0 and r["ok"]
+    t, pos, vel, acc = read_trajectory_csv(str(out / "trajectory.csv"))
+    assert pos.shape[1] == 4 and np.allclose(np.diff(t), r["dt_s"])
+    assert np.allclose(pos[0], np.deg2rad([-48.2, -20.4, 42.8, 66.9]))
+    m = mujoco.MjModel.from_xml_path(str(out / "model.xml"))
+    assert m.nu == 4 and np.allclose(m.actuator_gainprm[:, 0], [1e4, 1e4, 5e3, 5e3])
+    assert not (out / ".partial").exists()
+
+
+def _run_optimize(out, extra=(), wait=True):
+    cmd = [sys.executable, "-m", "flexjax.cli", "optimize", QUICK, "--out", str(out), "--quiet",
+           "--no-figures", "--set", "optimizer.iterations=40", "--set", "optimizer.chunk=2",
+           "--set", "checkpoint.every=2", *extra]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if wait:
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+
+
+def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
+    full = tmp_path / "full"
+    p = _run_optimize(full)
+    assert p.returncode == 0, p.stderr
+    reference = json.loads((full / "result.json").read_text())
+
+    killed = tmp_path / "killed"
+    proc = _run_optimize(killed, wait=False)
+    ck = killed / "checkpoints"
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        steps = [d for d in os.listdir(ck)] if ck.exists() else []
+        if any(s.isdigit() and int(s) >= 4 for s in steps):
+            break
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (killed / "result.json").exists(), "the run finished before it could be killed"
+
+    p = _run_optimize(killed, extra=("--resume",))
+    assert p.returncode == 0, p.stderr
+    resumed = json.loads((killed / "result.json").read_text())
+    assert 0 < resumed["resumed_from_iteration"] < 40
+    assert resumed["fitness_history"] == reference["fitness_history"]
+    assert resumed["waypoint_increments_deg"] == reference["waypoint_increments_deg"]
+    assert resumed["trajectories"] == reference["trajectories"]

@@ -38,6 +38,8 @@ def _parser() -> argparse.ArgumentParser:
     o = sub.add_parser("optimize", help="CP-PSO trajectory optimisation (experiments A, B)")
     common(o, "fast_a")
     o.add_argument("--seed", type=int, default=None, help="PRNG seed (overrides the config)")
+    o.add_argument("--seeds", default=None, metavar="LIST",
+                   help="several seeds in one batched run, e.g. 0-7 or 0,3,5 (median and range)")
     o.add_argument("--resume", action="store_true", help="continue from the last checkpoint")
 
     n = sub.add_parser("online", help="closed-loop vibration prediction and DKA (experiment C)")
@@ -70,6 +72,13 @@ def _enable_x64():
 
     # float64 is available to every config; a float32 config casts its arrays explicitly.
     jax.config.update("jax_enable_x64", True)
+    # Compiled simulations are cached on disk, so a second run of the same shapes starts in
+    # seconds rather than re-compiling (FLEXJAX_CACHE_DIR= empty disables it).
+    cache = os.environ.get("FLEXJAX_CACHE_DIR",
+                           os.path.join(os.path.expanduser("~"), ".cache", "flexjax", "jax"))
+    if cache:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,8 +117,10 @@ def _dispatch(args) -> int:
         from flexjax import experiments
 
         out = args.out or os.path.join("runs", f"optimize-{name}")
+        seeds = _parse_seeds(args.seeds) if args.seeds is not None else None
         r = experiments.run_optimize(cfg, out, seed=args.seed, resume=args.resume,
-                                     progress=not args.quiet, figures=not args.no_figures)
+                                     progress=not args.quiet, figures=not args.no_figures,
+                                     seeds=seeds)
         _summary_optimize(r, out)
         return 0 if r["trajectories"]["optimized"]["ok"] else 1
     if cmd == "online":
@@ -135,6 +146,24 @@ def _dispatch(args) -> int:
 
         return bench.run_bench(args.out, quick=args.quick)
     raise ConfigError("command", f"unknown command {cmd!r}")
+
+
+def _parse_seeds(text: str) -> list[int]:
+    from flexjax.errors import ConfigError
+
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                lo, hi = (int(x) for x in part.split("-", 1))
+                seeds.extend(range(lo, hi + 1))
+            else:
+                seeds.append(int(part))
+    except ValueError:
+        raise ConfigError("--seeds", f"expected e.g. 0-7 or 0,3,5, got {text!r}") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise ConfigError("--seeds", "needs distinct integers >= 0")
+    return seeds
 
 
 def _fmt(x, unit=""):
@@ -164,6 +193,11 @@ def _summary_optimize(r, out):
             f"{_fmt(m['tip_amplitude_mm']):>10}"
         )
     print("\n".join(lines))
+    if "seed_summary" in r:
+        q = r["seed_summary"]["vibration_energy_ratio"]
+        print(f"flexjax: over {r['seed_summary']['n_seeds']} seeds, optimised/initial E_vib: "
+              f"median {100 * q['median']:.3g}%, range {100 * q['min']:.3g}-{100 * q['max']:.3g}%; "
+              f"all constraints satisfied: {r['seed_summary']['all_constraints_satisfied']}")
     ratio = r.get("vibration_energy_ratio")
     print(
         f"flexjax: optimised E_vib = {_fmt(100 * ratio if ratio is not None else None, '%')} of "

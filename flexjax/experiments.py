@@ -303,14 +303,20 @@ class _Progress:
             self.bar.close()
 
 
-def run_pso(opt: Optimisation, seed: int, checkpoint_dir: str | None = None,
+def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict:
-    """Runs CP-PSO in chunks of ``optimizer.chunk`` iterations, checkpointing as configured.
+    """Runs CP-PSO for every seed at once (a leading batch axis), in chunks of
+    ``optimizer.chunk`` iterations, checkpointing every ``checkpoint.every`` iterations.
 
-    Returns a dict with the final ``state``, the ``history`` (best fitness per iteration, the
-    initial swarm's first), ``evaluations``, ``wall_time_s`` and ``compile_time_s``.
-    ``stop_after`` ends early after that many iterations (tests of resumption).
+    Args:
+      seeds: sequence of B PRNG seeds; the swarms are independent, evaluated in one batch.
+      stop_after: end early after that many iterations (for tests of resumption).
+
+    Returns a dict with the final batched ``state`` (leading axis B), ``history`` (B, 1 + iters)
+    best fitness per iteration (initial swarm first), ``evaluations`` (total), ``wall_time_s``,
+    ``run_time_s`` and ``compile_time_s``.
     """
+    seeds = [int(x) for x in seeds]
     o = opt.setup.cfg.optimizer
     ck = opt.setup.cfg.checkpoint
     S, D = o.swarm, opt.params.lower.shape[0]
@@ -319,19 +325,23 @@ def run_pso(opt: Optimisation, seed: int, checkpoint_dir: str | None = None,
     include = jnp.zeros((1, D), opt.setup.dtype)  # the initial trajectory itself
 
     t0 = time.perf_counter()
-    init_c = jax.jit(lambda key: pso.init(key, opt.params, opt.fitness, S, include=include))
-    key = jax.random.PRNGKey(seed)
-    state_shape = jax.eval_shape(init_c, key)
-    run_c = {}
+    keys = jnp.stack([jax.random.PRNGKey(sd) for sd in seeds])
+    init_j = jax.jit(jax.vmap(lambda key: pso.init(key, opt.params, opt.fitness, S,
+                                                   include=include)))
+    state_shape = jax.eval_shape(init_j, keys)
+    compiled: dict[int, Any] = {}
+    compile_time = 0.0
 
     def runner(n):
-        if n not in run_c:
-            run_c[n] = jax.jit(lambda s: pso.run(opt.params, s, opt.fitness, n)).lower(
-                state_shape).compile()
-        return run_c[n]
+        nonlocal compile_time
+        if n not in compiled:
+            c0 = time.perf_counter()
+            fn = jax.jit(jax.vmap(lambda st: pso.run(opt.params, st, opt.fitness, n)))
+            compiled[n] = fn.lower(state_shape).compile()
+            compile_time += time.perf_counter() - c0
+        return compiled[n]
 
     checkpointer = None
-    history: list[float] = []
     state = None
     if checkpoint_dir is not None:
         from flexjax.io.checkpoint import Checkpointer
@@ -339,38 +349,38 @@ def run_pso(opt: Optimisation, seed: int, checkpoint_dir: str | None = None,
         checkpointer = Checkpointer(checkpoint_dir, keep=ck.keep)
         if resume and checkpointer.latest_step() is not None:
             state, meta = checkpointer.restore(None, state_shape)
-            if meta.get("seed") != seed:
-                raise ConfigError("--resume", f"checkpoint has seed {meta.get('seed')}, not {seed}")
-            history = list(meta["history"])
-    compile_time = 0.0
+            if meta.get("seeds") != seeds:
+                raise ConfigError(
+                    "--resume", f"checkpoint has seeds {meta.get('seeds')}, not {seeds}"
+                )
+            history = [list(h) for h in meta["history"]]
     if state is None:
         c0 = time.perf_counter()
-        init_compiled = init_c.lower(key).compile()
+        init_c = init_j.lower(keys).compile()
         compile_time += time.perf_counter() - c0
-        state = init_compiled(key)
-        history = [float(state.global_best_fitness)]
-    done = int(state.iteration)
+        state = init_c(keys)
+        history = [[float(f)] for f in np.asarray(state.global_best_fitness)]
+    done = int(np.asarray(state.iteration)[0])
     resumed_from = done
-    c0 = time.perf_counter()
-    runner(min(chunk, max(1, o.iterations - done)))
-    compile_time += time.perf_counter() - c0
+    if done < o.iterations:
+        runner(min(chunk, o.iterations - done))
     bar = _Progress(o.iterations, progress, initial=done)
     run_start = time.perf_counter()
     try:
         while done < o.iterations:
             n = min(chunk, o.iterations - done)
-            c0 = time.perf_counter()
             fn = runner(n)
-            compile_time += time.perf_counter() - c0 if n not in run_c else 0.0
             t_chunk = time.perf_counter()
             state, hist = fn(state)
-            hist = np.asarray(hist)
+            hist = np.asarray(hist)  # (B, n); blocks until the chunk is done
             dt = time.perf_counter() - t_chunk
-            history.extend(float(h) for h in hist)
+            for b in range(len(seeds)):
+                history[b].extend(float(h) for h in hist[b])
             done += n
-            bar.update(n, float(state.global_best_fitness), n * S / max(dt, 1e-9))
+            best = float(np.min(np.asarray(state.global_best_fitness)))
+            bar.update(n, best, n * S * len(seeds) / max(dt, 1e-9))
             if checkpointer is not None and (done % every == 0 or done == o.iterations):
-                checkpointer.save(done, state, {"seed": seed, "history": history})
+                checkpointer.save(done, state, {"seeds": seeds, "history": history})
             if stop_after is not None and done >= stop_after:
                 break
     finally:
@@ -379,8 +389,9 @@ def run_pso(opt: Optimisation, seed: int, checkpoint_dir: str | None = None,
             checkpointer.close()
     return {
         "state": state,
+        "seeds": seeds,
         "history": history,
-        "evaluations": int(state.evaluations),
+        "evaluations": int(np.sum(np.asarray(state.evaluations))),
         "wall_time_s": time.perf_counter() - t0,
         "run_time_s": time.perf_counter() - run_start,
         "compile_time_s": compile_time,
@@ -406,11 +417,16 @@ def constraint_report(opt: Optimisation, increments: np.ndarray) -> dict:
 
 
 def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resume: bool = False,
-                 progress: bool = True, figures: bool = True, stop_after: int | None = None):
-    """``flexjax optimize``: CP-PSO on the config's task, with the paper's comparison set."""
+                 progress: bool = True, figures: bool = True, stop_after: int | None = None,
+                 seeds=None):
+    """``flexjax optimize``: CP-PSO on the config's task, with the paper's comparison set.
+
+    ``seeds`` (several) runs independent swarms in one batch and reports each, their median and
+    range; the published trajectory is the best seed's.
+    """
     if seed is not None:
         cfg = cfgmod.with_overrides(cfg, {"optimizer.seed": seed})
-    seed = cfg.optimizer.seed
+    seeds = [cfg.optimizer.seed] if seeds is None else list(seeds)
     setup = make_setup(cfg)
     opt = make_optimisation(setup)
     ckdir = os.path.join(os.path.abspath(out_dir), "checkpoints")
@@ -421,14 +437,10 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
 
         shutil.rmtree(ckdir)  # a fresh run must not pick up another run's checkpoints
     with res.output_dir(out_dir) as out:
-        run = run_pso(opt, seed, ckdir, resume, progress, stop_after)
+        run = run_pso(opt, seeds, ckdir, resume, progress, stop_after)
         if run["iterations_done"] < cfg.optimizer.iterations:
             raise _Stopped()
-        state = run["state"]
-        best = np.asarray(state.global_best_position, dtype=np.float64).reshape(
-            opt.problem.n_waypoints, opt.problem.n_joints
-        )
-        result = evaluate_and_write(out, opt, best, run, figures)
+        result = evaluate_and_write(out, opt, run, figures)
     return result
 
 
@@ -436,7 +448,14 @@ class _Stopped(Exception):
     """Internal: a run stopped early on purpose (tests); leaves only checkpoints."""
 
 
-def evaluate_and_write(out, opt: Optimisation, best: np.ndarray, run: dict, figures: bool):
+def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
+    """Evaluates the best seed's trajectory beside the baselines and writes every output."""
+    state = run["state"]
+    fitness = np.asarray(state.global_best_fitness, dtype=np.float64)
+    shape = (opt.problem.n_waypoints, opt.problem.n_joints)
+    positions = np.asarray(state.global_best_position, dtype=np.float64).reshape(-1, *shape)
+    best_index = int(np.argmin(fitness))
+    best = positions[best_index]
     setup = opt.setup
     cfg = setup.cfg
     problems = {
@@ -456,15 +475,15 @@ def evaluate_and_write(out, opt: Optimisation, best: np.ndarray, run: dict, figu
         "trajectories": table,
         "waypoint_increments_deg": np.degrees(best),
         **constraint_report(opt, best),
-        "fitness_history": run["history"],
+        "fitness_history": run["history"][best_index],
         "evaluations": run["evaluations"],
-        "iterations": int(run["state"].iteration),
+        "iterations": int(np.asarray(state.iteration)[0]),
         "wall_time_s": run["wall_time_s"],
         "compile_time_s": run["compile_time_s"],
         "resumed_from_iteration": run["resumed_from_iteration"],
         "dt_s": opt.problem.step,
         "joint_names": list(setup.robot.joint_names),
-        "seed": cfg.optimizer.seed,
+        "seed": run["seeds"][best_index],
         "versions": res.versions(),
         "config": cfgmod.config_to_dict(cfg),
     }
@@ -481,10 +500,46 @@ def evaluate_and_write(out, opt: Optimisation, best: np.ndarray, run: dict, figu
     opt_e = table["optimized"]["residual_vibration_energy_J"]
     if init_e and opt_e is not None:
         result["vibration_energy_ratio"] = opt_e / init_e
+    if len(run["seeds"]) > 1:
+        result["seeds"] = _seed_table(opt, run, positions, fitness, table)
+        result["seed_summary"] = _seed_summary(result["seeds"])
     if figures:
         _figures_optimize(out, opt, problems, incs, runs, result)
     res.write_json(out.path("result.json"), result)
     return result
+
+
+def _seed_table(opt, run, positions, fitness, table):
+    batch = jax.jit(jax.vmap(lambda x: rollout.simulate(opt.problem, x, tip=False)))
+    m = jax.device_get(batch(jnp.asarray(positions, opt.setup.dtype)))
+    init = table["initial"]
+    rows = []
+    for b, sd in enumerate(run["seeds"]):
+        rep = constraint_report(opt, positions[b])
+        e, v = float(m.residual_vibration_energy[b]), float(m.residual_elastic_energy[b])
+        rows.append({
+            "seed": sd,
+            "fitness": float(fitness[b]),
+            "residual_vibration_energy_J": e,
+            "residual_elastic_energy_J": v,
+            "vibration_energy_ratio": e / init["residual_vibration_energy_J"],
+            "elastic_energy_ratio": v / init["residual_elastic_energy_J"],
+            "max_abs_increment_deg": float(np.degrees(np.abs(positions[b]).max())),
+            **rep,
+            "fitness_history": run["history"][b],
+        })
+    return rows
+
+
+def _seed_summary(rows):
+    out = {"n_seeds": len(rows)}
+    for key in ("vibration_energy_ratio", "elastic_energy_ratio", "residual_vibration_energy_J",
+                "residual_elastic_energy_J"):
+        vals = np.array([r[key] for r in rows], dtype=np.float64)
+        out[key] = {"median": float(np.median(vals)), "min": float(vals.min()),
+                    "max": float(vals.max())}
+    out["all_constraints_satisfied"] = all(r["constraints_satisfied"] for r in rows)
+    return out
 
 
 def _figures_optimize(out, opt, problems, incs, runs, result):
@@ -508,8 +563,11 @@ def _figures_optimize(out, opt, problems, incs, runs, result):
         waypoint_times=traj.waypoint_times(setup.duration, opt.problem.n_waypoints),
         waypoints=wps,
     )
+    seeds = result.get("seeds")
+    history = ({f"seed {r['seed']}": np.asarray(r["fitness_history"]) for r in seeds}
+               if seeds else np.asarray(result["fitness_history"]))
     plots.plot_fitness_history(
-        out.path("fig_fitness.png"), np.asarray(result["fitness_history"]),
+        out.path("fig_fitness.png"), history,
         ylabel=f"best fitness ({setup.cfg.optimizer.objective}) [J]",
         initial_value=result["trajectories"]["initial"][
             "residual_vibration_energy_J"

@@ -75,7 +75,7 @@ def _eval(coef, x):
 
 
 def _reference_positions(inputs, plan):
-    """theta_sd2, theta_sd3, theta_lvk0: theta_sd0 + integral of the smoothstep v_ref (8-point GL)."""
+    """theta_sd2, theta_sd3, theta_lvk0 = theta_sd0 + integral of smoothstep v_ref (8-point GL)."""
     d = plan.t_lvk0 - plan.t_sd0
     v0, v_sdd = inputs["vel0"], inputs["k_v"] * inputs["vel0"]
     nodes, weights = np.polynomial.legendre.leggauss(8)
@@ -143,7 +143,11 @@ def test_deceleration_conditions_eq20(inputs, plan):
         ("dtheta continuous at t_sd3", s2_end[1] - s3_start[1], v_scale),
         ("ddtheta continuous at t_sd3", s2_end[2] - s3_start[2], a_scale),
         ("theta_sd3(t_lvk0) = theta_lvk0", s3_end[0] - th_lvk0, p_scale),
-        ("dtheta_sd3(t_lvk0) = K_v dtheta_sd0", s3_end[1] - inputs["k_v"] * inputs["vel0"], v_scale),
+        (
+            "dtheta_sd3(t_lvk0) = K_v dtheta_sd0",
+            s3_end[1] - inputs["k_v"] * inputs["vel0"],
+            v_scale,
+        ),
         ("ddtheta_sd3(t_lvk0) = 0", s3_end[2], a_scale),
     ]
     assert len(conditions) == 14

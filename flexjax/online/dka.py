@@ -23,13 +23,15 @@ deceleration, which contradicts the section's purpose. flexjax takes them from a
 deceleration*: the velocity blends from ``thetadot_sd0`` to ``thetadot_sdd`` by a smoothstep over
 the section,
 
-    v_ref(t) = thetadot_sd0 + (thetadot_sdd - thetadot_sd0) s(tau),   s(tau) = 3 tau^2 - 2 tau^3,
-    theta_ref(t) = theta_sd0 + D [thetadot_sd0 tau + (thetadot_sdd - thetadot_sd0)(tau^3 - tau^4/2)],
+    v_ref(t) = v0 + (v_sdd - v0) s(tau),       s(tau) = 3 tau^2 - 2 tau^3,
+    theta_ref(t) = theta_sd0 + D [v0 tau + (v_sdd - v0)(tau^3 - tau^4 / 2)],
 
-with ``tau = (t - t_sd0) / D``, ``D = t_lvk0 - t_sd0``, and ``theta_sd2 = theta_ref(t_sd0 + D/3)``,
-``theta_sd3 = theta_ref(t_sd0 + 2D/3)``, ``theta_lvk0 = theta_ref(t_lvk0) = theta_sd0 +
-D (thetadot_sd0 + thetadot_sdd) / 2``. The reference starts on the initial trajectory's position and
-velocity, so the spline only corrects for the initial acceleration.
+with ``v0 = thetadot_sd0``, ``v_sdd = thetadot_sdd``, ``tau = (t - t_sd0) / D``,
+``D = t_lvk0 - t_sd0``, and ``theta_sd2 = theta_ref(t_sd0 + D/3)``, ``theta_sd3 =
+theta_ref(t_sd0 + 2D/3)``, ``theta_lvk0 = theta_ref(t_lvk0) = theta_sd0 + D (v0 + v_sdd) / 2``.
+The reference starts at the initial trajectory's position and velocity and ends at zero
+acceleration, so the spline corrects only for the initial acceleration. It also makes the low
+velocity section start where a smooth slow-down would have brought the joint, not ahead of it.
 
 Closed form. In normalised time ``tau`` the 14 x 14 condition matrix of eq. (20) is a constant; its
 inverse is computed once, in numpy float64, at import. A plan is then one (14 x 6) matvec per joint
@@ -101,9 +103,7 @@ def _section1_rows(tau: float) -> np.ndarray:
 def _section2_rows(tau: float) -> np.ndarray:
     """Value, d/dtau, d2/dtau2 of [1, s, s^2, s^3], s = tau - 1/3: shape (3, 4)."""
     s = tau - _TAU2
-    return np.array(
-        [[1.0, s, s**2, s**3], [0.0, 1.0, 2 * s, 3 * s**2], [0.0, 0.0, 2.0, 6 * s]]
-    )
+    return np.array([[1.0, s, s**2, s**3], [0.0, 1.0, 2 * s, 3 * s**2], [0.0, 0.0, 2.0, 6 * s]])
 
 
 def _section3_rows(tau: float) -> np.ndarray:
@@ -209,17 +209,25 @@ def _feasibility(t_sd0, t_end, pos0, vel0, acc0, target, k_v, k_t1, k_t2, min_ti
         & jnp.isfinite(target)
     )
     factors_ok = (
-        (k_v > 0) & (k_v < 1) & (k_t1 > 0) & (k_t1 < 1) & (k_t2 > 0) & (k_t2 < 1) & (k_t1 + k_t2 < 1)
+        (k_v > 0)
+        & (k_v < 1)
+        & (k_t1 > 0)
+        & (k_t1 < 1)
+        & (k_t2 > 0)
+        & (k_t2 < 1)
+        & (k_t1 + k_t2 < 1)
     )
     time_ok = (t_end - t_sd0) >= min_time
     moving = jnp.abs(vel0) >= min_speed
-    status = jnp.where(
-        ~finite,
-        BAD_INPUT,
-        jnp.where(
-            ~factors_ok, BAD_FACTOR, jnp.where(~time_ok, TOO_LITTLE_TIME, jnp.where(~moving, ZERO_VELOCITY, OK))
-        ),
-    )
+    # Lowest precedence first: each later failure overrides the code.
+    status = jnp.zeros(jnp.shape(pos0), jnp.int32)
+    for failed, code in (
+        (~moving, ZERO_VELOCITY),
+        (~time_ok, TOO_LITTLE_TIME),
+        (~factors_ok, BAD_FACTOR),
+        (~finite, BAD_INPUT),
+    ):
+        status = jnp.where(failed, code, status)
     return status.astype(jnp.int32)
 
 
@@ -406,9 +414,9 @@ def dka_evaluate(plan: DKAPlan, t, fallback_pos, fallback_vel, fallback_acc):
     low = (lift(plan.pos_lvk0) + vel_low * (tb - t_lvk0), vel_low + zero, zero)
     s = tb - t_a0
     acc = (
-     ((((a[5] * s + a[4]) * s + a[3]) * s + a[2]) * s + a[1]) * s + a[0],
-     (((5.0 * a[5] * s + 4.0 * a[4]) * s + 3.0 * a[3]) * s + 2.0 * a[2]) * s + a[1],
-     ((20.0 * a[5] * s + 12.0 * a[4]) * s + 6.0 * a[3]) * s + 2.0 * a[2],
+        ((((a[5] * s + a[4]) * s + a[3]) * s + a[2]) * s + a[1]) * s + a[0],
+        (((5.0 * a[5] * s + 4.0 * a[4]) * s + 3.0 * a[3]) * s + 2.0 * a[2]) * s + a[1],
+        ((20.0 * a[5] * s + 12.0 * a[4]) * s + 6.0 * a[3]) * s + 2.0 * a[2],
     )
     rest = (lift(plan.target) + zero, zero, zero)
 
@@ -416,16 +424,13 @@ def dka_evaluate(plan: DKAPlan, t, fallback_pos, fallback_vel, fallback_acc):
     in1, in2, in3 = tb < t_sd2, tb < t_sd3, tb < t_lvk0
     in_low, in_acc = tb < t_a0, tb < t_end
 
+    # Latest section first, so each earlier one overrides for the times before its end.
+    sections = ((in_acc, acc), (in_low, low), (in3, sec3), (in2, sec2), (in1, sec1))
+
     def select(fallback, k):
-        value = jnp.where(
-            in1,
-            sec1[k],
-            jnp.where(
-                in2,
-                sec2[k],
-                jnp.where(in3, sec3[k], jnp.where(in_low, low[k], jnp.where(in_acc, acc[k], rest[k]))),
-            ),
-        )
+        value = rest[k]
+        for inside, section in sections:
+            value = jnp.where(inside, section[k], value)
         return jnp.where(pre, fallback, value)
 
     return (
@@ -466,7 +471,9 @@ def _packed_plan(inputs, factors, min_time, min_speed):
     buffers are <= 512 bytes); otherwise it spreads independent kernels over its thread pool,
     and for n = 7 the hand-offs cost 4x the arithmetic (37 us instead of 8 us).
     """
-    plan = dka_plan(*(inputs[i] for i in range(6)), *factors, min_time=min_time, min_speed=min_speed)
+    plan = dka_plan(
+        *(inputs[i] for i in range(6)), *factors, min_time=min_time, min_speed=min_speed
+    )
     rows = []
     for name, width in _PACKED_FIELDS:
         x = getattr(plan, name).astype(inputs.dtype)

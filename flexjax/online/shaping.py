@@ -68,7 +68,7 @@ def zv_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
     k = jnp.broadcast_to(k, f.shape)
     half_period = 0.5 / (f * root)  # T_d / 2
     times = jnp.stack([jnp.zeros_like(f), half_period])
-    amplitudes = jnp.stack([jnp.ones_like(f), k]) / (1.0 + k)
+    amplitudes = jnp.stack([jnp.ones_like(f), k]) / (1.0 + k)[None, :]
     return Shaper(times, amplitudes)
 
 
@@ -79,7 +79,7 @@ def zvd_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
     k = jnp.broadcast_to(k, f.shape)
     half_period = 0.5 / (f * root)
     times = jnp.stack([jnp.zeros_like(f), half_period, 2.0 * half_period])
-    amplitudes = jnp.stack([jnp.ones_like(f), 2.0 * k, k * k]) / (1.0 + k) ** 2
+    amplitudes = jnp.stack([jnp.ones_like(f), 2.0 * k, k * k]) / ((1.0 + k) ** 2)[None, :]
     return Shaper(times, amplitudes)
 
 

@@ -1,0 +1,649 @@
+"""The online closed loop of paper experiment C: plant, torque monitor and DKA switching at 1 kHz.
+
+Per sample k (t_k = k h, h = 1 ms, one control cycle = one integrator step):
+
+1. the commanded trajectory at t_k: the initial one (a quintic from start to target in T, closed
+   form, optionally input-shaped) until the monitor first fires, then the current DKA plan,
+   ``dka_evaluate(plan, t, fallback=initial(t))``;
+2. the torque sensor reads τ_meas from the plant state (K δ + D δ̇ + noise, `plant`), the rigid
+   model gives τ_theo along the command, and τ_err = τ_theo − τ_meas goes to Algorithm 1
+   (`monitor_step`);
+3. if the monitor fires and modification is on: ``dka_plan`` at t_sd0 = t_k from the *commanded*
+   state at t_k (the initial trajectory's, or the current DKA plan's when DKA fires again in its
+   accelerating section), and the monitor restarts (`monitor_reset`). Joints whose new plan is
+   infeasible (status not OK: too little time left, no velocity) keep their current command;
+4. one Gauss–Legendre step of the deflection dynamics to t_{k+1}, driven by the command through
+   the harmonic drive's transmission error (θ_eff = θ + e(θ)) at the two stage times.
+
+The run goes on past T (target held) for a settle window. Everything is one ``lax.scan`` over
+samples in pure JAX; modification on/off is a numeric flag and every shaper is padded to three
+impulses, so the unmodified, DKA, ZV and ZVD runs are one vmapped call (one compilation).
+
+Trigger bookkeeping: up to ``max_triggers`` fire times (the sample at which the switch happens;
+the firing peak itself is 2 samples earlier with the monitor's 3-sample smoothing) and the overall
+status of the plan made at each; NaN and -1 pad the unused entries. Without modification the
+monitor still runs and restarts on firing, to record when it would have fired.
+
+References:
+    Cao et al., "Trajectory modified in joint space for vibration suppression of manipulator",
+    IEEE Access 2019, §III.B (Algorithm 1, eqs. 16-24) and §IV.C (Figs 14-19); DESIGN §7.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time as _time
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flexjax.dynamics import Dynamics, make_dynamics
+from flexjax.integrate import GAUSS_LEGENDRE_2, DeflectionState, StageDrive, gl2_step, initial_state
+from flexjax.online import dka as dka_mod
+from flexjax.online import plant as plant_mod
+from flexjax.online import shaping
+from flexjax.online.monitor import MonitorParams, monitor_init, monitor_params, monitor_reset, monitor_step
+
+__all__ = [
+    "LoopStatic",
+    "LoopParams",
+    "LoopRecord",
+    "LoopResult",
+    "quintic",
+    "reference",
+    "simulate",
+    "run_loop",
+    "OnlineSetup",
+    "make_online_setup",
+    "run_online",
+    "METHODS",
+]
+
+#: Methods compared in experiment C, in the order of the vmapped batch.
+METHODS = ("unmodified", "dka", "zv", "zvd")
+#: Impulses every shaper is padded to (ZVD has three), so all methods share one compilation.
+_MAX_IMPULSES = 3
+#: Settling band of the link angle q about the target [deg] (acceptance of experiment C).
+SETTLE_BAND_DEG = 0.01
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopStatic:
+    """Static configuration of the loop (hashable; changing it recompiles)."""
+
+    n_samples: int  # samples S (t_k = k h, k = 0..S-1)
+    sample_time: float  # h [s]: control cycle = integrator step
+    newton_iterations: int = 2  # simplified-Newton iterations per step
+    mode: str = "any"  # monitor mode, "any" | "norm"
+    smooth_samples: int = 3  # monitor's moving-average window
+    max_triggers: int = 8  # fire times recorded
+
+
+class LoopParams(NamedTuple):
+    """Numeric parameters of one closed-loop run (a pytree; vmap over it to compare methods)."""
+
+    start: jax.Array  # (n,), rad: θ(0)
+    target: jax.Array  # (n,), rad: θ(T)
+    duration: jax.Array  # (), s: T
+    k_v: jax.Array  # (): DKA decelerating velocity factor (eq. 17)
+    k_t1: jax.Array  # (): DKA decelerating time factor (eq. 18)
+    k_t2: jax.Array  # (): DKA low-velocity time factor (eq. 21)
+    modify: jax.Array  # (), bool: switch to DKA when the monitor fires
+    shaper: shaping.Shaper  # (m, n) impulses applied to the initial trajectory
+    monitor: MonitorParams
+    plant: plant_mod.PlantParams
+    initial: DeflectionState  # plant at rest at the start (see :func:`initial_plant_state`)
+
+
+class LoopRecord(NamedTuple):
+    """Per-sample record, S samples, n joints."""
+
+    time: jax.Array  # (S,), s
+    pos: jax.Array  # (S, n), rad: commanded θ
+    vel: jax.Array  # (S, n), rad/s: commanded θ̇
+    acc: jax.Array  # (S, n), rad/s²: commanded θ̈
+    link_pos: jax.Array  # (S, n), rad: link (output) angle q
+    torque_measured: jax.Array  # (S, n), Nm: τ_meas (with noise)
+    torque_theoretical: jax.Array  # (S, n), Nm: τ_theo
+    torque_error: jax.Array  # (S, n), Nm: τ_err = τ_theo − τ_meas
+    fired: jax.Array  # (S,), bool: the monitor fired at this sample
+    newton_residual: jax.Array  # (S,), Nm: last Newton residual of the step from this sample
+
+
+class LoopResult(NamedTuple):
+    record: LoopRecord
+    trigger_times: jax.Array  # (max_triggers,), s: fire times, NaN-padded
+    trigger_status: jax.Array  # (max_triggers,), int32: overall DKA status of each plan, -1 pad
+    n_triggers: jax.Array  # (), int32: fires counted (may exceed max_triggers)
+    plan: dka_mod.DKAPlan  # the plan in force at the end (status per joint)
+    replanned: jax.Array  # (n,), bool: the joint ever left its initial trajectory
+
+
+def _joint(x, like):
+    return jnp.reshape(x, (1,) * (like.ndim - 1) + x.shape)
+
+
+def quintic(start, target, duration, tau):
+    """Point-to-point quintic (zero velocity and acceleration at both ends), held outside [0, T].
+
+    Args:
+        start, target: (n,) [rad].
+        duration: () T [s].
+        tau: times [s], shape (..., n).
+
+    Returns:
+        ``(pos, vel, acc)`` of shape (..., n) [rad, rad/s, rad/s²].
+    """
+    u = jnp.clip(tau / duration, 0.0, 1.0)  # vel and acc polynomials vanish at u = 0 and 1
+    span = _joint(target - start, tau)
+    u2 = u * u
+    pos = _joint(start, tau) + span * u2 * u * (10.0 + u * (-15.0 + 6.0 * u))
+    vel = span / duration * u2 * (30.0 + u * (-60.0 + 30.0 * u))
+    acc = span / duration**2 * u * (60.0 + u * (-180.0 + 120.0 * u))
+    return pos, vel, acc
+
+
+def reference(params: LoopParams, t):
+    """The initial (possibly shaped) command at times ``t`` (k,): ``(pos, vel, acc)``, (k, n)."""
+    return shaping.shape(
+        params.shaper, lambda tau: quintic(params.start, params.target, params.duration, tau), t
+    )
+
+
+def initial_plant_state(dyn: Dynamics, plant: plant_mod.PlantParams, start, iterations: int = 12):
+    """Integrator state of the plant at rest at ``start``, in static equilibrium (host side).
+
+    Solves K δ = g(θ_eff − δ) by fixed-point iteration δ ← g(θ_eff − δ)/K, a contraction because
+    the spring is far stiffer than gravity's gradient (|∂g/∂q| / K ~ 1e-2 for the built-ins):
+    12 iterations reach round-off. Eager and jit-free on purpose: inside the loop's jit the
+    Newton solve of `flexjax.energy.static_deflection` (a Hessian of the potential) doubled the
+    compile time of a 7-joint loop.
+
+    Raises:
+        ValueError: if the iteration does not converge (a joint too soft to hold its own weight).
+    """
+    start = jnp.asarray(start)
+    zeros = jnp.zeros_like(start)
+    eff = plant_mod.transmission_drive(plant, start, zeros, zeros)[0]
+    delta = zeros
+    for _ in range(iterations):
+        delta = dyn.gravity(eff - delta) / plant.stiffness
+    residual = float(jnp.max(jnp.abs(plant.stiffness * delta - dyn.gravity(eff - delta))))
+    if not residual <= 1e-8 * max(1.0, float(jnp.max(jnp.abs(plant.stiffness * delta)))):
+        raise ValueError(f"static deflection did not converge (residual {residual:.3g} Nm)")
+    return initial_state(dyn, delta, eff)
+
+
+def _null_plan(params: LoopParams) -> dka_mod.DKAPlan:
+    """A plan with no OK joint (planned at t_sd0 = T): evaluates to the fallback everywhere."""
+    zeros = jnp.zeros_like(params.start)
+    return dka_mod.dka_plan(
+        params.duration, params.duration, params.start, zeros, zeros, params.target,
+        params.k_v, params.k_t1, params.k_t2,
+    )
+
+
+def _merge_plan(old: dka_mod.DKAPlan, new: dka_mod.DKAPlan, take) -> dka_mod.DKAPlan:
+    """Per joint: the new plan where ``take`` (n,) bool, else the old one."""
+
+    def pick(a, b):
+        mask = jnp.reshape(take, take.shape + (1,) * (a.ndim - take.ndim))
+        return jnp.where(mask, b, a)
+
+    fields = {
+        name: pick(getattr(old, name), getattr(new, name))
+        for name in dka_mod.DKAPlan._fields
+        if name != "overall_status"
+    }
+    return dka_mod.DKAPlan(**fields, overall_status=jnp.max(fields["status"]))
+
+
+def simulate(static: LoopStatic, dyn: Dynamics, params: LoopParams, noise) -> LoopResult:
+    """Runs the closed loop (pure; jit it at the entry point, see :data:`run_loop`).
+
+    Args:
+        static: :class:`LoopStatic`.
+        dyn: rigid-body terms of the arm.
+        params: :class:`LoopParams`.
+        noise: (S, n) standard-normal samples of the torque sensor noise (scaled by σ here).
+
+    Returns:
+        :class:`LoopResult`.
+    """
+    h = static.sample_time
+    dtype = params.start.dtype
+    n = params.start.shape[0]
+    plant = params.plant
+    # Times evaluated in step k, relative to t_k: the two stages, then the next sample (whose
+    # command is carried, so the DKA plan is evaluated once per step).
+    offsets = jnp.asarray(np.concatenate([h * GAUSS_LEGENDRE_2.c, [h]]), dtype)
+
+    cmd0 = tuple(x[0] for x in reference(params, jnp.zeros((1,), dtype)))
+    eff0 = plant_mod.transmission_drive(plant, *cmd0)[0]
+    mon = monitor_init(n, mode=static.mode, smooth_samples=static.smooth_samples, dtype=dtype)
+    m = static.max_triggers
+    carry = (
+        params.initial,
+        mon,
+        _null_plan(params),
+        cmd0,
+        eff0,
+        jnp.zeros((), jnp.int32),
+        jnp.full((m,), jnp.nan, dtype),
+        jnp.full((m,), -1, jnp.int32),
+        jnp.zeros((n,), bool),
+    )
+
+    def body(carry, xs):
+        integ, mon, plan, cmd, eff_pos, count, trig_t, trig_s, replanned = carry
+        t, xi = xs
+        pos, vel, acc = cmd  # commanded state at t, (n,) each
+
+        tau_meas = plant_mod.measured_torque(plant, integ.deflection, integ.deflection_rate, xi)
+        tau_theo = plant_mod.theoretical_torque(dyn, pos, vel, acc)
+        tau_err = tau_theo - tau_meas
+        mon, fired = monitor_step(params.monitor, mon, t, tau_err, mode=static.mode)
+
+        # Replan from the commanded state at t (DKA is continuous there to second order).
+        new = dka_mod.dka_plan(
+            t, params.duration, pos, vel, acc, params.target, params.k_v, params.k_t1, params.k_t2
+        )
+        take = fired & params.modify & (new.status == dka_mod.OK)
+        plan = _merge_plan(plan, new, take)
+        restarted = monitor_reset(mon)
+        mon = jax.tree_util.tree_map(lambda a, b: jnp.where(fired, a, b), restarted, mon)
+        slot = (jnp.arange(m) == count) & fired
+        trig_t = jnp.where(slot, t, trig_t)
+        trig_s = jnp.where(slot, jnp.where(params.modify, new.overall_status, -1), trig_s)
+        count = count + fired.astype(jnp.int32)
+        replanned = replanned | take
+
+        times = t + offsets
+        ahead = dka_mod.dka_evaluate(plan, times, *reference(params, times))  # (3, n) each
+        eff = plant_mod.transmission_drive(plant, *ahead)
+        drive = StageDrive(*(x[:2] for x in eff))
+        link_pos = eff_pos - integ.deflection
+        integ, residual = gl2_step(
+            dyn, plant.stiffness, plant.damping, h, integ, drive, static.newton_iterations
+        )
+        out = (pos, vel, acc, link_pos, tau_meas, tau_theo, tau_err, fired, residual)
+        cmd = tuple(x[2] for x in ahead)
+        carry = (integ, mon, plan, cmd, eff[0][2], count, trig_t, trig_s, replanned)
+        return carry, out
+
+    t_grid = h * jnp.arange(static.n_samples, dtype=dtype)
+    carry, out = jax.lax.scan(body, carry, (t_grid, jnp.asarray(noise, dtype)))
+    plan, count, trig_t, trig_s, replanned = carry[2], *carry[5:]
+    record = LoopRecord(t_grid, *out)
+    return LoopResult(record, trig_t, trig_s, count, plan, replanned)
+
+
+#: :func:`simulate` under ``jit`` (static config hashed); vmap it over params to batch methods.
+run_loop = jax.jit(simulate, static_argnums=0)
+
+
+def _run_batch(static: LoopStatic, dyn: Dynamics, params: LoopParams, noise) -> LoopResult:
+    """Every leading-axis lane of ``params`` with the same noise record."""
+    return jax.vmap(lambda p: simulate(static, dyn, p, noise))(params)
+
+
+run_batch = jax.jit(_run_batch, static_argnums=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# From a config: host-side setup, the four methods of experiment C, metrics and outputs.
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class OnlineSetup:
+    """A config turned into arrays (host side, once)."""
+
+    static: LoopStatic
+    dyn: Dynamics
+    params: LoopParams  # the DKA run; other methods are variants of it
+    noise: jax.Array  # (S, n)
+    robot: Any
+    frequency_hz: np.ndarray  # (n,) nominal f_n per joint
+    damping_ratio: float
+    peak_speed: np.ndarray  # (n,) |θ̇| peak of the initial quintic [rad/s]
+    settle_s: float
+
+
+def _pad_shaper(s: shaping.Shaper) -> shaping.Shaper:
+    m = s.times.shape[0]
+    pad = ((0, _MAX_IMPULSES - m), (0, 0))
+    return shaping.Shaper(jnp.pad(s.times, pad), jnp.pad(s.amplitudes, pad))
+
+
+def make_online_setup(
+    cfg,
+    *,
+    settle_s: float = 2.0,
+    plant: plant_mod.PlantParams | None = None,
+    mode: str | None = None,
+    seed: int | None = None,
+) -> OnlineSetup:
+    """Builds the loop for ``cfg`` (a `flexjax.io.config.Config`).
+
+    Plant keys read from ``cfg.plant`` (with defaults where the config does not have them yet):
+    ``excitation_amplitude_Nm`` (K ε), ``excitation_cycles_per_rad`` (ν), ``noise_std_Nm`` (σ),
+    ``damping_ratio`` (ζ, 0.005; used when ``robot.damping`` is not given: D = 2 ζ √(K M_jj)),
+    ``excitation_joints`` (1-based joints carrying the error; default all), ``seed`` (noise).
+
+    Args:
+        cfg: the config.
+        settle_s: time simulated after T with the target held [s].
+        plant: explicit plant parameters (overrides the config's).
+        mode: monitor mode (default ``cfg.online.mode``).
+        seed: noise seed (default ``cfg.plant.seed`` or 0).
+    """
+    from flexjax.robot import load_robot
+
+    r = cfg.robot
+    robot = load_robot(r.model, r.stiffness, r.damping, r.joints, r.tip)
+    dtype = jnp.float64 if cfg.simulation.dtype == "float64" else jnp.float32
+    dyn = make_dynamics(robot, "chain", dtype)
+    n = robot.n_joints
+    task, online, pc = cfg.task, cfg.online, cfg.plant
+    start = np.deg2rad(np.asarray(task.start_deg, np.float64))
+    target = np.deg2rad(np.asarray(task.target_deg, np.float64))
+    duration = float(task.duration_s)
+    h = 1.0 / float(online.sample_rate_hz)
+    n_samples = int(round((duration + settle_s) / h)) + 1
+
+    stiffness = np.asarray(robot.stiffness, np.float64)
+    freq = np.asarray(plant_mod.nominal_frequency(dyn, jnp.asarray(stiffness, dtype),
+                                                  jnp.asarray(start, dtype)), np.float64)
+    zeta = float(getattr(pc, "damping_ratio", 0.005))
+    if r.damping is not None:
+        damping = np.asarray(robot.damping, np.float64)
+        mass = np.asarray(dyn.terms(jnp.asarray(start, dtype), jnp.zeros(n, dtype))[0])
+        zeta = float(np.max(damping / (2.0 * np.sqrt(stiffness * np.diag(mass)))))
+    else:
+        mass = np.asarray(dyn.terms(jnp.asarray(start, dtype), jnp.zeros(n, dtype))[0])
+        damping = 2.0 * zeta * np.sqrt(stiffness * np.diag(mass))
+    peak_speed = 1.875 * np.abs(target - start) / duration
+    if plant is None:
+        joints = getattr(pc, "excitation_joints", None)
+        excited = None
+        if joints is not None:
+            excited = np.zeros(n, bool)
+            excited[np.asarray(joints, int) - 1] = True
+        plant = plant_mod.plant_params(
+            stiffness, damping, pc.excitation_amplitude_Nm, pc.excitation_cycles_per_rad,
+            pc.noise_std_Nm, excited=excited, dtype=dtype,
+        )
+    mode = online.mode if mode is None else mode
+    static = LoopStatic(
+        n_samples=n_samples,
+        sample_time=h,
+        newton_iterations=int(cfg.simulation.newton_iterations),
+        mode=mode,
+    )
+    as_ = lambda x: jnp.asarray(x, dtype)  # noqa: E731
+    params = LoopParams(
+        start=as_(start),
+        target=as_(target),
+        duration=as_(duration),
+        k_v=as_(online.k_v),
+        k_t1=as_(online.k_t1),
+        k_t2=as_(online.k_t2),
+        modify=jnp.asarray(True),
+        shaper=_pad_shaper(shaping.identity_shaper(n, dtype)),
+        monitor=monitor_params(n, online.tau_limit_Nm, online.dt_limit_s, online.k_limit),
+        plant=plant,
+        initial=None,
+    )
+    params = params._replace(initial=initial_plant_state(dyn, plant, params.start))
+    seed = int(getattr(pc, "seed", 0)) if seed is None else int(seed)
+    noise = jax.random.normal(jax.random.PRNGKey(seed), (n_samples, n), dtype)
+    return OnlineSetup(static, dyn, params, noise, robot, freq, zeta, peak_speed, settle_s)
+
+
+def method_params(setup: OnlineSetup) -> tuple[LoopParams, dict[str, shaping.Shaper]]:
+    """The four methods of :data:`METHODS` stacked on a leading axis, and the two shapers."""
+    p = setup.params
+    dtype = p.start.dtype
+    shapers = {
+        "zv": shaping.zv_shaper(jnp.asarray(setup.frequency_hz, dtype), setup.damping_ratio),
+        "zvd": shaping.zvd_shaper(jnp.asarray(setup.frequency_hz, dtype), setup.damping_ratio),
+    }
+    variants = [
+        p._replace(modify=jnp.asarray(False)),
+        p,
+        p._replace(modify=jnp.asarray(False), shaper=_pad_shaper(shapers["zv"])),
+        p._replace(modify=jnp.asarray(False), shaper=_pad_shaper(shapers["zvd"])),
+    ]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *variants)
+    return stacked, shapers
+
+
+def settling_time(time, link_pos, target, band_rad) -> float:
+    """First time after which every joint stays within ``band_rad`` of its target (NaN if none).
+
+    Args:
+        time: (S,) [s]; link_pos: (S, n) [rad]; target: (n,) [rad]; band_rad: [rad].
+    """
+    outside = np.any(np.abs(np.asarray(link_pos) - np.asarray(target)[None, :]) > band_rad, axis=1)
+    if outside[-1]:
+        return math.nan
+    if not outside.any():
+        return float(time[0])
+    last = int(np.nonzero(outside)[0][-1])
+    return float(time[last + 1])
+
+
+def _status_name(code: int) -> str:
+    if code < 0:
+        return "NOT_PLANNED"
+    return dka_mod.STATUS_NAMES[code] if code < len(dka_mod.STATUS_NAMES) else f"UNKNOWN({code})"
+
+
+def evaluate_methods(setup: OnlineSetup) -> dict[str, Any]:
+    """Runs the four methods and computes the experiment-C metrics (host side).
+
+    Returns:
+        A dict with ``results`` (method -> numpy `LoopResult`), ``shapers``, ``metrics`` and
+        ``errors`` (messages of numerical failures), ``wall_time_s``.
+    """
+    stacked, shapers = method_params(setup)
+    t0 = _time.perf_counter()
+    batch = jax.block_until_ready(run_batch(setup.static, setup.dyn, stacked, setup.noise))
+    wall = _time.perf_counter() - t0
+    batch = jax.device_get(batch)
+    results = {
+        name: jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), batch)
+        for i, name in enumerate(METHODS)
+    }
+    p = setup.params
+    T = float(p.duration)
+    target = np.asarray(p.target, np.float64)
+    t = np.asarray(results["dka"].record.time, np.float64)
+    end = t[-1]
+    errors: list[str] = []
+    for name, res in results.items():
+        rec = res.record
+        bad = [f for f in ("pos", "link_pos", "torque_error") if not np.all(np.isfinite(getattr(rec, f)))]
+        resid = float(np.max(rec.newton_residual))
+        if bad or not math.isfinite(resid):
+            errors.append(f"{name}: numerical failure: non-finite {', '.join(bad) or 'Newton residual'}")
+        elif resid > 1e-6:
+            errors.append(f"{name}: Newton residual {resid:.3g} Nm exceeds 1e-6 Nm (not converged)")
+
+    unmod_triggers = results["unmodified"].trigger_times
+    first = float(unmod_triggers[0]) if np.isfinite(unmod_triggers[0]) else math.nan
+    if not math.isfinite(first):
+        errors.append("unmodified: the monitor never fired, so the after-trigger interval is empty")
+    window = (t >= first) & (t <= end) if math.isfinite(first) else np.zeros_like(t, bool)
+
+    delays = {
+        "unmodified": 0.0,
+        "dka": 0.0,
+        "zv": float(np.max(np.asarray(shaping.shaper_duration(shapers["zv"])))),
+        "zvd": float(np.max(np.asarray(shaping.shaper_duration(shapers["zvd"])))),
+    }
+    band = np.deg2rad(SETTLE_BAND_DEG)
+    at_T = int(round(T / setup.static.sample_time))
+    metrics: dict[str, dict[str, Any]] = {k: {} for k in (
+        "peak_abs_torque_error_after_trigger_Nm", "rms_torque_error_after_trigger_Nm",
+        "peak_abs_torque_error_Nm", "arrival_time_s", "arrival_delay_s", "arrival_error_deg",
+        "final_commanded_error_deg", "final_output_error_deg", "settling_time_s",
+        "trigger_times_s", "newton_residual_Nm")}
+    for name, res in results.items():
+        rec = res.record
+        err = np.asarray(rec.torque_error, np.float64)
+        norm = np.sqrt(np.sum(err * err, axis=1))  # over joints (= |τ_err| for one joint)
+        if window.any():
+            peak = float(np.max(norm[window]))
+            rms = float(np.sqrt(np.mean(norm[window] ** 2)))
+        else:
+            peak = rms = math.nan
+        m = metrics
+        m["peak_abs_torque_error_after_trigger_Nm"][name] = peak
+        m["rms_torque_error_after_trigger_Nm"][name] = rms
+        m["peak_abs_torque_error_Nm"][name] = float(np.max(norm))
+        arrival = T + delays[name]
+        if name == "dka":
+            ok = res.plan.status == dka_mod.OK
+            arrival = float(np.max(np.where(ok, res.plan.t_end, T)))
+        m["arrival_time_s"][name] = arrival
+        m["arrival_delay_s"][name] = arrival - T
+        m["arrival_error_deg"][name] = float(np.rad2deg(np.max(np.abs(rec.pos[at_T] - target))))
+        m["final_commanded_error_deg"][name] = float(
+            np.rad2deg(np.max(np.abs(rec.pos[-1] - target))))
+        m["final_output_error_deg"][name] = float(
+            np.rad2deg(np.max(np.abs(rec.link_pos[-1] - target))))
+        m["settling_time_s"][name] = settling_time(t, rec.link_pos, target, band)
+        m["trigger_times_s"][name] = [float(x) for x in res.trigger_times if np.isfinite(x)]
+        m["newton_residual_Nm"][name] = float(np.max(rec.newton_residual))
+    return dict(results=results, shapers=shapers, metrics=metrics, errors=errors,
+                interval_s=[first, end], delays=delays, wall_time_s=wall)
+
+
+def _plant_report(setup: OnlineSetup) -> dict[str, Any]:
+    pp = setup.params.plant
+    k = np.asarray(pp.stiffness)
+    eps = np.asarray(pp.transmission_error)
+    nu = np.asarray(pp.cycles_per_rad)
+    return {
+        "model": "harmonic-drive kinematic transmission error e(θ) = ε sin(2π ν θ) on the spring "
+                 "input; torque sensor K(θ_eff − q) + D(θ̇_eff − q̇) + N(0, σ²)",
+        "stiffness_Nm_per_rad": k.tolist(),
+        "damping_Nm_s_per_rad": np.asarray(pp.damping).tolist(),
+        "damping_ratio": setup.damping_ratio,
+        "transmission_error_rad": eps.tolist(),
+        "transmission_error_deg": np.rad2deg(eps).tolist(),
+        "excitation_amplitude_Nm": (k * eps).tolist(),
+        "excitation_cycles_per_rad": nu.tolist(),
+        "noise_std_Nm": np.asarray(pp.noise_std).tolist(),
+        "natural_frequency_hz": setup.frequency_hz.tolist(),
+        "initial_peak_speed_rad_per_s": setup.peak_speed.tolist(),
+        "excitation_frequency_at_peak_speed_hz": (nu * setup.peak_speed).tolist(),
+        "resonant_cycles_per_rad": plant_mod.resonant_cycles_per_rad(
+            setup.frequency_hz, setup.peak_speed).tolist(),
+        "sample_rate_hz": 1.0 / setup.static.sample_time,
+        "settle_s": setup.settle_s,
+    }
+
+
+def run_online(cfg, out_dir: str, figures: bool = True) -> dict:
+    """``flexjax online``: experiment C with the unmodified, DKA, ZV and ZVD runs on one plant.
+
+    Writes into ``out_dir``: ``result.json``, ``trajectory.csv`` (the DKA run's commanded θ, θ̇, θ̈
+    at every sample) and, with ``figures``, ``online_*.png`` (paper Figs 14-19) and
+    ``comparison.png``.
+
+    Returns:
+        The result dict written to ``result.json``.
+    """
+    from flexjax.io import config as cfgmod
+    from flexjax.io import results as res_io
+
+    setup = make_online_setup(cfg)
+    with res_io.output_dir(out_dir) as out:
+        ev = evaluate_methods(setup)
+        results, metrics = ev["results"], ev["metrics"]
+        dka_res = results["dka"]
+        rec = dka_res.record
+        res_io.write_trajectory_csv(out.path("trajectory.csv"), rec.time, rec.pos, rec.vel,
+                                    rec.acc)
+        trig = [float(x) for x in dka_res.trigger_times if np.isfinite(x)]
+        statuses = [_status_name(int(s)) for s, x in zip(dka_res.trigger_status,
+                                                         dka_res.trigger_times) if np.isfinite(x)]
+        ok = not ev["errors"]
+        unmod = metrics["peak_abs_torque_error_after_trigger_Nm"]["unmodified"]
+        dka_peak = metrics["peak_abs_torque_error_after_trigger_Nm"]["dka"]
+        result = {
+            "command": "online",
+            "ok": ok,
+            "trigger_times_s": trig,
+            "n_triggers": int(dka_res.n_triggers),
+            "dka_status": statuses,
+            "dka_final_status_per_joint": [
+                _status_name(int(s)) if r else "NOT_REPLANNED"
+                for s, r in zip(dka_res.plan.status, dka_res.replanned)],
+            "after_trigger_interval_s": ev["interval_s"],
+            **{k: v for k, v in metrics.items()},
+            "dka_peak_ratio_to_unmodified": (dka_peak / unmod) if unmod and math.isfinite(unmod)
+            else None,
+            "shapers": {
+                name: {"times_s": np.asarray(s.times).tolist(),
+                       "amplitudes": np.asarray(s.amplitudes).tolist(),
+                       "delay_s": ev["delays"][name]}
+                for name, s in ev["shapers"].items()
+            },
+            "settle_band_deg": SETTLE_BAND_DEG,
+            "plant": _plant_report(setup),
+            "monitor": {"tau_limit_Nm": cfg.online.tau_limit_Nm,
+                        "dt_limit_s": cfg.online.dt_limit_s, "k_limit": cfg.online.k_limit,
+                        "mode": setup.static.mode, "smooth_samples": setup.static.smooth_samples},
+            "dka_factors": {"k_v": cfg.online.k_v, "k_t1": cfg.online.k_t1,
+                            "k_t2": cfg.online.k_t2},
+            "duration_s": float(setup.params.duration),
+            "dt_s": setup.static.sample_time,
+            "joint_names": list(setup.robot.joint_names),
+            "wall_time_s": ev["wall_time_s"],
+            "versions": res_io.versions(),
+            "config": cfgmod.config_to_dict(cfg),
+        }
+        if not ok:
+            result["error"] = "; ".join(ev["errors"])
+        if figures:
+            _figures(out, setup, ev, trig)
+        res_io.write_json(out.path("result.json"), result)
+    return result
+
+
+def _figures(out, setup: OnlineSetup, ev: dict, trig: list[float]) -> None:
+    try:
+        from flexjax.io import plots
+    except ImportError:  # figures are optional output
+        return
+    results = ev["results"]
+    unmod, dka_res = results["unmodified"], results["dka"]
+    # One joint per figure set: the one whose unmodified torque error is largest.
+    j = int(np.argmax(np.max(np.abs(unmod.record.torque_error), axis=0)))
+    t = dka_res.record.time
+    initial = tuple(np.asarray(getattr(unmod.record, f))[:, j] for f in ("pos", "vel", "acc"))
+    modified = tuple(np.asarray(getattr(dka_res.record, f))[:, j] for f in ("pos", "vel", "acc"))
+    if not trig:
+        modified = None
+    labels = {"unmodified": "initial", "dka": "modified (DKA)", "zv": "ZV shaped",
+              "zvd": "ZVD shaped"}
+    torque = {labels[k]: np.asarray(results[k].record.torque_measured)[:, j]
+              for k in ("unmodified", "dka")}
+    errors = {labels[k]: np.asarray(results[k].record.torque_error)[:, j] for k in METHODS}
+    plots.plot_online(out.path("online"), t, initial, modified, torque, errors,
+                      float(setup.params.monitor.tau_limit), trig, float(setup.params.duration))
+    m = ev["metrics"]
+    table = {
+        "peak |τ_err| after trigger": {labels[k]: m["peak_abs_torque_error_after_trigger_Nm"][k]
+                                       for k in METHODS},
+        "RMS τ_err after trigger": {labels[k]: m["rms_torque_error_after_trigger_Nm"][k]
+                                    for k in METHODS},
+    }
+    plots.plot_comparison_bars(out.path("comparison.png"), table, "torque error [N·m]", log=False,
+                               title="Experiment C: torque error after the first trigger")

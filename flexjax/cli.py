@@ -187,6 +187,9 @@ def _summary_optimize(r, out):
              f"{'tip [mm]':>10}"]
     for k in ("initial", "quintic", "cycloid", "optimized"):
         m = t[k]
+        if "note" in m:
+            lines.append(f"{k:<10} {m['note']}")
+            continue
         lines.append(
             f"{k:<10} {_fmt(m['residual_vibration_energy_J']):>12} "
             f"{_fmt(m['residual_elastic_energy_J']):>12} {_fmt(m['peak_residual_torque_Nm']):>12} "

@@ -466,8 +466,16 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
     }
     zero = np.zeros_like(best)
     incs = {"initial": zero, "quintic": zero, "cycloid": zero, "optimized": best}
+    closed = bool(np.allclose(setup.waypoints[0], setup.waypoints[-1]))
+    if closed:  # a closed path: the point-to-point baselines would not move at all
+        for k in ("quintic", "cycloid"):
+            del problems[k], incs[k]
     runs = {k: recorded_run(problems[k], incs[k]) for k in problems}
     table = {k: metrics_dict(v[0]) for k, v in runs.items()}
+    if closed:
+        note = "not applicable: the task starts and ends at the same pose (no point-to-point move)"
+        table = {"initial": table["initial"], "quintic": {"ok": None, "note": note},
+                 "cycloid": {"ok": None, "note": note}, "optimized": table["optimized"]}
     t_opt = runs["optimized"][1]
     _write_common(out, setup, opt.problem, "spline", best, t_opt)
     result: dict[str, Any] = {

@@ -111,7 +111,11 @@ class MujocoArm:
         return float(d.energy[0])
 
     def deflection_acceleration(self, theta, theta_vel, theta_acc, deflection, deflection_rate):
-        """δ̈ = θ̈ − M⁻¹(K δ + D δ̇ − bias) via MuJoCo's forward dynamics (qfrc_applied = spring)."""
+        """δ̈ = θ̈ − M⁻¹(K δ + D δ̇ − bias) via MuJoCo's forward dynamics (qfrc_applied = spring).
+
+        Only for models without actuators (``robot.mj_model``), whose qacc is M⁻¹(applied − bias).
+        """
+        assert self.model.nu == 0, "the spring is applied here, not by actuators"
         spring = self.stiffness * deflection + self.damping * deflection_rate
         d = self._forward(theta - deflection, theta_vel - deflection_rate, spring)
         return theta_acc - d.qacc
@@ -591,8 +595,24 @@ def test_gradient_matches_finite_differences(coarse_fast_a):
         assert abs(fd - analytic) < _GRADIENT_TOLERANCE * abs(analytic), (d, fd, analytic)
 
 
-def _metric_fields(metrics):
-    return [np.asarray(x, dtype=np.float64) for x in metrics[:-1]]  # all but ``ok``
+_RESIDUAL_ATOL = 1e-10  # [Nm] Newton residual: a difference of ~100 Nm forces, 1e-12 of them
+
+
+def _assert_same_metrics(a, b, i=None):
+    """Every Metrics field of a equals b's (row i of a if given) to 1e-12 relative.
+
+    The Newton residual is a difference of O(100 Nm) forces, so it is compared absolutely.
+    """
+    for name in rollout.Metrics._fields:
+        x = np.asarray(getattr(a, name))
+        x = x if i is None else x[i]
+        y = np.asarray(getattr(b, name))
+        if name == "ok":
+            assert bool(x) and bool(y), (name, i)
+        elif name == "newton_residual":
+            assert abs(float(x) - float(y)) <= _RESIDUAL_ATOL, (name, i, x, y)
+        else:
+            assert abs(float(x) - float(y)) <= _BATCH_TOLERANCE * abs(float(y)), (name, i, x, y)
 
 
 def test_eager_jit_vmap_agree(coarse_fast_a):
@@ -604,14 +624,9 @@ def test_eager_jit_vmap_agree(coarse_fast_a):
     increments = jnp.asarray(np.random.default_rng(5).normal(scale=2e-3, size=(64, N_WAYPOINTS, 4)))
     eager = rollout.simulate(problem, increments[0])
     jitted = single(problem, increments[0])
-    for a, b in zip(_metric_fields(eager), _metric_fields(jitted)):
-        assert abs(a - b) <= _BATCH_TOLERANCE * abs(b)
-    assert bool(eager.ok) and bool(jitted.ok)
+    _assert_same_metrics(eager, jitted)
 
     batched = jax.jit(jax.vmap(rollout.simulate, in_axes=(None, 0)))(problem, increments)
     assert batched.residual_vibration_energy.shape == (64,)
-    assert np.all(np.asarray(batched.ok))
     for i in range(64):
-        row = single(problem, increments[i])
-        for a, b in zip(_metric_fields(batched), _metric_fields(row)):
-            assert abs(a[i] - b) <= _BATCH_TOLERANCE * abs(b), (i, a[i], b)
+        _assert_same_metrics(batched, single(problem, increments[i]), i)

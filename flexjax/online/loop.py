@@ -66,6 +66,9 @@ __all__ = [
 METHODS = ("unmodified", "dka", "zv", "zvd")
 #: Impulses every shaper is padded to (ZVD has three), so all methods share one compilation.
 _MAX_IMPULSES = 3
+#: Trigger status codes besides `flexjax.online.dka`'s (which are >= 0).
+NOT_PLANNED = -1  # modification off: the fire is only recorded
+HELD = -2  # fire during a DKA plan's deceleration or low-velocity section: not acted on
 #: Settling band of the link angle q about the target [deg] (acceptance of experiment C).
 SETTLE_BAND_DEG = 0.01
 
@@ -251,13 +254,22 @@ def simulate(static: LoopStatic, dyn: Dynamics, params: LoopParams, noise) -> Lo
         new = dka_mod.dka_plan(
             t, params.duration, pos, vel, acc, params.target, params.k_v, params.k_t1, params.k_t2
         )
-        take = fired & params.modify & (new.status == dka_mod.OK)
+        # Act on a fire on the initial trajectory, or in the accelerating section of the plan in
+        # force (paper §III.B.2: the criterion watches the accelerating process); a fire while
+        # the plan still decelerates or keeps low velocity is recorded but not acted on, since
+        # the amplitude lags the deceleration by a few cycles and replanning then would only
+        # restart the deceleration.
+        planned = plan.status == dka_mod.OK
+        may_replan = ~jnp.any(planned) | jnp.any(planned & (t >= plan.t_a0))
+        act = fired & params.modify & may_replan
+        take = act & (new.status == dka_mod.OK)
         plan = _merge_plan(plan, new, take)
         restarted = monitor_reset(mon)
         mon = jax.tree_util.tree_map(lambda a, b: jnp.where(fired, a, b), restarted, mon)
         slot = (jnp.arange(m) == count) & fired
         trig_t = jnp.where(slot, t, trig_t)
-        trig_s = jnp.where(slot, jnp.where(params.modify, new.overall_status, -1), trig_s)
+        code = jnp.where(act, new.overall_status, jnp.where(params.modify, HELD, NOT_PLANNED))
+        trig_s = jnp.where(slot, code, trig_s)
         count = count + fired.astype(jnp.int32)
         replanned = replanned | take
 
@@ -437,8 +449,10 @@ def settling_time(time, link_pos, target, band_rad) -> float:
 
 
 def _status_name(code: int) -> str:
-    if code < 0:
+    if code == NOT_PLANNED:
         return "NOT_PLANNED"
+    if code == HELD:
+        return "HELD"
     return dka_mod.STATUS_NAMES[code] if code < len(dka_mod.STATUS_NAMES) else f"UNKNOWN({code})"
 
 

@@ -145,9 +145,12 @@ def gl2_step(
         acc = acc + lu_solve(lu, r.reshape(2 * n)).reshape(2, n)
         return acc, (jnp.max(jnp.abs(r)), mass)
 
-    acc, (residuals, masses) = jax.lax.scan(
-        newton, state.stage_accel, None, length=newton_iterations
-    )
+    # Predictor: the linear interpolant of the last step's stage accelerations, extrapolated to
+    # this step's stage times (second-order accurate, so one Newton iteration often suffices).
+    prev = state.stage_accel
+    slope = (prev[1] - prev[0]) / (c[1] - c[0])
+    guess = prev[0][None, :] + (1.0 + c - c[0])[:, None] * slope[None, :]
+    acc, (residuals, masses) = jax.lax.scan(newton, guess, None, length=newton_iterations)
     new_d = d0 + h * v0 + h * h * (ba @ acc)
     new_v = v0 + h * (b @ acc)
     new_state = DeflectionState(new_d, new_v, acc, masses[-1, 1])

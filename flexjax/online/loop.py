@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexjax.dynamics import Dynamics, make_dynamics
-from flexjax.integrate import GAUSS_LEGENDRE_2, DeflectionState, StageDrive, gl2_step, initial_state
+from flexjax.integrate import GAUSS_LEGENDRE_2, DeflectionState, StageDrive, gl2_step
 from flexjax.online import dka as dka_mod
 from flexjax.online import plant as plant_mod
 from flexjax.online import shaping
@@ -69,6 +69,8 @@ _MAX_IMPULSES = 3
 #: Trigger status codes besides `flexjax.online.dka`'s (which are >= 0).
 NOT_PLANNED = -1  # modification off: the fire is only recorded
 HELD = -2  # fire during a DKA plan's deceleration or low-velocity section: not acted on
+#: Largest acceptable Newton residual of a step [Nm]: 1/50 of the paper C sensor noise.
+NEWTON_TOLERANCE_NM = 1e-3
 #: Settling band of the link angle q about the target [deg] (acceptance of experiment C).
 SETTLE_BAND_DEG = 0.01
 
@@ -98,7 +100,8 @@ class LoopParams(NamedTuple):
     shaper: shaping.Shaper  # (m, n) impulses applied to the initial trajectory
     monitor: MonitorParams
     plant: plant_mod.PlantParams
-    initial: DeflectionState  # plant at rest at the start (see :func:`initial_plant_state`)
+    initial: DeflectionState  # plant at rest at the start, in static equilibrium
+    initial_residual: jax.Array  # (), Nm: convergence of that equilibrium (see initial_plant_state)
 
 
 class LoopRecord(NamedTuple):
@@ -123,6 +126,7 @@ class LoopResult(NamedTuple):
     n_triggers: jax.Array  # (), int32: fires counted (may exceed max_triggers)
     plan: dka_mod.DKAPlan  # the plan in force at the end (status per joint)
     replanned: jax.Array  # (n,), bool: the joint ever left its initial trajectory
+    initial_residual: jax.Array  # (), Nm: static-equilibrium residual of the initial state
 
 
 def _joint(x, like):
@@ -157,27 +161,76 @@ def reference(params: LoopParams, t):
 
 
 def initial_plant_state(dyn: Dynamics, plant: plant_mod.PlantParams, start, iterations: int = 12):
-    """Integrator state of the plant at rest at ``start``, in static equilibrium (host side).
+    """Integrator state of the plant at rest at ``start``, in static equilibrium (pure JAX).
 
-    Solves K δ = g(θ_eff − δ) by fixed-point iteration δ ← g(θ_eff − δ)/K, a contraction because
-    the spring is far stiffer than gravity's gradient (|∂g/∂q| / K ~ 1e-2 for the built-ins):
-    12 iterations reach round-off. Eager and jit-free on purpose: inside the loop's jit the
-    Newton solve of `flexjax.energy.static_deflection` (a Hessian of the potential) doubled the
-    compile time of a 7-joint loop.
+    Solves K δ = g(θ_eff − δ) by the fixed-point iteration δ ← g(θ_eff − δ)/K, a contraction
+    because the spring is far stiffer than gravity's gradient (|∂g/∂q| / K ~ 1e-2 for the
+    built-ins): 12 iterations reach round-off. One rigid-body evaluation per iteration gives
+    both g and the mass matrix the integrator freezes. (Not `flexjax.energy.static_deflection`:
+    its Newton solve differentiates the potential twice, which doubles a loop's compile time.)
+    `make_online_setup` computes the same state host-side with MuJoCo C instead, see
+    :func:`initial_plant_state_host`.
 
-    Raises:
-        ValueError: if the iteration does not converge (a joint too soft to hold its own weight).
+    Returns:
+        ``(state, residual)``: the `DeflectionState` and the last iteration's change of K δ [Nm],
+        so that a joint too soft to hold its own weight shows as a large residual.
     """
-    start = jnp.asarray(start)
     zeros = jnp.zeros_like(start)
     eff = plant_mod.transmission_drive(plant, start, zeros, zeros)[0]
-    delta = zeros
+
+    def body(carry, _):
+        delta, _, _ = carry
+        mass, gravity = dyn.terms(eff - delta, zeros)
+        new = gravity / plant.stiffness
+        return (new, mass, jnp.max(jnp.abs(plant.stiffness * (new - delta)))), None
+
+    init = (zeros, jnp.eye(start.shape[0], dtype=start.dtype), jnp.asarray(jnp.inf, start.dtype))
+    (delta, mass, residual), _ = jax.lax.scan(body, init, None, length=iterations)
+    state = DeflectionState(
+        deflection=delta,
+        deflection_rate=zeros,
+        stage_accel=jnp.zeros((2,) + start.shape, start.dtype),
+        frozen_mass=mass,
+    )
+    return state, residual
+
+
+def initial_plant_state_host(robot, plant: plant_mod.PlantParams, start, iterations: int = 12):
+    """:func:`initial_plant_state` on the host with MuJoCo C (no compilation; numpy float64).
+
+    Returns:
+        ``(state, residual)`` as :func:`initial_plant_state` (arrays in the plant's dtype).
+    """
+    import mujoco
+
+    model = robot.mj_model
+    data = mujoco.MjData(model)
+    start = np.asarray(start, np.float64)
+    k = np.asarray(plant.stiffness, np.float64)
+    zeros = jnp.zeros(start.shape, plant.stiffness.dtype)
+    eff = np.asarray(plant_mod.transmission_drive(
+        plant, jnp.asarray(start, plant.stiffness.dtype), zeros, zeros)[0], np.float64)
+    delta = np.zeros_like(start)
+    residual = np.inf
+    mass = np.zeros((model.nv, model.nv))
     for _ in range(iterations):
-        delta = dyn.gravity(eff - delta) / plant.stiffness
-    residual = float(jnp.max(jnp.abs(plant.stiffness * delta - dyn.gravity(eff - delta))))
-    if not residual <= 1e-8 * max(1.0, float(jnp.max(jnp.abs(plant.stiffness * delta)))):
-        raise ValueError(f"static deflection did not converge (residual {residual:.3g} Nm)")
-    return initial_state(dyn, delta, eff)
+        data.qpos[:] = eff - delta
+        data.qvel[:] = 0.0
+        mujoco.mj_forward(model, data)
+        new = data.qfrc_bias / k  # bias at rest = g(q)
+        residual = float(np.max(np.abs(k * (new - delta))))
+        delta = new
+    data.qpos[:] = eff - delta
+    mujoco.mj_forward(model, data)
+    mujoco.mj_fullM(model, data, mass)
+    dtype = plant.stiffness.dtype
+    state = DeflectionState(
+        deflection=jnp.asarray(delta, dtype),
+        deflection_rate=jnp.zeros(start.shape, dtype),
+        stage_accel=jnp.zeros((2,) + start.shape, dtype),
+        frozen_mass=jnp.asarray(mass, dtype),
+    )
+    return state, jnp.asarray(residual, dtype)
 
 
 def _null_plan(params: LoopParams) -> dka_mod.DKAPlan:
@@ -290,7 +343,7 @@ def simulate(static: LoopStatic, dyn: Dynamics, params: LoopParams, noise) -> Lo
     carry, out = jax.lax.scan(body, carry, (t_grid, jnp.asarray(noise, dtype)))
     plan, count, trig_t, trig_s, replanned = carry[2], *carry[5:]
     record = LoopRecord(t_grid, *out)
-    return LoopResult(record, trig_t, trig_s, count, plan, replanned)
+    return LoopResult(record, trig_t, trig_s, count, plan, replanned, params.initial_residual)
 
 
 #: :func:`simulate` under ``jit`` (static config hashed); vmap it over params to batch methods.
@@ -308,6 +361,11 @@ run_batch = jax.jit(_run_batch, static_argnums=0)
 # ----------------------------------------------------------------------------------------------
 # From a config: host-side setup, the four methods of experiment C, metrics and outputs.
 
+#: Time simulated after T with the target held [s] (experiment C: to T + 2 s).
+SETTLE_AFTER_S = 2.0
+#: Time the link must stay in the settling band, and the final window of the output error [s].
+SETTLE_HOLD_S = 0.5
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class OnlineSetup:
@@ -315,42 +373,57 @@ class OnlineSetup:
 
     static: LoopStatic
     dyn: Dynamics
-    params: LoopParams  # the DKA run; other methods are variants of it
-    noise: jax.Array  # (S, n)
-    robot: Any
-    frequency_hz: np.ndarray  # (n,) nominal f_n per joint
-    damping_ratio: float
-    peak_speed: np.ndarray  # (n,) |θ̇| peak of the initial quintic [rad/s]
-    settle_s: float
+    params: LoopParams  # the DKA run; the other methods are variants of it
+    noise: jax.Array  # (S, n) standard normal, shared by every method
+    robot: Any  # flexjax.robot.Robot
+    frequency_hz: np.ndarray  # (n,) nominal natural frequency per joint [Hz]
+    damping_ratio: np.ndarray  # (n,) ζ per joint, of the plant's damping
+    peak_speed: np.ndarray  # (n,) peak |θ̇| of the initial quintic [rad/s]
+    settle_s: float  # simulated time after T [s]
 
 
 def _pad_shaper(s: shaping.Shaper) -> shaping.Shaper:
-    m = s.times.shape[0]
-    pad = ((0, _MAX_IMPULSES - m), (0, 0))
+    pad = ((0, _MAX_IMPULSES - s.times.shape[0]), (0, 0))
     return shaping.Shaper(jnp.pad(s.times, pad), jnp.pad(s.amplitudes, pad))
+
+
+def _mass_matrix(robot, pos) -> np.ndarray:
+    """M(θ) (n, n) from MuJoCo C (host side: an eager JAX evaluation costs seconds for 7 joints)."""
+    import mujoco
+
+    model = robot.mj_model
+    data = mujoco.MjData(model)
+    data.qpos[:] = pos
+    mujoco.mj_forward(model, data)
+    mass = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, mass)
+    return mass
 
 
 def make_online_setup(
     cfg,
     *,
-    settle_s: float = 2.0,
+    settle_s: float = SETTLE_AFTER_S,
     plant: plant_mod.PlantParams | None = None,
     mode: str | None = None,
     seed: int | None = None,
 ) -> OnlineSetup:
-    """Builds the loop for ``cfg`` (a `flexjax.io.config.Config`).
+    """Builds the loop for ``cfg`` (a `flexjax.io.config.Config`), host side.
 
-    Plant keys read from ``cfg.plant`` (with defaults where the config does not have them yet):
+    The control cycle is ``1 / online.sample_rate_hz`` and the integrator takes one step per
+    cycle (``simulation.dt`` is not used by the online loop). Plant keys read from ``cfg.plant``
+    (``getattr`` with a default where the config does not define them yet):
     ``excitation_amplitude_Nm`` (K ε), ``excitation_cycles_per_rad`` (ν), ``noise_std_Nm`` (σ),
-    ``damping_ratio`` (ζ, 0.005; used when ``robot.damping`` is not given: D = 2 ζ √(K M_jj)),
-    ``excitation_joints`` (1-based joints carrying the error; default all), ``seed`` (noise).
+    ``damping_ratio`` (ζ, default `plant.DEFAULT_DAMPING_RATIO`, giving D = 2 ζ √(K M_jj(θ_0))
+    unless ``robot.damping`` is set), ``excitation_joints`` (1-based joints with a transmission
+    error; default all) and ``seed`` (sensor noise; default 0).
 
     Args:
         cfg: the config.
         settle_s: time simulated after T with the target held [s].
-        plant: explicit plant parameters (overrides the config's).
+        plant: explicit plant parameters (replace the config's).
         mode: monitor mode (default ``cfg.online.mode``).
-        seed: noise seed (default ``cfg.plant.seed`` or 0).
+        seed: noise seed (default ``cfg.plant.seed``, else 0).
     """
     from flexjax.robot import load_robot
 
@@ -367,18 +440,14 @@ def make_online_setup(
     n_samples = int(round((duration + settle_s) / h)) + 1
 
     stiffness = np.asarray(robot.stiffness, np.float64)
-    freq = np.asarray(plant_mod.nominal_frequency(dyn, jnp.asarray(stiffness, dtype),
-                                                  jnp.asarray(start, dtype)), np.float64)
-    zeta = float(getattr(pc, "damping_ratio", 0.005))
-    if r.damping is not None:
-        damping = np.asarray(robot.damping, np.float64)
-        mass = np.asarray(dyn.terms(jnp.asarray(start, dtype), jnp.zeros(n, dtype))[0])
-        zeta = float(np.max(damping / (2.0 * np.sqrt(stiffness * np.diag(mass)))))
-    else:
-        mass = np.asarray(dyn.terms(jnp.asarray(start, dtype), jnp.zeros(n, dtype))[0])
-        damping = 2.0 * zeta * np.sqrt(stiffness * np.diag(mass))
-    peak_speed = 1.875 * np.abs(target - start) / duration
+    mass = _mass_matrix(robot, start)
+    critical = 2.0 * np.sqrt(stiffness * np.diag(mass))  # 2 √(K M_jj) [Nm s/rad]
+    freq = np.sqrt(stiffness / np.diag(mass)) / (2.0 * np.pi)
     if plant is None:
+        if r.damping is not None:
+            damping = np.asarray(robot.damping, np.float64)
+        else:
+            damping = critical * float(getattr(pc, "damping_ratio", plant_mod.DEFAULT_DAMPING_RATIO))
         joints = getattr(pc, "excitation_joints", None)
         excited = None
         if joints is not None:
@@ -388,12 +457,12 @@ def make_online_setup(
             stiffness, damping, pc.excitation_amplitude_Nm, pc.excitation_cycles_per_rad,
             pc.noise_std_Nm, excited=excited, dtype=dtype,
         )
-    mode = online.mode if mode is None else mode
+    zeta = np.asarray(plant.damping, np.float64) / critical
     static = LoopStatic(
         n_samples=n_samples,
         sample_time=h,
         newton_iterations=int(cfg.simulation.newton_iterations),
-        mode=mode,
+        mode=online.mode if mode is None else mode,
     )
     as_ = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     params = LoopParams(
@@ -408,44 +477,51 @@ def make_online_setup(
         monitor=monitor_params(n, online.tau_limit_Nm, online.dt_limit_s, online.k_limit),
         plant=plant,
         initial=None,
+        initial_residual=None,
     )
-    params = params._replace(initial=initial_plant_state(dyn, plant, params.start))
+    initial, initial_residual = initial_plant_state_host(robot, plant, start)
+    params = params._replace(initial=initial, initial_residual=initial_residual)
     seed = int(getattr(pc, "seed", 0)) if seed is None else int(seed)
     noise = jax.random.normal(jax.random.PRNGKey(seed), (n_samples, n), dtype)
+    peak_speed = 1.875 * np.abs(target - start) / duration  # quintic: 15/8 of the mean speed
     return OnlineSetup(static, dyn, params, noise, robot, freq, zeta, peak_speed, settle_s)
 
 
 def method_params(setup: OnlineSetup) -> tuple[LoopParams, dict[str, shaping.Shaper]]:
-    """The four methods of :data:`METHODS` stacked on a leading axis, and the two shapers."""
+    """The runs of :data:`METHODS` stacked on a leading axis, and the ZV / ZVD shapers.
+
+    The shapers are tuned to each joint's nominal frequency and damping ratio.
+    """
     p = setup.params
     dtype = p.start.dtype
-    shapers = {
-        "zv": shaping.zv_shaper(jnp.asarray(setup.frequency_hz, dtype), setup.damping_ratio),
-        "zvd": shaping.zvd_shaper(jnp.asarray(setup.frequency_hz, dtype), setup.damping_ratio),
-    }
+    f = jnp.asarray(setup.frequency_hz, dtype)
+    zeta = jnp.asarray(setup.damping_ratio, dtype)
+    shapers = {"zv": shaping.zv_shaper(f, zeta), "zvd": shaping.zvd_shaper(f, zeta)}
+    off = jnp.asarray(False)
     variants = [
-        p._replace(modify=jnp.asarray(False)),
+        p._replace(modify=off),
         p,
-        p._replace(modify=jnp.asarray(False), shaper=_pad_shaper(shapers["zv"])),
-        p._replace(modify=jnp.asarray(False), shaper=_pad_shaper(shapers["zvd"])),
+        p._replace(modify=off, shaper=_pad_shaper(shapers["zv"])),
+        p._replace(modify=off, shaper=_pad_shaper(shapers["zvd"])),
     ]
-    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *variants)
-    return stacked, shapers
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *variants), shapers
 
 
-def settling_time(time, link_pos, target, band_rad) -> float:
-    """First time after which every joint stays within ``band_rad`` of its target (NaN if none).
+def settling_time(time, link_pos, target, band_rad, hold_s: float = SETTLE_HOLD_S) -> float:
+    """First time from which every joint stays within ``band_rad`` of its target to the end.
 
     Args:
         time: (S,) [s]; link_pos: (S, n) [rad]; target: (n,) [rad]; band_rad: [rad].
+        hold_s: the link must stay in the band at least this long before the record ends [s].
+
+    Returns:
+        The time [s], or NaN if the link is not settled for ``hold_s`` at the end of the record.
     """
+    time = np.asarray(time)
     outside = np.any(np.abs(np.asarray(link_pos) - np.asarray(target)[None, :]) > band_rad, axis=1)
-    if outside[-1]:
-        return math.nan
-    if not outside.any():
-        return float(time[0])
-    last = int(np.nonzero(outside)[0][-1])
-    return float(time[last + 1])
+    settled = float(time[0]) if not outside.any() else (
+        float(time[int(np.nonzero(outside)[0][-1]) + 1]) if not outside[-1] else math.nan)
+    return settled if time[-1] - settled >= hold_s else math.nan
 
 
 def _status_name(code: int) -> str:
@@ -453,101 +529,125 @@ def _status_name(code: int) -> str:
         return "NOT_PLANNED"
     if code == HELD:
         return "HELD"
-    return dka_mod.STATUS_NAMES[code] if code < len(dka_mod.STATUS_NAMES) else f"UNKNOWN({code})"
+    return dka_mod.STATUS_NAMES[code] if 0 <= code < len(dka_mod.STATUS_NAMES) else f"UNKNOWN({code})"
+
+
+def _fires(res: LoopResult) -> tuple[list[float], list[str]]:
+    keep = np.isfinite(res.trigger_times)
+    return ([float(x) for x in res.trigger_times[keep]],
+            [_status_name(int(c)) for c in res.trigger_status[keep]])
 
 
 def evaluate_methods(setup: OnlineSetup) -> dict[str, Any]:
-    """Runs the four methods and computes the experiment-C metrics (host side).
+    """Runs :data:`METHODS` on the same plant and noise and computes experiment C's metrics.
+
+    Metrics (per method; torque errors as the Euclidean norm over joints, |τ_err| for one):
+    peak and RMS torque error over the interval from the unmodified run's first fire to the end
+    (T + settle), the peak over the whole run, the command's arrival time (when it reaches the
+    target: T, or T + shaper duration) and delay, the commanded error at arrival and at T, the
+    link error at the end and its maximum over the last `SETTLE_HOLD_S`, the settling time of
+    the link into ±`SETTLE_BAND_DEG`, the monitor's fire times and the Newton residual.
 
     Returns:
-        A dict with ``results`` (method -> numpy `LoopResult`), ``shapers``, ``metrics`` and
-        ``errors`` (messages of numerical failures), ``wall_time_s``.
+        A dict: ``results`` (method -> numpy `LoopResult`), ``shapers``, ``metrics``
+        (metric -> method -> value), ``interval_s``, ``errors`` (messages), ``wall_time_s``.
     """
     stacked, shapers = method_params(setup)
     t0 = _time.perf_counter()
-    batch = jax.block_until_ready(run_batch(setup.static, setup.dyn, stacked, setup.noise))
+    batch = jax.device_get(
+        jax.block_until_ready(run_batch(setup.static, setup.dyn, stacked, setup.noise)))
     wall = _time.perf_counter() - t0
-    batch = jax.device_get(batch)
-    results = {
-        name: jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), batch)
-        for i, name in enumerate(METHODS)
-    }
-    p = setup.params
-    T = float(p.duration)
-    target = np.asarray(p.target, np.float64)
+    results = {name: jax.tree_util.tree_map(lambda x, i=i: np.asarray(x[i]), batch)
+               for i, name in enumerate(METHODS)}
+    h = setup.static.sample_time
+    T = float(setup.params.duration)
+    target = np.asarray(setup.params.target, np.float64)
     t = np.asarray(results["dka"].record.time, np.float64)
-    end = t[-1]
+    end = float(t[-1])
+
     errors: list[str] = []
+    failed = set()
     for name, res in results.items():
         rec = res.record
         bad = [f for f in ("pos", "link_pos", "torque_error") if not np.all(np.isfinite(getattr(rec, f)))]
         resid = float(np.max(rec.newton_residual))
         if bad or not math.isfinite(resid):
-            errors.append(f"{name}: numerical failure: non-finite {', '.join(bad) or 'Newton residual'}")
-        elif resid > 1e-6:
-            errors.append(f"{name}: Newton residual {resid:.3g} Nm exceeds 1e-6 Nm (not converged)")
+            failed.add(name)
+            errors.append(f"{name}: numerical failure, non-finite {', '.join(bad) or 'Newton residual'}")
+        elif resid > NEWTON_TOLERANCE_NM:
+            failed.add(name)
+            errors.append(f"{name}: Newton residual {resid:.3g} Nm above "
+                          f"{NEWTON_TOLERANCE_NM:g} Nm (not converged)")
+        init = float(res.initial_residual)
+        if not init <= NEWTON_TOLERANCE_NM:
+            failed.add(name)
+            errors.append(f"{name}: no static equilibrium at the start (residual {init:.3g} Nm)")
 
-    unmod_triggers = results["unmodified"].trigger_times
-    first = float(unmod_triggers[0]) if np.isfinite(unmod_triggers[0]) else math.nan
+    first = float(results["unmodified"].trigger_times[0])  # NaN if it never fired
     if not math.isfinite(first):
         errors.append("unmodified: the monitor never fired, so the after-trigger interval is empty")
-    window = (t >= first) & (t <= end) if math.isfinite(first) else np.zeros_like(t, bool)
-
-    delays = {
-        "unmodified": 0.0,
-        "dka": 0.0,
-        "zv": float(np.max(np.asarray(shaping.shaper_duration(shapers["zv"])))),
-        "zvd": float(np.max(np.asarray(shaping.shaper_duration(shapers["zvd"])))),
-    }
+    window = (t >= first) & (t <= end) if math.isfinite(first) else np.zeros(t.shape, bool)
+    final = t >= end - SETTLE_HOLD_S
+    delays = {"unmodified": 0.0, "dka": 0.0}
+    delays.update({k: float(np.max(np.asarray(shaping.shaper_duration(s))))
+                   for k, s in shapers.items()})
     band = np.deg2rad(SETTLE_BAND_DEG)
-    at_T = int(round(T / setup.static.sample_time))
-    metrics: dict[str, dict[str, Any]] = {k: {} for k in (
-        "peak_abs_torque_error_after_trigger_Nm", "rms_torque_error_after_trigger_Nm",
-        "peak_abs_torque_error_Nm", "arrival_time_s", "arrival_delay_s", "arrival_error_deg",
-        "final_commanded_error_deg", "final_output_error_deg", "settling_time_s",
-        "trigger_times_s", "newton_residual_Nm")}
+
+    def sample(time_s):
+        k = int(round(time_s / h))
+        return k if 0 <= k < t.shape[0] else None
+
+    names = ("peak_abs_torque_error_after_trigger_Nm", "rms_torque_error_after_trigger_Nm",
+             "peak_abs_torque_error_Nm", "arrival_time_s", "arrival_delay_s", "arrival_error_deg",
+             "commanded_error_at_T_deg", "output_error_at_end_deg",
+             "output_error_final_window_deg", "settling_time_s", "monitor_fire_times_s",
+             "newton_residual_Nm")
+    metrics: dict[str, dict[str, Any]] = {k: {} for k in names}
     for name, res in results.items():
         rec = res.record
         err = np.asarray(rec.torque_error, np.float64)
-        norm = np.sqrt(np.sum(err * err, axis=1))  # over joints (= |τ_err| for one joint)
-        if window.any():
-            peak = float(np.max(norm[window]))
-            rms = float(np.sqrt(np.mean(norm[window] ** 2)))
-        else:
-            peak = rms = math.nan
-        m = metrics
-        m["peak_abs_torque_error_after_trigger_Nm"][name] = peak
-        m["rms_torque_error_after_trigger_Nm"][name] = rms
-        m["peak_abs_torque_error_Nm"][name] = float(np.max(norm))
+        norm = np.sqrt(np.sum(err * err, axis=1))
+        link_err = np.rad2deg(np.max(np.abs(rec.link_pos - target[None, :]), axis=1))
+        cmd_err = np.rad2deg(np.max(np.abs(rec.pos - target[None, :]), axis=1))
         arrival = T + delays[name]
-        if name == "dka":
-            ok = res.plan.status == dka_mod.OK
-            arrival = float(np.max(np.where(ok, res.plan.t_end, T)))
-        m["arrival_time_s"][name] = arrival
-        m["arrival_delay_s"][name] = arrival - T
-        m["arrival_error_deg"][name] = float(np.rad2deg(np.max(np.abs(rec.pos[at_T] - target))))
-        m["final_commanded_error_deg"][name] = float(
-            np.rad2deg(np.max(np.abs(rec.pos[-1] - target))))
-        m["final_output_error_deg"][name] = float(
-            np.rad2deg(np.max(np.abs(rec.link_pos[-1] - target))))
-        m["settling_time_s"][name] = settling_time(t, rec.link_pos, target, band)
-        m["trigger_times_s"][name] = [float(x) for x in res.trigger_times if np.isfinite(x)]
-        m["newton_residual_Nm"][name] = float(np.max(rec.newton_residual))
+        if name == "dka" and np.any(res.replanned):
+            arrival = float(np.max(np.where(res.replanned, res.plan.t_end, T)))
+        k_arr, k_T = sample(arrival), sample(T)
+        values = {
+            "peak_abs_torque_error_after_trigger_Nm":
+                float(np.max(norm[window])) if window.any() else math.nan,
+            "rms_torque_error_after_trigger_Nm":
+                float(np.sqrt(np.mean(norm[window] ** 2))) if window.any() else math.nan,
+            "peak_abs_torque_error_Nm": float(np.max(norm)),
+            "arrival_time_s": arrival,
+            "arrival_delay_s": arrival - T,
+            "arrival_error_deg": float(cmd_err[k_arr]) if k_arr is not None else math.nan,
+            "commanded_error_at_T_deg": float(cmd_err[k_T]) if k_T is not None else math.nan,
+            "output_error_at_end_deg": float(link_err[-1]),
+            "output_error_final_window_deg": float(np.max(link_err[final])),
+            "settling_time_s": settling_time(t, rec.link_pos, target, band),
+            "monitor_fire_times_s": _fires(res)[0],
+            "newton_residual_Nm": float(np.max(rec.newton_residual)),
+        }
+        for key, value in values.items():
+            if name in failed and key != "newton_residual_Nm":
+                value = None  # a failed run reports no numbers, only its message in "errors"
+            metrics[key][name] = value
     return dict(results=results, shapers=shapers, metrics=metrics, errors=errors,
                 interval_s=[first, end], delays=delays, wall_time_s=wall)
 
 
 def _plant_report(setup: OnlineSetup) -> dict[str, Any]:
     pp = setup.params.plant
-    k = np.asarray(pp.stiffness)
-    eps = np.asarray(pp.transmission_error)
-    nu = np.asarray(pp.cycles_per_rad)
+    k = np.asarray(pp.stiffness, np.float64)
+    eps = np.asarray(pp.transmission_error, np.float64)
+    nu = np.asarray(pp.cycles_per_rad, np.float64)
     return {
-        "model": "harmonic-drive kinematic transmission error e(θ) = ε sin(2π ν θ) on the spring "
-                 "input; torque sensor K(θ_eff − q) + D(θ̇_eff − q̇) + N(0, σ²)",
+        "model": "harmonic-drive kinematic transmission error e(θ) = ε sin(2π ν θ) added to the "
+                 "motor angle at the spring; torque sensor K(θ_eff − q) + D(θ̇_eff − q̇) + N(0, σ²)",
         "stiffness_Nm_per_rad": k.tolist(),
         "damping_Nm_s_per_rad": np.asarray(pp.damping).tolist(),
-        "damping_ratio": setup.damping_ratio,
+        "damping_ratio": setup.damping_ratio.tolist(),
         "transmission_error_rad": eps.tolist(),
         "transmission_error_deg": np.rad2deg(eps).tolist(),
         "excitation_amplitude_Nm": (k * eps).tolist(),
@@ -559,19 +659,20 @@ def _plant_report(setup: OnlineSetup) -> dict[str, Any]:
         "resonant_cycles_per_rad": plant_mod.resonant_cycles_per_rad(
             setup.frequency_hz, setup.peak_speed).tolist(),
         "sample_rate_hz": 1.0 / setup.static.sample_time,
-        "settle_s": setup.settle_s,
     }
 
 
 def run_online(cfg, out_dir: str, figures: bool = True) -> dict:
-    """``flexjax online``: experiment C with the unmodified, DKA, ZV and ZVD runs on one plant.
+    """``flexjax online``: experiment C, the unmodified, DKA, ZV and ZVD runs on one plant.
 
-    Writes into ``out_dir``: ``result.json``, ``trajectory.csv`` (the DKA run's commanded θ, θ̇, θ̈
-    at every sample) and, with ``figures``, ``online_*.png`` (paper Figs 14-19) and
-    ``comparison.png``.
+    Writes into ``out_dir`` (published only on success): ``result.json``, ``trajectory.csv``
+    (the DKA run's commanded θ, θ̇, θ̈ at every sample) and, with ``figures``,
+    ``online_trajectory.png`` (Fig 14), ``online_torque.png`` (Figs 15/18),
+    ``online_torque_error.png`` (Figs 16/19), ``online_modified.png`` (Fig 17) and
+    ``comparison.png`` (peak and RMS torque error per method).
 
     Returns:
-        The result dict written to ``result.json``.
+        The dict written to ``result.json``; ``trigger_times_s`` are the DKA run's switches.
     """
     from flexjax.io import config as cfgmod
     from flexjax.io import results as res_io
@@ -579,37 +680,36 @@ def run_online(cfg, out_dir: str, figures: bool = True) -> dict:
     setup = make_online_setup(cfg)
     with res_io.output_dir(out_dir) as out:
         ev = evaluate_methods(setup)
-        results, metrics = ev["results"], ev["metrics"]
-        dka_res = results["dka"]
+        metrics = ev["metrics"]
+        dka_res = ev["results"]["dka"]
         rec = dka_res.record
         res_io.write_trajectory_csv(out.path("trajectory.csv"), rec.time, rec.pos, rec.vel,
                                     rec.acc)
-        trig = [float(x) for x in dka_res.trigger_times if np.isfinite(x)]
-        statuses = [_status_name(int(s)) for s, x in zip(dka_res.trigger_status,
-                                                         dka_res.trigger_times) if np.isfinite(x)]
-        ok = not ev["errors"]
-        unmod = metrics["peak_abs_torque_error_after_trigger_Nm"]["unmodified"]
-        dka_peak = metrics["peak_abs_torque_error_after_trigger_Nm"]["dka"]
+        fire_t, fire_s = _fires(dka_res)
+        switches = [(tt, ss) for tt, ss in zip(fire_t, fire_s) if ss not in ("HELD",)]
+        peaks = metrics["peak_abs_torque_error_after_trigger_Nm"]
+        ratio = None
+        if peaks["dka"] is not None and peaks["unmodified"]:
+            ratio = peaks["dka"] / peaks["unmodified"]
         result = {
             "command": "online",
-            "ok": ok,
-            "trigger_times_s": trig,
-            "n_triggers": int(dka_res.n_triggers),
-            "dka_status": statuses,
+            "ok": not ev["errors"],
+            "trigger_times_s": [tt for tt, _ in switches],
+            "dka_status": [ss for _, ss in switches],
+            "held_fire_times_s": [tt for tt, ss in zip(fire_t, fire_s) if ss == "HELD"],
+            "n_fires": int(dka_res.n_triggers),
             "dka_final_status_per_joint": [
-                _status_name(int(s)) if r else "NOT_REPLANNED"
-                for s, r in zip(dka_res.plan.status, dka_res.replanned)],
+                _status_name(int(c)) if moved else "NOT_REPLANNED"
+                for c, moved in zip(dka_res.plan.status, dka_res.replanned)],
             "after_trigger_interval_s": ev["interval_s"],
-            **{k: v for k, v in metrics.items()},
-            "dka_peak_ratio_to_unmodified": (dka_peak / unmod) if unmod and math.isfinite(unmod)
-            else None,
-            "shapers": {
-                name: {"times_s": np.asarray(s.times).tolist(),
-                       "amplitudes": np.asarray(s.amplitudes).tolist(),
-                       "delay_s": ev["delays"][name]}
-                for name, s in ev["shapers"].items()
-            },
+            **metrics,
+            "dka_peak_ratio_to_unmodified": ratio,
+            "shaper_delay_s": {k: ev["delays"][k] for k in ("zv", "zvd")},
+            "shapers": {name: {"times_s": np.asarray(s.times).tolist(),
+                               "amplitudes": np.asarray(s.amplitudes).tolist()}
+                        for name, s in ev["shapers"].items()},
             "settle_band_deg": SETTLE_BAND_DEG,
+            "settle_hold_s": SETTLE_HOLD_S,
             "plant": _plant_report(setup),
             "monitor": {"tau_limit_Nm": cfg.online.tau_limit_Nm,
                         "dt_limit_s": cfg.online.dt_limit_s, "k_limit": cfg.online.k_limit,
@@ -617,47 +717,53 @@ def run_online(cfg, out_dir: str, figures: bool = True) -> dict:
             "dka_factors": {"k_v": cfg.online.k_v, "k_t1": cfg.online.k_t1,
                             "k_t2": cfg.online.k_t2},
             "duration_s": float(setup.params.duration),
+            "end_time_s": ev["interval_s"][1],
             "dt_s": setup.static.sample_time,
             "joint_names": list(setup.robot.joint_names),
             "wall_time_s": ev["wall_time_s"],
             "versions": res_io.versions(),
             "config": cfgmod.config_to_dict(cfg),
         }
-        if not ok:
+        if ev["errors"]:
             result["error"] = "; ".join(ev["errors"])
         if figures:
-            _figures(out, setup, ev, trig)
+            _figures(out, setup, ev, result["trigger_times_s"])
         res_io.write_json(out.path("result.json"), result)
     return result
 
 
-def _figures(out, setup: OnlineSetup, ev: dict, trig: list[float]) -> None:
+_LABELS = {"unmodified": "initial", "dka": "modified (DKA)", "zv": "ZV shaped",
+           "zvd": "ZVD shaped"}
+
+
+def _figures(out, setup: OnlineSetup, ev: dict, triggers: list[float]) -> None:
     try:
         from flexjax.io import plots
     except ImportError:  # figures are optional output
         return
     results = ev["results"]
     unmod, dka_res = results["unmodified"], results["dka"]
-    # One joint per figure set: the one whose unmodified torque error is largest.
+    # One joint per figure set: the one with the largest unmodified torque error.
     j = int(np.argmax(np.max(np.abs(unmod.record.torque_error), axis=0)))
-    t = dka_res.record.time
-    initial = tuple(np.asarray(getattr(unmod.record, f))[:, j] for f in ("pos", "vel", "acc"))
-    modified = tuple(np.asarray(getattr(dka_res.record, f))[:, j] for f in ("pos", "vel", "acc"))
-    if not trig:
-        modified = None
-    labels = {"unmodified": "initial", "dka": "modified (DKA)", "zv": "ZV shaped",
-              "zvd": "ZVD shaped"}
-    torque = {labels[k]: np.asarray(results[k].record.torque_measured)[:, j]
-              for k in ("unmodified", "dka")}
-    errors = {labels[k]: np.asarray(results[k].record.torque_error)[:, j] for k in METHODS}
-    plots.plot_online(out.path("online"), t, initial, modified, torque, errors,
-                      float(setup.params.monitor.tau_limit), trig, float(setup.params.duration))
+
+    def series(res, field):
+        return np.asarray(getattr(res.record, field))[:, j]
+
+    initial = tuple(series(unmod, f) for f in ("pos", "vel", "acc"))
+    modified = tuple(series(dka_res, f) for f in ("pos", "vel", "acc")) if triggers else None
+    torque = {_LABELS[k]: series(results[k], "torque_measured") for k in ("unmodified", "dka")}
+    errors = {_LABELS[k]: series(results[k], "torque_error") for k in METHODS}
+    plots.plot_online(out.path("online"), dka_res.record.time, initial, modified, torque, errors,
+                      float(setup.params.monitor.tau_limit), triggers,
+                      float(setup.params.duration))
     m = ev["metrics"]
     table = {
-        "peak |τ_err| after trigger": {labels[k]: m["peak_abs_torque_error_after_trigger_Nm"][k]
-                                       for k in METHODS},
-        "RMS τ_err after trigger": {labels[k]: m["rms_torque_error_after_trigger_Nm"][k]
-                                    for k in METHODS},
+        "peak |τ_err| after trigger": {
+            _LABELS[k]: m["peak_abs_torque_error_after_trigger_Nm"][k] for k in METHODS},
+        "RMS τ_err after trigger": {
+            _LABELS[k]: m["rms_torque_error_after_trigger_Nm"][k] for k in METHODS},
     }
-    plots.plot_comparison_bars(out.path("comparison.png"), table, "torque error [N·m]", log=False,
-                               title="Experiment C: torque error after the first trigger")
+    table = {g: {k: (np.nan if v is None else v) for k, v in row.items()}
+             for g, row in table.items()}
+    plots.plot_comparison_bars(out.path("comparison.png"), table, "torque error [N·m]",
+                               log=False, title="Experiment C: torque error after the first fire")

@@ -29,25 +29,30 @@ errors up to the 4th harmonic span 100-640 cycles/rev).
 Torque sensor (paper eq. 16). The sensor sits between drive output and link and measures the
 torque carried by the elastic element: τ_meas = K (θ_eff − q) + D (θ̇_eff − q̇) + noise, white
 Gaussian of standard deviation σ, sampled at 1 kHz. (The damper term is included because a sensor
-sees the whole transmitted torque; at ζ = 0.5 % it is 1 % of the elastic term at resonance.) The
-integrator's state is the deflection δ = θ_eff − q itself, so τ_meas = K δ + D δ̇ + noise with no
-cancellation of large numbers. τ_theo = M(θ) θ̈ + C(θ, θ̇) θ̇ + g(θ), the rigid model's inverse
-dynamics along the *commanded* trajectory; τ_err = τ_theo − τ_meas.
+sees the whole transmitted torque; it is 2 ζ r ≤ 2 % of the elastic term for the values below.)
+The integrator's state is the deflection δ = θ_eff − q itself, so τ_meas = K δ + D δ̇ + noise,
+with no cancellation of large numbers. τ_theo = M(θ) θ̈ + C(θ, θ̇) θ̇ + g(θ), the rigid model's
+inverse dynamics along the *commanded* trajectory; τ_err = τ_theo − τ_meas.
 
-Parameters for paper experiment C (``configs/paper_c.toml``; robot ``single``: J = 2 kg m²,
-K = 2000 Nm/rad, f_n = √(K/J)/2π = 5.033 Hz; quintic 0 → 40° in T = 20 s, peak speed
-1.875 · 40°/20 s = 3.75°/s = 0.06545 rad/s):
+Parameters for paper experiment C (robot ``single``: J = 2 kg m², K = 2000 Nm/rad,
+f_n = √(K/J)/2π = 5.033 Hz; quintic 0 → 40° in T = 20 s, peak speed 1.875 · 40°/20 s =
+3.75°/s = 0.06545 rad/s):
 
-* ν = f_n / θ̇_peak = 76.9 cycles/rad (config: 77): the excitation reaches resonance exactly at
-  the initial trajectory's peak speed (t = T/2), approaching it from below.
-* K ε = 0.3 Nm (ε = 1.5e-4 rad = 0.0086°): small enough that the drive's static position error
-  at the target stays below the 0.01° arrival tolerance, large enough that the sweep towards
-  resonance makes the torque error of the initial move exceed τ_elimit = 1 Nm in peaks of rising
-  amplitude, firing Algorithm 1 (1 Nm, 1 s, 5) at about 7.6 s (paper: 6.1 s), and grow to tens
-  of N·m near t = T/2 ("obvious vibration" is 2 Nm in the paper).
-* ζ = 0.5 % of critical damping (D = 2 ζ √(K J) = 0.63 Nm s/rad): harmonic drives with a torque
-  sensor are lightly damped; 0.2-1 % is the usual range.
-* σ = 0.05 Nm sensor noise: 5 % of τ_elimit, so noise alone cannot fire the monitor.
+* ν = f_n / θ̇_peak = 76.90 cycles/rad (the config's 77 is 0.1 % above): the excitation reaches
+  resonance at the initial trajectory's peak speed (t = T/2), approaching it from below.
+* K ε = 0.2 Nm (ε = 1.0e-4 rad = 0.0057°). The torque error's quasi-steady amplitude is
+  K ε r²/(1 − r²): it crosses τ_elimit = 1 Nm where r = 0.91 and Algorithm 1 (1 Nm, 1 s, 5
+  rising peaks) fires at 8.2-8.4 s (noise seeds 0-5; paper: 6.1 s), and the unmodified error
+  grows to 5.9 Nm near 11.7 s (paper: "obvious vibration" above 2 Nm). Why not 6.1 s: there
+  r = 0.72, which needs K ε ≈ 0.9 Nm, i.e. ε = 0.026°; but ε is also the drive's static position
+  error at the target (ε sin(2π ν θ_B), |sin| = 0.999 for 40°), which the 0.01° arrival tolerance
+  of the experiment cannot absorb; and at 0.9 Nm the DKA's catch-up acceleration, which must
+  again run near the initial peak speed, fires twice more and the arm does not settle by T + 2 s.
+* ζ = 1 % of critical damping (D = 2 ζ √(K J) = 1.26 Nm s/rad), the top of the usual 0.2-1 %
+  for harmonic drives with torque sensors: the vibration left at the switch (peaks of 1.6 Nm)
+  decays with time constant 1/(ζ ω_n) = 3.2 s, to within the 0.01° band before T (0.5 %:
+  6.3 s, and the link is still up to 0.011° off at T + 2 s).
+* σ = 0.05 Nm sensor noise: 5 % of τ_elimit, so noise alone never fires the monitor.
 
 References:
     Cao et al., "Trajectory modified in joint space for vibration suppression of manipulator",
@@ -65,14 +70,20 @@ import numpy as np
 from flexjax.dynamics import Dynamics
 
 __all__ = [
+    "DEFAULT_DAMPING_RATIO",
     "PlantParams",
     "plant_params",
     "nominal_frequency",
+    "damping_for_ratio",
     "resonant_cycles_per_rad",
     "transmission_drive",
     "measured_torque",
     "theoretical_torque",
 ]
+
+
+#: Damping ratio ζ of the joints when the config gives none (fraction of critical damping).
+DEFAULT_DAMPING_RATIO = 0.01
 
 
 class PlantParams(NamedTuple):
@@ -99,6 +110,14 @@ def nominal_frequency(dyn: Dynamics, stiffness, pos) -> jax.Array:
     pos = jnp.asarray(pos)
     mass, _ = dyn.terms(pos, jnp.zeros_like(pos))
     return jnp.sqrt(jnp.asarray(stiffness) / jnp.diagonal(mass)) / (2.0 * jnp.pi)
+
+
+def damping_for_ratio(dyn: Dynamics, stiffness, pos, damping_ratio) -> np.ndarray:
+    """Spring-parallel damping D_j = 2 ζ √(K_j M_jj(θ)) (n,) [Nm s/rad] for damping ratio ζ."""
+    pos = jnp.asarray(pos)
+    mass, _ = dyn.terms(pos, jnp.zeros_like(pos))
+    critical = 2.0 * np.sqrt(np.asarray(stiffness, np.float64) * np.diag(np.asarray(mass)))
+    return np.asarray(damping_ratio, np.float64) * critical
 
 
 def resonant_cycles_per_rad(frequency_hz, peak_speed) -> np.ndarray:

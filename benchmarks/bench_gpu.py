@@ -1,0 +1,117 @@
+"""GPU throughput of flexjax: simulations per second against batch size, compile time, peak
+memory, and experiment A at paper scale (issue 5 targets 2-4). Runs on CPU too (small sizes).
+
+    python benchmarks/bench_gpu.py --json OUT.json [--max-batch 65536] [--dtype float32]
+
+Every timing compiles first, blocks until ready and takes the median of repeats.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import flexjax as fj  # noqa: E402
+from flexjax import experiments  # noqa: E402
+from flexjax.io import config as cfgmod  # noqa: E402
+
+SWARMS = (1, 64, 1024, 4096)
+A = np.deg2rad([-48.2, -20.4, 42.8, 66.9])
+B = np.deg2rad([-40.7, -33.1, 70.1, 62.5])
+
+
+def _median_time(fn, *args, repeats=3):
+    jax.block_until_ready(fn(*args))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts)), ts
+
+
+def _peak_bytes():
+    try:
+        stats = jax.devices()[0].memory_stats()
+        return int(stats.get("peak_bytes_in_use", 0))
+    except Exception:
+        return None
+
+
+def throughput(dtype, batches, duration=20.0, dt=0.002, newton=2, settle=1.0):
+    robot = fj.load_robot("lbr4")
+    problem = fj.make_problem(robot, fj.initial_waypoints(A, B, 10), duration, dt=dt,
+                              settle=settle, newton_iterations=newton, dtype=dtype)
+    fn = jax.jit(jax.vmap(lambda x: fj.simulate(problem, x, tip=False)))
+    rows = []
+    rng = np.random.default_rng(0)
+    for b in batches:
+        inc = jnp.asarray(rng.uniform(-0.03, 0.03, (b, 10, 4)), dtype)
+        t0 = time.perf_counter()
+        compiled = fn.lower(inc).compile()
+        compile_s = time.perf_counter() - t0
+        t, ts = _median_time(compiled, inc, repeats=3 if b <= 16384 else 2)
+        m = compiled(inc)
+        rows.append({
+            "batch": b, "sims_per_s": b / t, "median_s": t, "times_s": ts,
+            "compile_s": compile_s, "peak_bytes": _peak_bytes(),
+            "E_vib_first": float(m.residual_vibration_energy[0]),
+            "all_ok": bool(np.all(np.asarray(m.ok))),
+        })
+        print(f"batch {b:6d}: {b / t:10.1f} sims/s  ({t:.3f} s, compile {compile_s:.1f} s)",
+              flush=True)
+    return rows
+
+
+def experiment_a(name, iterations=200, swarm=64, seeds=(0,), extra=None):
+    cfg = cfgmod.load_config(name)
+    over = {"optimizer.iterations": iterations, "optimizer.swarm": swarm,
+            "optimizer.chunk": iterations}
+    over.update(extra or {})
+    cfg = cfgmod.with_overrides(cfg, over)
+    setup = experiments.make_setup(cfg)
+    opt = experiments.make_optimisation(setup)
+    run = experiments.run_pso(opt, list(seeds), None, progress=False)  # compile, then run
+    return {"config": name, "iterations": iterations, "swarm": swarm, "seeds": list(seeds),
+            "wall_s": run["wall_time_s"], "compile_s": run["compile_time_s"],
+            "run_s": run["run_time_s"],
+            "best_fitness": [float(f) for f in np.asarray(run["state"].global_best_fitness)]}
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--json", default=None)
+    p.add_argument("--max-batch", type=int, default=65536)
+    p.add_argument("--dtype", default="float32")
+    p.add_argument("--skip-pso", action="store_true")
+    args = p.parse_args()
+    dtype = jnp.float32 if args.dtype == "float32" else jnp.float64
+    dev = jax.devices()[0]
+    out = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
+           "date": datetime.date.today().isoformat(), "dtype": args.dtype}
+    batches = [b for b in (1, 64, 1024, 4096, 16384, 65536) if b <= args.max_batch]
+    out["throughput_paper_a"] = throughput(dtype, batches)
+    if not args.skip_pso:
+        out["expA_paper_scale"] = experiment_a("paper_a")
+        print("exp A paper scale:", out["expA_paper_scale"], flush=True)
+        flat = []
+        for s in SWARMS:
+            r = experiment_a("fast_a", iterations=10, swarm=s)
+            flat.append({"swarm": s, "s_per_iteration": r["run_s"] / 10})
+            print("swarm", s, flat[-1], flush=True)
+        out["per_iteration_vs_swarm_fast_a"] = flat
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

@@ -23,7 +23,6 @@ import flexjax as fj  # noqa: E402
 from flexjax import experiments  # noqa: E402
 from flexjax.io import config as cfgmod  # noqa: E402
 
-SWARMS = (1, 64, 1024, 4096)
 A = np.deg2rad([-48.2, -20.4, 42.8, 66.9])
 B = np.deg2rad([-40.7, -33.1, 70.1, 62.5])
 
@@ -46,7 +45,7 @@ def _peak_bytes():
         return None
 
 
-def throughput(dtype, batches, duration=20.0, dt=0.002, newton=2, settle=1.0):
+def throughput(dtype, batches, duration=20.0, dt=0.002, newton=1, settle=1.0, sink=None):
     robot = fj.load_robot("lbr4")
     problem = fj.make_problem(robot, fj.initial_waypoints(A, B, 10), duration, dt=dt,
                               settle=settle, newton_iterations=newton, dtype=dtype)
@@ -68,6 +67,8 @@ def throughput(dtype, batches, duration=20.0, dt=0.002, newton=2, settle=1.0):
         })
         print(f"batch {b:6d}: {b / t:10.1f} sims/s  ({t:.3f} s, compile {compile_s:.1f} s)",
               flush=True)
+        if sink is not None:
+            sink(rows)
     return rows
 
 
@@ -92,25 +93,39 @@ def main():
     p.add_argument("--max-batch", type=int, default=65536)
     p.add_argument("--dtype", default="float32")
     p.add_argument("--skip-pso", action="store_true")
+    p.add_argument("--batches", default="1,64,1024,4096,16384,65536")
+    p.add_argument("--swarms", default="1,64,1024,4096")
     args = p.parse_args()
     dtype = jnp.float32 if args.dtype == "float32" else jnp.float64
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
            "date": datetime.date.today().isoformat(), "dtype": args.dtype}
-    batches = [b for b in (1, 64, 1024, 4096, 16384, 65536) if b <= args.max_batch]
-    out["throughput_paper_a"] = throughput(dtype, batches)
+    batches = [int(b) for b in args.batches.split(",") if int(b) <= args.max_batch]
+
+    def save(rows=None):
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(out, f, indent=2)
+
+    def sink(rows):
+        out["throughput_paper_a"] = rows
+        save()
+
+    out["throughput_paper_a"] = throughput(dtype, batches, sink=sink)
     if not args.skip_pso:
-        out["expA_paper_scale"] = experiment_a("paper_a")
+        out["expA_paper_scale"] = experiment_a("paper_a", extra={
+            "simulation.newton_iterations": 1})
         print("exp A paper scale:", out["expA_paper_scale"], flush=True)
+        save()
         flat = []
-        for s in SWARMS:
-            r = experiment_a("fast_a", iterations=10, swarm=s)
+        for s in [int(x) for x in args.swarms.split(",")]:
+            r = experiment_a("fast_a", iterations=10, swarm=s,
+                             extra={"simulation.newton_iterations": 1})
             flat.append({"swarm": s, "s_per_iteration": r["run_s"] / 10})
             print("swarm", s, flat[-1], flush=True)
-        out["per_iteration_vs_swarm_fast_a"] = flat
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+            out["per_iteration_vs_swarm_fast_a"] = flat
+            save()
+    save()
 
 
 if __name__ == "__main__":

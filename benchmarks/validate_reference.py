@@ -23,6 +23,7 @@ Usage:
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib.util
 import json
 import os
@@ -134,7 +135,7 @@ def step_study(robot, waypoints, duration, steps_ms, newtons, dtypes, radau, ali
         )
         increments = jnp.zeros((waypoints.shape[0] - 2, waypoints.shape[1]), dtype)
         simulate = jax.jit(rollout.simulate)
-        metrics, first_s, run_s = _timed(lambda: simulate(problem, increments))  # noqa: B023
+        metrics, first_s, run_s = _timed(functools.partial(simulate, problem, increments))
         v_d = float(metrics.residual_elastic_energy)
         e_vib = float(metrics.residual_vibration_energy)
         row = {
@@ -153,6 +154,9 @@ def step_study(robot, waypoints, duration, steps_ms, newtons, dtypes, radau, ali
         }
         rows.append(row)
         print(_format_row(row), flush=True)
+        # Dozens of executables in one process exhaust LLVM's mapped memory (seen: "Unable to
+        # allocate section memory"); each case is compiled once anyway.
+        jax.clear_caches()
     return rows
 
 
@@ -201,6 +205,7 @@ def energy_drift(robot, waypoints, cases) -> list[dict]:
             flush=True,
         )
         out.append(row)
+        jax.clear_caches()
     return out
 
 

@@ -10,8 +10,13 @@ Per sample k (t_k = k h, h = 1 ms, one control cycle = one integrator step):
    (`monitor_step`);
 3. if the monitor fires and modification is on: ``dka_plan`` at t_sd0 = t_k from the *commanded*
    state at t_k (the initial trajectory's, or the current DKA plan's when DKA fires again in its
-   accelerating section), and the monitor restarts (`monitor_reset`). Joints whose new plan is
-   infeasible (status not OK: too little time left, no velocity) keep their current command;
+   accelerating section), and the monitor restarts (`monitor_reset`). A fire is acted on only on
+   the initial trajectory or in the accelerating section of the plan in force (paper §III.B.2:
+   the restarted criterion watches the accelerating process); one during the plan's
+   deceleration or low-velocity section is recorded as ``HELD``, because the vibration amplitude
+   lags the deceleration by a few cycles and replanning then would only restart the
+   deceleration. Joints whose new plan is infeasible (status not OK: too little time left, no
+   velocity) keep their current command;
 4. one Gauss–Legendre step of the deflection dynamics to t_{k+1}, driven by the command through
    the harmonic drive's transmission error (θ_eff = θ + e(θ)) at the two stage times.
 
@@ -20,9 +25,11 @@ samples in pure JAX; modification on/off is a numeric flag and every shaper is p
 impulses, so the unmodified, DKA, ZV and ZVD runs are one vmapped call (one compilation).
 
 Trigger bookkeeping: up to ``max_triggers`` fire times (the sample at which the switch happens;
-the firing peak itself is 2 samples earlier with the monitor's 3-sample smoothing) and the overall
-status of the plan made at each; NaN and -1 pad the unused entries. Without modification the
-monitor still runs and restarts on firing, to record when it would have fired.
+the firing peak itself is 2 samples earlier with the monitor's 3-sample smoothing) and a code for
+each: the overall status of the plan made (`flexjax.online.dka`'s codes, the largest over the
+joints), `HELD`, or `NOT_PLANNED` when modification is off; NaN and -1 pad the unused entries.
+Without modification the monitor still runs and restarts on firing, to record when it would
+have fired.
 
 References:
     Cao et al., "Trajectory modified in joint space for vibration suppression of manipulator",
@@ -45,7 +52,13 @@ from flexjax.integrate import GAUSS_LEGENDRE_2, DeflectionState, StageDrive, gl2
 from flexjax.online import dka as dka_mod
 from flexjax.online import plant as plant_mod
 from flexjax.online import shaping
-from flexjax.online.monitor import MonitorParams, monitor_init, monitor_params, monitor_reset, monitor_step
+from flexjax.online.monitor import (
+    MonitorParams,
+    monitor_init,
+    monitor_params,
+    monitor_reset,
+    monitor_step,
+)
 
 __all__ = [
     "LoopStatic",
@@ -101,7 +114,7 @@ class LoopParams(NamedTuple):
     monitor: MonitorParams
     plant: plant_mod.PlantParams
     initial: DeflectionState  # plant at rest at the start, in static equilibrium
-    initial_residual: jax.Array  # (), Nm: convergence of that equilibrium (see initial_plant_state)
+    initial_residual: jax.Array  # (), Nm: its convergence (see initial_plant_state)
 
 
 class LoopRecord(NamedTuple):
@@ -120,9 +133,11 @@ class LoopRecord(NamedTuple):
 
 
 class LoopResult(NamedTuple):
+    """Outcome of one closed-loop run."""
+
     record: LoopRecord
     trigger_times: jax.Array  # (max_triggers,), s: fire times, NaN-padded
-    trigger_status: jax.Array  # (max_triggers,), int32: overall DKA status of each plan, -1 pad
+    trigger_status: jax.Array  # (max_triggers,), int32: DKA status / HELD / NOT_PLANNED, -1 pad
     n_triggers: jax.Array  # (), int32: fires counted (may exceed max_triggers)
     plan: dka_mod.DKAPlan  # the plan in force at the end (status per joint)
     replanned: jax.Array  # (n,), bool: the joint ever left its initial trajectory
@@ -160,46 +175,25 @@ def reference(params: LoopParams, t):
     )
 
 
-def initial_plant_state(dyn: Dynamics, plant: plant_mod.PlantParams, start, iterations: int = 12):
-    """Integrator state of the plant at rest at ``start``, in static equilibrium (pure JAX).
+def initial_plant_state(robot, plant: plant_mod.PlantParams, start, iterations: int = 12):
+    """Integrator state of the plant at rest at ``start``, in static equilibrium (host side).
 
-    Solves K δ = g(θ_eff − δ) by the fixed-point iteration δ ← g(θ_eff − δ)/K, a contraction
-    because the spring is far stiffer than gravity's gradient (|∂g/∂q| / K ~ 1e-2 for the
-    built-ins): 12 iterations reach round-off. One rigid-body evaluation per iteration gives
-    both g and the mass matrix the integrator freezes. (Not `flexjax.energy.static_deflection`:
-    its Newton solve differentiates the potential twice, which doubles a loop's compile time.)
-    `make_online_setup` computes the same state host-side with MuJoCo C instead, see
-    :func:`initial_plant_state_host`.
+    Solves K δ = g(θ_eff − δ), θ_eff the drive output at the start, by the fixed-point iteration
+    δ ← g(θ_eff − δ)/K with MuJoCo C's gravity, a contraction because the spring is far stiffer
+    than gravity's gradient (|∂g/∂q| / K ~ 1e-2 for the built-ins): 12 iterations reach
+    round-off. Host side on purpose: inside the loop's jit, rigid-body evaluations for this (or
+    the Hessian of `flexjax.energy.static_deflection`) added up to half the compile time of a
+    7-joint loop, and eagerly in JAX they cost seconds.
 
-    Returns:
-        ``(state, residual)``: the `DeflectionState` and the last iteration's change of K δ [Nm],
-        so that a joint too soft to hold its own weight shows as a large residual.
-    """
-    zeros = jnp.zeros_like(start)
-    eff = plant_mod.transmission_drive(plant, start, zeros, zeros)[0]
-
-    def body(carry, _):
-        delta, _, _ = carry
-        mass, gravity = dyn.terms(eff - delta, zeros)
-        new = gravity / plant.stiffness
-        return (new, mass, jnp.max(jnp.abs(plant.stiffness * (new - delta)))), None
-
-    init = (zeros, jnp.eye(start.shape[0], dtype=start.dtype), jnp.asarray(jnp.inf, start.dtype))
-    (delta, mass, residual), _ = jax.lax.scan(body, init, None, length=iterations)
-    state = DeflectionState(
-        deflection=delta,
-        deflection_rate=zeros,
-        stage_accel=jnp.zeros((2,) + start.shape, start.dtype),
-        frozen_mass=mass,
-    )
-    return state, residual
-
-
-def initial_plant_state_host(robot, plant: plant_mod.PlantParams, start, iterations: int = 12):
-    """:func:`initial_plant_state` on the host with MuJoCo C (no compilation; numpy float64).
+    Args:
+        robot: `flexjax.robot.Robot` (its MuJoCo model gives g(q) and M(q)).
+        plant: :class:`~flexjax.online.plant.PlantParams`.
+        start: (n,) motor angle θ(0) [rad].
+        iterations: fixed-point iterations.
 
     Returns:
-        ``(state, residual)`` as :func:`initial_plant_state` (arrays in the plant's dtype).
+        ``(state, residual)``: the `DeflectionState` (δ, δ̇ = 0, M(q) frozen for Newton) and the
+        last iteration's change of K δ [Nm], large if a joint is too soft to hold its weight.
     """
     import mujoco
 
@@ -387,19 +381,6 @@ def _pad_shaper(s: shaping.Shaper) -> shaping.Shaper:
     return shaping.Shaper(jnp.pad(s.times, pad), jnp.pad(s.amplitudes, pad))
 
 
-def _mass_matrix(robot, pos) -> np.ndarray:
-    """M(θ) (n, n) from MuJoCo C (host side: an eager JAX evaluation costs seconds for 7 joints)."""
-    import mujoco
-
-    model = robot.mj_model
-    data = mujoco.MjData(model)
-    data.qpos[:] = pos
-    mujoco.mj_forward(model, data)
-    mass = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, mass)
-    return mass
-
-
 def make_online_setup(
     cfg,
     *,
@@ -440,14 +421,15 @@ def make_online_setup(
     n_samples = int(round((duration + settle_s) / h)) + 1
 
     stiffness = np.asarray(robot.stiffness, np.float64)
-    mass = _mass_matrix(robot, start)
+    mass = plant_mod.mass_matrix(robot, start)
     critical = 2.0 * np.sqrt(stiffness * np.diag(mass))  # 2 √(K M_jj) [Nm s/rad]
     freq = np.sqrt(stiffness / np.diag(mass)) / (2.0 * np.pi)
     if plant is None:
         if r.damping is not None:
             damping = np.asarray(robot.damping, np.float64)
         else:
-            damping = critical * float(getattr(pc, "damping_ratio", plant_mod.DEFAULT_DAMPING_RATIO))
+            ratio = float(getattr(pc, "damping_ratio", plant_mod.DEFAULT_DAMPING_RATIO))
+            damping = critical * ratio
         joints = getattr(pc, "excitation_joints", None)
         excited = None
         if joints is not None:
@@ -479,7 +461,7 @@ def make_online_setup(
         initial=None,
         initial_residual=None,
     )
-    initial, initial_residual = initial_plant_state_host(robot, plant, start)
+    initial, initial_residual = initial_plant_state(robot, plant, start)
     params = params._replace(initial=initial, initial_residual=initial_residual)
     seed = int(getattr(pc, "seed", 0)) if seed is None else int(seed)
     noise = jax.random.normal(jax.random.PRNGKey(seed), (n_samples, n), dtype)
@@ -529,7 +511,9 @@ def _status_name(code: int) -> str:
         return "NOT_PLANNED"
     if code == HELD:
         return "HELD"
-    return dka_mod.STATUS_NAMES[code] if 0 <= code < len(dka_mod.STATUS_NAMES) else f"UNKNOWN({code})"
+    if 0 <= code < len(dka_mod.STATUS_NAMES):
+        return dka_mod.STATUS_NAMES[code]
+    return f"UNKNOWN({code})"
 
 
 def _fires(res: LoopResult) -> tuple[list[float], list[str]]:
@@ -569,11 +553,13 @@ def evaluate_methods(setup: OnlineSetup) -> dict[str, Any]:
     failed = set()
     for name, res in results.items():
         rec = res.record
-        bad = [f for f in ("pos", "link_pos", "torque_error") if not np.all(np.isfinite(getattr(rec, f)))]
+        fields = ("pos", "link_pos", "torque_error")
+        bad = [f for f in fields if not np.all(np.isfinite(getattr(rec, f)))]
         resid = float(np.max(rec.newton_residual))
         if bad or not math.isfinite(resid):
             failed.add(name)
-            errors.append(f"{name}: numerical failure, non-finite {', '.join(bad) or 'Newton residual'}")
+            what = ", ".join(bad) or "Newton residual"
+            errors.append(f"{name}: numerical failure, non-finite {what}")
         elif resid > NEWTON_TOLERANCE_NM:
             failed.add(name)
             errors.append(f"{name}: Newton residual {resid:.3g} Nm above "

@@ -73,6 +73,7 @@ __all__ = [
     "DEFAULT_DAMPING_RATIO",
     "PlantParams",
     "plant_params",
+    "mass_matrix",
     "nominal_frequency",
     "damping_for_ratio",
     "resonant_cycles_per_rad",
@@ -101,28 +102,43 @@ def _joint(x, like):
     return jnp.reshape(x, (1,) * (like.ndim - 1) + x.shape)
 
 
-def nominal_frequency(dyn: Dynamics, stiffness, pos) -> jax.Array:
-    """Per-joint nominal natural frequency f_j = √(K_j / M_jj(θ)) / 2π (n,) [Hz].
+def mass_matrix(robot, pos) -> np.ndarray:
+    """M(θ) (n, n) [kg m²] of ``robot`` (a `flexjax.robot.Robot`) from MuJoCo C, host side.
+
+    Setup-time helper: an eager JAX evaluation of a 7-joint chain costs seconds.
+    """
+    import mujoco
+
+    model = robot.mj_model
+    data = mujoco.MjData(model)
+    data.qpos[:] = np.asarray(pos, np.float64)
+    mujoco.mj_forward(model, data)
+    mass = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, mass)
+    return mass
+
+
+def nominal_frequency(robot, stiffness, pos) -> np.ndarray:
+    """Per-joint nominal natural frequency f_j = √(K_j / M_jj(θ)) / 2π (n,) [Hz], host side.
 
     Exact for one joint; for a chain, the frequency of joint j with every other joint held, a
     decoupled estimate for tuning excitations and shapers.
     """
-    pos = jnp.asarray(pos)
-    mass, _ = dyn.terms(pos, jnp.zeros_like(pos))
-    return jnp.sqrt(jnp.asarray(stiffness) / jnp.diagonal(mass)) / (2.0 * jnp.pi)
+    mass = np.diag(mass_matrix(robot, pos))
+    return np.sqrt(np.asarray(stiffness, np.float64) / mass) / (2.0 * np.pi)
 
 
-def damping_for_ratio(dyn: Dynamics, stiffness, pos, damping_ratio) -> np.ndarray:
+def damping_for_ratio(robot, stiffness, pos, damping_ratio) -> np.ndarray:
     """Spring-parallel damping D_j = 2 ζ √(K_j M_jj(θ)) (n,) [Nm s/rad] for damping ratio ζ."""
-    pos = jnp.asarray(pos)
-    mass, _ = dyn.terms(pos, jnp.zeros_like(pos))
-    critical = 2.0 * np.sqrt(np.asarray(stiffness, np.float64) * np.diag(np.asarray(mass)))
+    mass = np.diag(mass_matrix(robot, pos))
+    critical = 2.0 * np.sqrt(np.asarray(stiffness, np.float64) * mass)
     return np.asarray(damping_ratio, np.float64) * critical
 
 
 def resonant_cycles_per_rad(frequency_hz, peak_speed) -> np.ndarray:
     """ν = f_n / |θ̇_peak| [1/rad]: the error reaches resonance at the trajectory's peak speed."""
-    return np.asarray(frequency_hz, float) / np.maximum(np.abs(np.asarray(peak_speed, float)), 1e-12)
+    speed = np.maximum(np.abs(np.asarray(peak_speed, float)), 1e-12)
+    return np.asarray(frequency_hz, float) / speed
 
 
 def plant_params(

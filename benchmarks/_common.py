@@ -72,12 +72,28 @@ def versions() -> dict[str, str]:
         "numpy": np.__version__,
         "scipy": scipy.__version__,
     }
+    out["flexjax_commit"] = git_commit()
     for name in ("diffrax", "pyswarms", "evosax", "equinox"):
         try:
             out[name] = __import__(name).__version__
         except Exception:  # noqa: BLE001 - optional peers
             pass
     return out
+
+
+def git_commit() -> str:
+    """HEAD of the checkout being measured, '+dirty' if flexjax/ has uncommitted changes."""
+    import subprocess
+
+    root = os.path.dirname(HERE)
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, text=True,
+                              capture_output=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "flexjax"], cwd=root,
+                               text=True, capture_output=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
 
 
 def load_average() -> tuple[float, float, float]:

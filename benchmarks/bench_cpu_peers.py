@@ -247,7 +247,7 @@ def main(argv=None) -> int:
                  "sims/s"]
     peer_header = ["implementation", "setting", "accuracy (max rel err, lanes 0/1)", "sims/s",
                    "flexjax / peer"]
-    mj_acc = next(e for e in mj_sweep if abs(e["h_ms"] - mp.timestep * 1e3) < 1e-9)["errors"]
+    mj_acc = next(e for e in mj_sweep if abs(e["h_ms"] - mj_step * 1e3) < 1e-9)["errors"]
     peer_rows = [
         ["flexjax (fastest accurate)", best["setting"],
          f"{best['errors'][0]:.1e} / {best['errors'][1]:.1e}", f"{head_rate['flexjax best']:.3g}",

@@ -113,7 +113,7 @@ def main():
 
     out["throughput_paper_a"] = throughput(dtype, batches, sink=sink)
     if not args.skip_pso:
-        out["expA_paper_scale"] = experiment_a("paper_a", extra={
+        out["expA_paper_scale"] = experiment_a("paper_a", iterations=20, extra={
             "simulation.newton_iterations": 1})
         print("exp A paper scale:", out["expA_paper_scale"], flush=True)
         save()

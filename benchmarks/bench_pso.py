@@ -54,19 +54,24 @@ PYSWARMS_OPTIONS = {"c1": 1.494, "c2": 1.494, "w": 0.729}
 
 
 def paper_optimisation(config: str = "paper_a", iterations: int | None = None,
-                       chunk: int | None = None):
-    """The ``paper_a`` Optimisation (optionally with fewer iterations / another chunk)."""
+                       chunk: int | None = None, simulation: dict | None = None):
+    """The ``paper_a`` Optimisation (optionally with fewer iterations, another chunk, or
+    ``simulation`` fields such as dt, newton_iterations, dtype replaced)."""
     cfg = load_config(config)
     o = cfg.optimizer
     o = dataclasses.replace(o, iterations=iterations or o.iterations, chunk=chunk or o.chunk)
-    cfg = dataclasses.replace(cfg, optimizer=o)
+    sim = dataclasses.replace(cfg.simulation, **(simulation or {}))
+    cfg = dataclasses.replace(cfg, optimizer=o, simulation=sim)
     return make_optimisation(make_setup(cfg))
 
 
-def flexjax_experiment_a(iterations: int, chunk: int, full: bool) -> dict:
-    """CP-PSO on paper_a via run_pso; paper-scale wall time measured (full) or extrapolated."""
+def flexjax_experiment_a(iterations: int, chunk: int, full: bool,
+                         simulation: dict | None = None) -> dict:
+    """CP-PSO on paper_a via run_pso; paper-scale wall time measured (full) or extrapolated.
+
+    ``simulation``: overrides of paper_a's [simulation] (default: the config as shipped)."""
     n = PAPER_ITERATIONS if full else iterations
-    opt = paper_optimisation(iterations=n, chunk=chunk)
+    opt = paper_optimisation(iterations=n, chunk=chunk, simulation=simulation)
     cfg = opt.setup.cfg
     assert cfg.optimizer.swarm == PAPER_SWARM, cfg.optimizer.swarm
     run = run_pso(opt, seeds=[0], checkpoint_dir=None, progress=False)
@@ -218,6 +223,9 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=2, help="flexjax iterations per device call")
     p.add_argument("--radau-evals", type=int, help="Radau evaluations timed (default 3; quick 1)")
     p.add_argument("--no-evosax", action="store_true")
+    p.add_argument("--dt", type=float, help="override paper_a's simulation.dt [s]")
+    p.add_argument("--newton", type=int, help="override simulation.newton_iterations")
+    p.add_argument("--dtype", choices=common.DTYPES, help="override simulation.dtype")
     p.add_argument("--no-record", action="store_true", help="do not touch results.json / .md")
     args = p.parse_args(argv)
     iterations = args.iterations or (2 if args.quick else 4)
@@ -227,7 +235,9 @@ def main(argv=None) -> int:
           f"{PAPER_SWARM} particles, T = 20 s); {common.device()}; load average {loads[0]}",
           flush=True)
 
-    flex = flexjax_experiment_a(iterations, args.chunk, args.full)
+    overrides = {k: v for k, v in (("dt", args.dt), ("newton_iterations", args.newton),
+                                   ("dtype", args.dtype)) if v is not None}
+    flex = flexjax_experiment_a(iterations, args.chunk, args.full, overrides or None)
     label = "measured" if not flex["extrapolated"] else (
         f"extrapolated from {flex['measured_iterations']} iterations")
     print(f"  flexjax CP-PSO ({flex['setting']}): compile {flex['compile_time_s']:.1f} s, "
@@ -310,7 +320,7 @@ def main(argv=None) -> int:
     md = [f"## CPU: experiment A wall time (`bench_pso.py`{' --quick' if args.quick else ''})",
           "",
           "Paper scale: 200 iterations × 64 particles, T = 20 s, 40 decision variables. flexjax "
-          f"runs `run_pso` on `paper_a` as shipped ({flex['setting']}); compilation "
+          f"runs `run_pso` on `paper_a` ({flex['setting']}{', overridden' if overrides else ', as shipped'}); compilation "
           f"({flex['compile_time_s']:.1f} s) is excluded from the wall time. pyswarms' time is "
           "200 × 64 × the median SciPy Radau evaluation plus pyswarms' own per-iteration cost "
           "(measured over 200 iterations of a free objective). **Extrapolated** figures are "

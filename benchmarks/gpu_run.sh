@@ -15,6 +15,6 @@ for stage in "$@"; do
     timeout 240 python3 -m flexjax.cli optimize fast_a --seeds 0-7 --out /tmp/runs/fast_a --quiet --set simulation.newton_iterations=1 2>&1 | log experiments.log
     tar -czf $OUT/runs.tar.gz -C /tmp runs ;;
   expA_scale)
-    timeout 200 python3 benchmarks/bench_gpu.py --batches 64 --swarms 64,4096 --json $OUT/bench_gpu_pso.json 2>&1 | log bench_gpu.log ;;
+    timeout 200 python3 benchmarks/bench_gpu.py --batches 64 --swarms 1,64,1024,4096 --json $OUT/bench_gpu_pso.json 2>&1 | log bench_gpu.log ;;
   esac
 done

@@ -62,13 +62,14 @@ def settings(quick: bool):
     out = [("default", d.dt, d.newton_iterations, d.dtype)]
     grid = [
         (0.002, 1, "float64"),
+        (0.003, 1, "float64"),
         (0.004, 1, "float64"),
         (0.004, 2, "float64"),
         (_aligned(0.004), 1, "float64"),
         (0.005, 1, "float64"),
         (_aligned(0.005), 1, "float64"),
+        (0.002, 1, "float32"),
         (0.004, 1, "float32"),
-        (0.002, 2, "float32"),
     ]
     if quick:
         grid = [(0.004, 1, "float64"), (0.004, 1, "float32")]
@@ -226,9 +227,22 @@ def main(argv=None) -> int:
         print("\n[5] experiment A at paper scale: flexjax run_pso vs pyswarms + SciPy Radau",
               flush=True)
         flex = bench_pso.flexjax_experiment_a(iterations=2, chunk=2, full=False)
+        print(f"  flexjax ({flex['setting']}): {flex['per_iteration_s']:.3f} s/iteration",
+              flush=True)
+        flex_best = None
+        if not best["default"]:  # the same run at the fastest accurate setting
+            flex_best = bench_pso.flexjax_experiment_a(
+                iterations=2, chunk=2, full=False,
+                simulation={"dt": best["step_s"], "newton_iterations": best["newton"],
+                            "dtype": best["dtype"]})
+            print(f"  flexjax ({flex_best['setting']}): {flex_best['per_iteration_s']:.3f} "
+                  "s/iteration", flush=True)
         ps = bench_pso.pyswarms_experiment_a(radau_evals=1 if args.quick else 2)
         expa = {"flexjax": {k: v for k, v in flex.items() if k != "opt"}, "pyswarms": ps,
                 "speedup": ps["paper_scale_s"] / flex["paper_scale_s"]}
+        if flex_best is not None:
+            expa["flexjax_best"] = {k: v for k, v in flex_best.items() if k != "opt"}
+            expa["speedup_best"] = ps["paper_scale_s"] / flex_best["paper_scale_s"]
         print(f"  flexjax ({flex['setting']}): {flex['per_iteration_s']:.3f} s/iteration → "
               f"{flex['paper_scale_s']:.1f} s (extrapolated from {flex['measured_iterations']} "
               f"iterations; compile {flex['compile_time_s']:.1f} s excluded)", flush=True)
@@ -246,7 +260,7 @@ def main(argv=None) -> int:
     fx_header = ["flexjax setting", "err lane 0", "err lane 1", "meets 0.5%", "compile [s]",
                  "sims/s"]
     peer_header = ["implementation", "setting", "accuracy (max rel err, lanes 0/1)", "sims/s",
-                   "flexjax / peer"]
+                   "fastest flexjax ÷ this"]
     mj_acc = next(e for e in mj_sweep if abs(e["h_ms"] - mj_step * 1e3) < 1e-9)["errors"]
     peer_rows = [
         ["flexjax (fastest accurate)", best["setting"],
@@ -274,6 +288,14 @@ def main(argv=None) -> int:
              f"{ps['paper_scale_s']:.4g}", f"extrapolated from {ps['radau_evaluations_timed']} "
              "evaluations", f"{expa['speedup']:.3g}×"],
         ]
+        if "flexjax_best" in expa:
+            fb = expa["flexjax_best"]
+            expa_rows.insert(1, [
+                "flexjax CP-PSO (run_pso, fastest accurate setting)", fb["setting"],
+                f"{fb['paper_scale_s']:.4g}",
+                f"extrapolated from {fb['measured_iterations']} iterations",
+                f"{fl['paper_scale_s'] / fb['paper_scale_s']:.3g}× vs shipped"])
+            expa_rows[-1][-1] += f" ({expa['speedup_best']:.3g}× vs fastest accurate)"
         expa_header = ["optimiser", "simulation", "wall [s], 200 × 64", "how", "speedup"]
     print("\n" + common.text_table(mj_header, mj_rows))
     print("\n" + common.text_table(fx_header, fx_rows))
@@ -328,6 +350,15 @@ def main(argv=None) -> int:
             peer_value=expa["pyswarms"]["paper_scale_s"], ratio=expa["speedup"],
             notes="value, peer_value: paper-scale wall times, both extrapolated; ratio = "
                   "peer / flexjax", flexjax_setting=expa["flexjax"]["setting"], **extra))
+        if "flexjax_best" in expa:
+            records.append(common.record(
+                "expA_cpu_speedup_vs_pyswarms_radau_fastest_accurate_setting",
+                expa["flexjax_best"]["paper_scale_s"], "s",
+                peer="pyswarms GlobalBestPSO + SciPy Radau rtol 1e-8",
+                peer_value=expa["pyswarms"]["paper_scale_s"], ratio=expa["speedup_best"],
+                accuracy=acc_best, notes="paper_a with [simulation] set to the fastest accurate "
+                "setting of the sweep; both extrapolated",
+                flexjax_setting=expa["flexjax_best"]["setting"], **extra))
     common.update_results_json(records)
 
     md = [f"## CPU: flexjax against its peers (`bench_cpu_peers.py`"

@@ -298,11 +298,12 @@ def main(argv=None) -> int:
              "flexjax_setting": flex["setting"], "flexjax_how": label,
              "peer_how": f"extrapolated from {ps['radau_evaluations_timed']} Radau evaluations "
                          "and 200 free pyswarms iterations"}
+    suffix = "_setting_override" if overrides else ""
     records = [
-        common.record("expA_cpu_wall_s", flex["paper_scale_s"], "s", peer=None,
+        common.record("expA_cpu_wall_s" + suffix, flex["paper_scale_s"], "s", peer=None,
                       notes=f"flexjax CP-PSO, paper_a, 200 × 64, {label}; compile "
                             f"{flex['compile_time_s']:.1f} s excluded", **extra),
-        common.record("expA_cpu_speedup_vs_pyswarms_radau", flex["paper_scale_s"], "s",
+        common.record("expA_cpu_speedup_vs_pyswarms_radau" + suffix, flex["paper_scale_s"], "s",
                       peer="pyswarms GlobalBestPSO + SciPy Radau rtol 1e-8",
                       peer_value=ps["paper_scale_s"], ratio=ratio,
                       notes="value, peer_value: paper-scale wall times; ratio = peer / flexjax "
@@ -311,16 +312,18 @@ def main(argv=None) -> int:
     if evo and "error" not in evo:
         fe = evo["per_iteration_s"]
         records.append(common.record(
-            "expA_cpu_pso_overhead_vs_evosax", fe["flexjax CP-PSO (pso.run)"], "s/iteration",
+            "expA_cpu_pso_overhead_vs_evosax" + suffix, fe["flexjax CP-PSO (pso.run)"],
+            "s/iteration",
             peer="evosax PSO driving the same flexjax fitness", peer_value=fe["evosax PSO"],
             ratio=fe["evosax PSO"] / fe["flexjax CP-PSO (pso.run)"],
             notes=f"bare fitness {fe['fitness alone']:.3f} s per swarm evaluation", **extra))
     common.update_results_json(records)
 
+    shipped = "simulation overridden" if overrides else "as shipped"
     md = [f"## CPU: experiment A wall time (`bench_pso.py`{' --quick' if args.quick else ''})",
           "",
           "Paper scale: 200 iterations × 64 particles, T = 20 s, 40 decision variables. flexjax "
-          f"runs `run_pso` on `paper_a` ({flex['setting']}{', overridden' if overrides else ', as shipped'}); compilation "
+          f"runs `run_pso` on `paper_a` ({flex['setting']}; {shipped}); compilation "
           f"({flex['compile_time_s']:.1f} s) is excluded from the wall time. pyswarms' time is "
           "200 × 64 × the median SciPy Radau evaluation plus pyswarms' own per-iteration cost "
           "(measured over 200 iterations of a free objective). **Extrapolated** figures are "
@@ -344,7 +347,7 @@ def main(argv=None) -> int:
         md.append(f"evosax PSO not measured: {evo['error']}")
         md.append("")
     md.append(common.context_line(loads))
-    common.update_results_md("bench_pso", "\n".join(md))
+    common.update_results_md("bench_pso" + suffix, "\n".join(md))
     print(f"\n  updated {common.RESULTS_JSON} and {common.RESULTS_MD}")
     return 0
 

@@ -133,7 +133,7 @@ class SimulationConfig:
 
     dt: float = 0.002  # step h > 0, at most one waypoint interval T/(N+1)
     settle_s: float = 1.0  # window after T for peak residual torque / tip amplitude, >= 0
-    newton_iterations: int = 2  # simplified-Newton iterations per step, 1..10
+    newton_iterations: int = 1  # simplified-Newton iterations per step, 1..10
     dtype: str = "float64"  # "float32" | "float64"
 
 

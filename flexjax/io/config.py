@@ -201,12 +201,17 @@ class PlantConfig:
     (transmission error of the harmonic drive). Defaults are sized for ``single`` (K = 2000 Nm/rad,
     I = 2 kg m²: f_n = √(K/I)/2π = 5.03 Hz) on paper C's 0 → 40° move in 20 s: its peak speed
     (quintic) is 1.875 · 40°/20 s = 3.75°/s = 0.0654 rad/s, and 5.03 / 0.0654 ≈ 77 cycles/rad
-    puts the excitation at resonance there. Placeholders, to be tuned with the online loop.
+    puts the excitation at resonance there. The amplitude K·ε = 0.2 Nm (ε ≈ 0.006°) makes the
+    unmodified move fire the criterion at ≈ 8.3 s and grow to ≈ 6 Nm of torque error while the
+    drive's static position error stays below the 0.01° arrival tolerance (flexjax.online.plant).
     """
 
-    excitation_amplitude_Nm: float = 0.3  # >= 0
-    excitation_cycles_per_rad: float = 77.0  # > 0
+    excitation_amplitude_Nm: float = 0.2  # K·ε [Nm] >= 0
+    excitation_cycles_per_rad: float = 77.0  # ν [1/rad] > 0
     noise_std_Nm: float = 0.05  # torque sensor noise (standard deviation) >= 0
+    damping_ratio: float = 0.01  # ζ of each joint's mode when robot.damping is unset, 0 <= ζ < 1
+    excitation_joints: tuple[int, ...] | None = None  # 1-based joints excited; None: all
+    seed: int = 0  # sensor-noise PRNG seed >= 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -758,7 +763,24 @@ def _parse_plant(t: dict[str, Any]) -> PlantConfig:
             t, p, "excitation_cycles_per_rad", d.excitation_cycles_per_rad, gt=0.0
         ),
         noise_std_Nm=_number(t, p, "noise_std_Nm", d.noise_std_Nm, ge=0.0),
+        damping_ratio=_number(t, p, "damping_ratio", d.damping_ratio, ge=0.0, lt=1.0),
+        excitation_joints=_plant_joints(t.get("excitation_joints")),
+        seed=_integer(t, p, "seed", d.seed, ge=0),
     )
+
+
+def _plant_joints(value: Any) -> tuple[int, ...] | None:
+    if value is None:
+        return None
+    field = "plant.excitation_joints"
+    if not isinstance(value, list) or not value:
+        raise ConfigError(field, "must be a non-empty list of 1-based joint indices")
+    out = []
+    for v in value:
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(field, f"joint indices are integers >= 1, got {_describe(v)}")
+        out.append(v)
+    return tuple(out)
 
 
 def _parse_batch(t: dict[str, Any], task: TaskConfig, n: int) -> BatchConfig:

@@ -109,7 +109,11 @@ def metrics_dict(m: rollout.Metrics) -> dict[str, Any]:
         "ok": ok,
     }
     if not ok:
-        out["error"] = "numerical failure: non-finite result (Newton divergence or NaN)"
+        finite = all(math.isfinite(float(x)) for x in m[:5])
+        out["error"] = (
+            "numerical failure: the Newton iteration diverged (force residual "
+            f"{float(m.newton_residual):.3g} Nm above the tolerance)" if finite else
+            "numerical failure: non-finite result (Newton divergence or NaN)")
         for k in list(out):
             if isinstance(out[k], float) and not math.isfinite(out[k]):
                 out[k] = None

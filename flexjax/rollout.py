@@ -137,6 +137,16 @@ def _basis(kind: str, times: np.ndarray, duration: float, n_waypoints: int) -> t
 _static_deflection = jax.jit(static_deflection, static_argnames="iterations")
 
 
+#: A step whose Newton force residual exceeds this fraction of max(K)·1 rad counts as diverged.
+NEWTON_TOLERANCE_REL = 1e-3
+
+
+def newton_tolerance(problem: Problem) -> jax.Array:
+    """Largest acceptable Newton force residual [Nm] (a divergence detector, not an accuracy
+    target: converged steps sit orders of magnitude below it)."""
+    return NEWTON_TOLERANCE_REL * jnp.max(problem.stiffness)
+
+
 class Metrics(NamedTuple):
     """What a simulated trajectory leaves behind. Scalars (or batched leading axes)."""
 
@@ -144,8 +154,10 @@ class Metrics(NamedTuple):
     residual_vibration_energy: jax.Array  # E_vib at T [J], DESIGN §5
     peak_residual_torque: jax.Array  # max_t∈[T, T+settle], j |K_j (δ_j − δ*_j)| [Nm]
     tip_amplitude: jax.Array  # max_t∈[T, T+settle] |p_tip(q) − p_tip(q*)| [m]
-    newton_residual: jax.Array  # max over steps of the last Newton force residual [Nm]
-    ok: jax.Array  # bool: every quantity finite
+    newton_residual: jax.Array  # max over steps of the force residual before the last Newton
+    #   correction [Nm]: an upper bound on the residual left (with one iteration it is that of
+    #   the predictor)
+    ok: jax.Array  # bool: every quantity finite and Newton converged (residual ≤ tolerance)
 
 
 class Rollout(NamedTuple):
@@ -227,7 +239,8 @@ def simulate(problem: Problem, increments: jax.Array, record: bool = False, tip:
     v_d = elastic_energy(k, d_T)
     e_vib = vibration_energy(problem.dynamics, k, target, d_T, v_T, problem.target_deflection)
     values = (v_d, e_vib, torque_max, tip_max, newton_residual)
-    ok = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]))
+    finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]))
+    ok = finite & (newton_residual <= newton_tolerance(problem))
     metrics = Metrics(v_d, e_vib, torque_max, tip_max, newton_residual, ok)
     if not record:
         return metrics

@@ -66,6 +66,7 @@ class MonitorParams(NamedTuple):
     dt_limit: jax.Array  # () or (c,), s: Delta t_limit, largest gap between occurrences
     k_limit: jax.Array  # () or (c,), int32: occurrences of rising amplitude that fire
     weights: jax.Array  # (n,), 1: joint weights w_j of the "norm" mode (unused by "any")
+    rearm_ratio: jax.Array  # () or (c,), 1: a new crest needs a fall below rearm_ratio tau_limit
 
 
 class MonitorState(NamedTuple):
@@ -77,18 +78,29 @@ class MonitorState(NamedTuple):
     mag_prev2: jax.Array  # (c,), Nm: smoothed magnitude two steps ago
     mag_prev1: jax.Array  # (c,), Nm: smoothed magnitude one step ago (the peak candidate)
     time_prev1: jax.Array  # (), s: sample time of the candidate
-    count: jax.Array  # (c,), int32: length of the current run of rising occurrences
-    last_amp: jax.Array  # (c,), Nm: amplitude of the run's last occurrence
-    last_time: jax.Array  # (c,), s: time of the run's last occurrence
+    armed: jax.Array  # (c,), bool: fell below rearm_ratio tau_limit since the last occurrence
+    count: jax.Array  # (c,), int32: run length up to and including the latest crest
+    last_amp: jax.Array  # (c,), Nm: the latest crest's amplitude (its highest maximum so far)
+    last_time: jax.Array  # (c,), s: time of that maximum
+    prev_count: jax.Array  # (c,), int32: run length up to the crest before (0: none)
+    prev_amp: jax.Array  # (c,), Nm: the crest before's amplitude
+    prev_time: jax.Array  # (c,), s: its time
     fired: jax.Array  # (c,), bool: latched per-channel result of Algorithm 1
     fire_time: jax.Array  # (c,), s: time of the peak that fired the channel (inf if none)
 
 
-def monitor_params(n_joints: int, tau_limit=1.0, dt_limit=1.0, k_limit=5, weights=None):
+def monitor_params(
+    n_joints: int, tau_limit=1.0, dt_limit=1.0, k_limit=5, weights=None, rearm_ratio=0.5
+):
     """Builds :class:`MonitorParams`; defaults are the paper's (1 Nm, 1 s, 5), unit weights.
 
+    ``rearm_ratio`` (rho, default 0.5) sets the hysteresis that separates crests (module
+    docstring): after an occurrence, the next one must be preceded by a smoothed magnitude below
+    ``rearm_ratio * tau_limit``. 0 < rho <= 1.
+
     Raises:
-        ValueError: at construction, for a non-positive limit or weights of the wrong shape.
+        ValueError: at construction, for a non-positive limit, a rearm_ratio outside (0, 1] or
+            weights of the wrong shape.
     """
     dtype = jnp.result_type(float)
     if weights is None:
@@ -99,11 +111,16 @@ def monitor_params(n_joints: int, tau_limit=1.0, dt_limit=1.0, k_limit=5, weight
     for name, value in (("tau_limit", tau_limit), ("dt_limit", dt_limit), ("k_limit", k_limit)):
         if not isinstance(value, jax.core.Tracer) and not bool(jnp.all(jnp.asarray(value) > 0)):
             raise ValueError(f"{name}: must be > 0, got {value}")
+    if not isinstance(rearm_ratio, jax.core.Tracer):
+        ratio = jnp.asarray(rearm_ratio)
+        if not bool(jnp.all((ratio > 0) & (ratio <= 1))):
+            raise ValueError(f"rearm_ratio: must be in (0, 1], got {rearm_ratio}")
     return MonitorParams(
         tau_limit=jnp.asarray(tau_limit, dtype),
         dt_limit=jnp.asarray(dt_limit, dtype),
         k_limit=jnp.asarray(k_limit, jnp.int32),
         weights=weights,
+        rearm_ratio=jnp.asarray(rearm_ratio, dtype),
     )
 
 
@@ -135,9 +152,13 @@ def monitor_init(n_joints: int, *, mode: str = "any", smooth_samples: int = 3, d
         mag_prev2=zeros_c,
         mag_prev1=zeros_c,
         time_prev1=jnp.zeros((), dtype),
+        armed=jnp.ones((c,), bool),
         count=jnp.zeros((c,), jnp.int32),
         last_amp=zeros_c,
         last_time=-inf_c,
+        prev_count=jnp.zeros((c,), jnp.int32),
+        prev_amp=zeros_c,
+        prev_time=-inf_c,
         fired=jnp.zeros((c,), bool),
         fire_time=inf_c,
     )
@@ -146,13 +167,19 @@ def monitor_init(n_joints: int, *, mode: str = "any", smooth_samples: int = 3, d
 def monitor_reset(state: MonitorState) -> MonitorState:
     """Restarts the criterion (after a switch to a DKA trajectory), so it can fire again.
 
-    The signal history (moving-average window, peak candidate) is kept: those are
-    measurements, and keeping them means no samples are blind after the reset.
+    The signal history (moving-average window, peak candidate, ``armed``) is kept: those are
+    measurements, and keeping them means no samples are blind after the reset. The run is
+    cleared, and the crest in progress (the one that fired, when the loop resets at a fire) is
+    closed: ``last_amp = +inf`` stops its later maxima from replacing it, so the new run starts
+    at the next crest, as it would without noise.
     """
     return state._replace(
         count=jnp.zeros_like(state.count),
-        last_amp=jnp.zeros_like(state.last_amp),
+        last_amp=jnp.full_like(state.last_amp, jnp.inf),
         last_time=jnp.full_like(state.last_time, -jnp.inf),
+        prev_count=jnp.zeros_like(state.prev_count),
+        prev_amp=jnp.zeros_like(state.prev_amp),
+        prev_time=jnp.full_like(state.prev_time, -jnp.inf),
         fired=jnp.zeros_like(state.fired),
         fire_time=jnp.full_like(state.fire_time, jnp.inf),
     )
@@ -193,21 +220,27 @@ def monitor_step(params: MonitorParams, state: MonitorState, t, tau_err, *, mode
     else:
         mag = jnp.sqrt(jnp.sum(params.weights * smoothed**2))[None]
 
-    # The candidate (one step ago) is a peak if it rose from two steps ago and the current
-    # value does not exceed it (>= so a two-sample plateau counts once, at its start).
+    # The candidate (one step ago) is a local maximum if it rose from two steps ago and the
+    # current value does not exceed it (>= so a two-sample plateau counts once, at its start).
     candidate, peak_time = state.mag_prev1, state.time_prev1
     warm = n_seen >= w + 2  # all three magnitudes come from full windows
     occurrence = (
         warm & (candidate > state.mag_prev2) & (candidate >= mag) & (candidate > params.tau_limit)
     )
     live = occurrence & ~state.fired
-    rising = (
-        (state.count > 0)
-        & (candidate > state.last_amp)
-        & (peak_time - state.last_time < params.dt_limit)
-    )
-    run = jnp.where(rising, state.count + 1, 1)
-    fires = live & (run >= params.k_limit)
+    # One occurrence per crest: an armed maximum opens a new crest (the latest one becomes the
+    # crest before); an unarmed one is on the latest crest and replaces it if higher.
+    new_crest = live & state.armed
+    higher = live & ~state.armed & (candidate > state.last_amp)
+    update = new_crest | higher
+    base_count = jnp.where(new_crest, state.count, state.prev_count)
+    base_amp = jnp.where(new_crest, state.last_amp, state.prev_amp)
+    base_time = jnp.where(new_crest, state.last_time, state.prev_time)
+    rising = (base_count > 0) & (candidate > base_amp) & (peak_time - base_time < params.dt_limit)
+    run = jnp.where(rising, base_count + 1, 1)
+    fires = update & (run >= params.k_limit)
+    # Re-arm on the newest magnitude (it comes after the candidate).
+    armed = (state.armed & ~occurrence) | (mag < params.rearm_ratio * params.tau_limit)
     state = MonitorState(
         tau_window=tau_window,
         time_window=time_window,
@@ -215,9 +248,13 @@ def monitor_step(params: MonitorParams, state: MonitorState, t, tau_err, *, mode
         mag_prev2=state.mag_prev1,
         mag_prev1=mag,
         time_prev1=time_window[(w - 1) // 2],
-        count=jnp.where(live, run, state.count),
-        last_amp=jnp.where(live, candidate, state.last_amp),
-        last_time=jnp.where(live, peak_time, state.last_time),
+        armed=armed,
+        count=jnp.where(update, run, state.count),
+        last_amp=jnp.where(update, candidate, state.last_amp),
+        last_time=jnp.where(update, peak_time, state.last_time),
+        prev_count=jnp.where(new_crest, state.count, state.prev_count),
+        prev_amp=jnp.where(new_crest, state.last_amp, state.prev_amp),
+        prev_time=jnp.where(new_crest, state.last_time, state.prev_time),
         fired=state.fired | fires,
         fire_time=jnp.where(fires, peak_time, state.fire_time),
     )

@@ -1,0 +1,46 @@
+"""Numerical failure is reported as a value and a message, never silently as a number."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import flexjax as fj
+from flexjax.cli import main
+
+A = np.deg2rad([-48.2, -20.4, 42.8, 66.9])
+B = np.deg2rad([-40.7, -33.1, 70.1, 62.5])
+
+
+def test_newton_divergence_flags_metrics_not_ok():
+    """A step far too large for the joint modes: the Newton residual exceeds the tolerance."""
+    robot = fj.load_robot("lbr4")
+    p = fj.make_problem(robot, fj.initial_waypoints(A, B, 4), 0.5, dt=0.05, settle=0.1,
+                        newton_iterations=1)
+    m = jax.jit(fj.simulate)(p, jnp.zeros((4, 4)))
+    assert not bool(m.ok)
+    assert float(m.newton_residual) > float(fj.rollout.newton_tolerance(p))
+
+
+def test_converged_run_is_ok_with_residual_far_below_tolerance():
+    robot = fj.load_robot("lbr4")
+    p = fj.make_problem(robot, fj.initial_waypoints(A, B, 4), 0.5, dt=0.005, settle=0.1,
+                        newton_iterations=2)
+    m = jax.jit(fj.simulate)(p, jnp.zeros((4, 4)))
+    assert bool(m.ok)
+    assert float(m.newton_residual) < 1e-2 * float(fj.rollout.newton_tolerance(p))
+
+
+def test_divergence_reported_as_failure_in_result_json(tmp_path, capsys):
+    """The CLI publishes the failed run with null energies and an error message, exit 1."""
+    out = tmp_path / "sim"
+    code = main(["simulate", "quick_a", "--out", str(out), "--no-figures",
+                 "--set", "simulation.dt=0.05", "--set", "task.duration_s=0.5",
+                 "--set", "simulation.settle_s=0.1"])
+    r = json.loads((out / "result.json").read_text())
+    assert code == 1
+    assert r["ok"] is False and "Newton" in r["error"]
+    assert "warning" in capsys.readouterr().err

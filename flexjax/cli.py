@@ -121,6 +121,14 @@ def _dispatch(args) -> int:
         r = experiments.run_optimize(cfg, out, seed=args.seed, resume=args.resume,
                                      progress=not args.quiet, figures=not args.no_figures,
                                      seeds=seeds)
+        if "tasks" in r:
+            for t in r["tasks"]:
+                print(f"task {t['task']:3d}: E_vib {_fmt(t['initial']['residual_vibration_energy_J'])}"
+                      f" -> {_fmt(t['optimized']['residual_vibration_energy_J'])} J, constraints "
+                      f"satisfied: {t['constraints_satisfied']}")
+            print(f"flexjax: {r['n_tasks']} tasks in one batch, {r['evaluations']} simulations in "
+                  f"{r['wall_time_s']:.1f} s -> {out}/result.json")
+            return 0 if all(t["optimized"]["ok"] for t in r["tasks"]) else 1
         _summary_optimize(r, out)
         return 0 if r["trajectories"]["optimized"]["ok"] else 1
     if cmd == "online":

@@ -209,6 +209,7 @@ class Optimisation:
     problem: rollout.Problem
     params: pso.PSOParams
     fitness: Any  # (S, D) -> (S,)
+    fitness_of: Any  # (problem, (S, D)) -> (S,): the same for another task of equal shapes
     margins: Any  # (..., N, n) increments -> (..., m) constraint margins (≥ 0 satisfied)
     n_increment_constraints: int
 
@@ -267,12 +268,15 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
 
     energy_field = o.objective  # a Metrics field name
 
-    def fitness(x):
+    def fitness_of(prob, x):
         inc = x.reshape(x.shape[0], N, n)
-        m = jax.vmap(lambda x: rollout.simulate(problem, x, tip=False))(inc)
+        m = jax.vmap(lambda x: rollout.simulate(prob, x, tip=False))(inc)
         f = getattr(m, energy_field)
         total = f + penalty(margins(inc))
         return jnp.where(m.ok, total, jnp.inf)
+
+    def fitness(x):
+        return fitness_of(problem, x)
 
     half = math.radians(o.search_deg)
     vmax = math.radians(o.velocity_clamp_deg)
@@ -281,7 +285,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
         -half * np.ones(D), half * np.ones(D), vmax * np.ones(D), c1=o.c1, c2=o.c2, dtype=dtype
     )
     return Optimisation(
-        setup, problem, params, fitness, margins,
+        setup, problem, params, fitness, fitness_of, margins,
         N * len(joint_idx) if max_inc is not None else 0,
     )
 
@@ -308,13 +312,16 @@ class _Progress:
 
 
 def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
-            resume: bool = False, progress: bool = True, stop_after: int | None = None) -> dict:
+            resume: bool = False, progress: bool = True, stop_after: int | None = None,
+            problems: rollout.Problem | None = None) -> dict:
     """Runs CP-PSO for every seed at once (a leading batch axis), in chunks of
     ``optimizer.chunk`` iterations, checkpointing every ``checkpoint.every`` iterations.
 
     Args:
       seeds: sequence of B PRNG seeds; the swarms are independent, evaluated in one batch.
       stop_after: end early after that many iterations (for tests of resumption).
+      problems: optional stacked problems (leading axis B, one per seed entry): a batch of tasks
+        of equal shapes, each swarm optimising its own task.
 
     Returns a dict with the final batched ``state`` (leading axis B), ``history`` (B, 1 + iters)
     best fitness per iteration (initial swarm first), ``evaluations`` (total), ``wall_time_s``,
@@ -330,9 +337,16 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
 
     t0 = time.perf_counter()
     keys = jnp.stack([jax.random.PRNGKey(sd) for sd in seeds])
-    init_j = jax.jit(jax.vmap(lambda key: pso.init(key, opt.params, opt.fitness, S,
-                                                   include=include)))
-    state_shape = jax.eval_shape(init_j, keys)
+    task_axis = None if problems is None else 0
+    probs = opt.problem if problems is None else problems
+
+    def fit(prob):
+        return lambda x: opt.fitness_of(prob, x)
+
+    init_j = jax.jit(jax.vmap(
+        lambda key, prob: pso.init(key, opt.params, fit(prob), S, include=include),
+        in_axes=(0, task_axis)))
+    state_shape = jax.eval_shape(init_j, keys, probs)
     compiled: dict[int, Any] = {}
     compile_time = 0.0
 
@@ -340,8 +354,9 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
         nonlocal compile_time
         if n not in compiled:
             c0 = time.perf_counter()
-            fn = jax.jit(jax.vmap(lambda st: pso.run(opt.params, st, opt.fitness, n)))
-            compiled[n] = fn.lower(state_shape).compile()
+            fn = jax.jit(jax.vmap(lambda st, prob: pso.run(opt.params, st, fit(prob), n),
+                                  in_axes=(0, task_axis)))
+            compiled[n] = fn.lower(state_shape, probs).compile()
             compile_time += time.perf_counter() - c0
         return compiled[n]
 
@@ -360,9 +375,9 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             history = [list(h) for h in meta["history"]]
     if state is None:
         c0 = time.perf_counter()
-        init_c = init_j.lower(keys).compile()
+        init_c = init_j.lower(keys, probs).compile()
         compile_time += time.perf_counter() - c0
-        state = init_c(keys)
+        state = init_c(keys, probs)
         history = [[float(f)] for f in np.asarray(state.global_best_fitness)]
     done = int(np.asarray(state.iteration)[0])
     resumed_from = done
@@ -375,7 +390,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             n = min(chunk, o.iterations - done)
             fn = runner(n)
             t_chunk = time.perf_counter()
-            state, hist = fn(state)
+            state, hist = fn(state, probs)
             hist = np.asarray(hist)  # (B, n); blocks until the chunk is done
             dt = time.perf_counter() - t_chunk
             for b in range(len(seeds)):
@@ -431,6 +446,8 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
     if seed is not None:
         cfg = cfgmod.with_overrides(cfg, {"optimizer.seed": seed})
     seeds = [cfg.optimizer.seed] if seeds is None else list(seeds)
+    if cfg.batch.tasks:
+        return run_optimize_tasks(cfg, out_dir, progress=progress)
     setup = make_setup(cfg)
     opt = make_optimisation(setup)
     ckdir = os.path.join(os.path.abspath(out_dir), "checkpoints")
@@ -445,6 +462,73 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
         if run["iterations_done"] < cfg.optimizer.iterations:
             raise _Stopped()
         result = evaluate_and_write(out, opt, run, figures)
+    return result
+
+
+def stack_problems(problems: list[rollout.Problem]) -> rollout.Problem:
+    """One pytree with a leading task axis; the tasks must share every static size."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *problems)
+
+
+def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) -> dict:
+    """Every task of ``[task]`` + ``[[batch.tasks]]`` optimised in one batched call.
+
+    Each task gets its own swarm (seeded with ``optimizer.seed``) and is simulated in the same
+    vmapped fitness call as the others; ``result.json`` holds one entry per task.
+    """
+    tasks = cfg.tasks()
+    setups = [make_setup(cfg, t) for t in tasks]
+    problems = [make_problem(s) for s in setups]
+    shapes = {(p.n_steps, p.n_settle, p.step, p.basis_pos.shape) for p in problems}
+    if len(shapes) != 1:
+        raise ConfigError("batch.tasks", "all tasks of one batch need the same duration_s")
+    opt = make_optimisation(setups[0], problems[0])
+    stacked = stack_problems(problems)
+    seeds = [cfg.optimizer.seed] * len(tasks)
+    with res.output_dir(out_dir) as out:
+        run = run_pso(opt, seeds, None, False, progress, problems=stacked)
+        state = run["state"]
+        shape = (opt.problem.n_waypoints, opt.problem.n_joints)
+        best = np.asarray(state.global_best_position, dtype=np.float64).reshape(-1, *shape)
+        sim = jax.jit(jax.vmap(lambda p, x: rollout.simulate(p, x)))
+        zero = jnp.zeros((len(tasks),) + shape, setups[0].dtype)
+        m_init = jax.device_get(sim(stacked, zero))
+        m_opt = jax.device_get(sim(stacked, jnp.asarray(best, setups[0].dtype)))
+        rows = []
+        for i, task in enumerate(tasks):
+            pick = lambda m: jax.tree_util.tree_map(lambda a: a[i], m)  # noqa: E731
+            ini, fin = metrics_dict(pick(m_init)), metrics_dict(pick(m_opt))
+            rows.append({
+                "task": i,
+                "start_deg": list(task.start_deg),
+                "target_deg": list(task.target_deg),
+                "duration_s": task.duration_s,
+                "initial": ini,
+                "optimized": fin,
+                "vibration_energy_ratio": (
+                    fin["residual_vibration_energy_J"] / ini["residual_vibration_energy_J"]
+                    if ini["residual_vibration_energy_J"] else None),
+                "waypoint_increments_deg": np.degrees(best[i]),
+                "fitness": float(np.asarray(state.global_best_fitness)[i]),
+                "fitness_history": run["history"][i],
+                **constraint_report(opt, best[i]),
+            })
+        result = {
+            "command": "optimize",
+            "tasks": rows,
+            "n_tasks": len(tasks),
+            "all_constraints_satisfied": all(r["constraints_satisfied"] for r in rows),
+            "evaluations": run["evaluations"],
+            "wall_time_s": run["wall_time_s"],
+            "compile_time_s": run["compile_time_s"],
+            "dt_s": opt.problem.step,
+            "joint_names": list(setups[0].robot.joint_names),
+            "versions": res.versions(),
+            "config": cfgmod.config_to_dict(cfg),
+        }
+        r0 = recorded_run(problems[0], best[0])[1]
+        _write_common(out, setups[0], problems[0], "spline", best[0], r0)
+        res.write_json(out.path("result.json"), result)
     return result
 
 

@@ -290,13 +290,16 @@ jax.tree_util.register_pytree_node(
 def _mjx_terms(mx, q, qd):
     from mujoco.mjx._src import smooth, support
 
-    d = _mjx_make_data(mx, q.dtype).replace(qpos=q, qvel=qd)
-    d = smooth.kinematics(mx, d)
-    d = smooth.com_pos(mx, d)
-    d = smooth.crb(mx, d)
-    d = smooth.com_vel(mx, d)
-    d = smooth.rne(mx, d)
-    return support.full_m(mx, d), d.qfrc_bias
+    # MJX relies on implicit rank promotion internally; allow it here even where the caller
+    # (e.g. the test suite) has made it an error.
+    with jax.numpy_rank_promotion("allow"):
+        d = _mjx_make_data(mx, q.dtype).replace(qpos=q, qvel=qd)
+        d = smooth.kinematics(mx, d)
+        d = smooth.com_pos(mx, d)
+        d = smooth.crb(mx, d)
+        d = smooth.com_vel(mx, d)
+        d = smooth.rne(mx, d)
+        return support.full_m(mx, d), d.qfrc_bias
 
 
 def _mjx_make_data(mx, dtype):

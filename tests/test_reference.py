@@ -414,9 +414,10 @@ def test_gauss_legendre_order(lbr4):
 
     Error: energy norm √(ΔδᵀKΔδ + Δδ̇ᵀM(B)Δδ̇) of the state at T against the same integrator at
     h = T/5632 (256× more accurate than the finest h tested). 4 Newton iterations, so that the
-    simplified-Newton error does not pollute the slope (with 2 it changes the finest error by
-    ~25%; 3 and 4 agree to 4 digits). Every step ends on a spline knot: the spline's θ''' jumps
-    at the knots, and a knot inside a step reduces the global order to 2.
+    simplified-Newton error cannot pollute the slope (measured: slope 3.988 with 4 and with 3,
+    whose errors agree to 4 digits; with 2 the errors move by up to 2.5%). Every step ends on a
+    spline knot: the spline's θ''' jumps at the knots, and a knot inside a step reduces the
+    global order to 2 (measured local slopes 3.7, 1.7, 2.8 with the same step counts off-knot).
     """
     w = fast_a_waypoints()
     final_state = _gl2_final_state(lbr4, w, _ORDER_DURATION, _ORDER_NEWTON)
@@ -535,9 +536,9 @@ def test_energy_drift_fast_a(fast_run):
 def test_energy_drift_brisk_move(lbr4):
     """A brisk move (fast_a in 0.5 s, E ≈ 0.04 J) keeps its energy to 1e-6 over 20 s, 3 Newton.
 
-    With the default 2 simplified-Newton iterations the drift is ~1.3e-4 (Newton residual
-    ~0.03 Nm): the stage equations are not solved well enough for the method's symmetry to hold.
-    3 iterations give ~3e-8, 4 the same.
+    With the default 2 simplified-Newton iterations the drift is 2.5e-6 (Newton residual
+    5e-3 Nm; 1.3e-4 before the second-order predictor): the stage equations are not solved well
+    enough for the method's symmetry to hold. 3 iterations give 2.7e-8, 4 the same.
     """
     problem = rollout.make_problem(
         lbr4, fast_a_waypoints(), _ORDER_DURATION, dt=0.002, settle=20.0, newton_iterations=3
@@ -595,13 +596,18 @@ def test_gradient_matches_finite_differences(coarse_fast_a):
         assert abs(fd - analytic) < _GRADIENT_TOLERANCE * abs(analytic), (d, fd, analytic)
 
 
-_RESIDUAL_ATOL = 1e-10  # [Nm] Newton residual: a difference of ~100 Nm forces, 1e-12 of them
+# Absolute floors for the two metrics that are small differences of large numbers.
+_ABSOLUTE_FLOOR = {
+    "newton_residual": 1e-10,  # [Nm] a difference of ~100 Nm forces: 1e-12 of them
+    "tip_amplitude": 1e-15,  # [m] a difference of ~1 m tip positions: a few ulp
+}
 
 
 def _assert_same_metrics(a, b, i=None):
     """Every Metrics field of a equals b's (row i of a if given) to 1e-12 relative.
 
-    The Newton residual is a difference of O(100 Nm) forces, so it is compared absolutely.
+    The Newton residual and the tip amplitude are small differences of large numbers, so their
+    last bits differ between batched and single kernels; they get an absolute floor.
     """
     for name in rollout.Metrics._fields:
         x = np.asarray(getattr(a, name))
@@ -609,10 +615,9 @@ def _assert_same_metrics(a, b, i=None):
         y = np.asarray(getattr(b, name))
         if name == "ok":
             assert bool(x) and bool(y), (name, i)
-        elif name == "newton_residual":
-            assert abs(float(x) - float(y)) <= _RESIDUAL_ATOL, (name, i, x, y)
-        else:
-            assert abs(float(x) - float(y)) <= _BATCH_TOLERANCE * abs(float(y)), (name, i, x, y)
+            continue
+        tolerance = max(_BATCH_TOLERANCE * abs(float(y)), _ABSOLUTE_FLOOR.get(name, 0.0))
+        assert abs(float(x) - float(y)) <= tolerance, (name, i, x, y)
 
 
 def test_eager_jit_vmap_agree(coarse_fast_a):

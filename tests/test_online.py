@@ -302,7 +302,12 @@ def test_iiwa_seven_joints_planted_excitation(mode):
     f_n = plant_mod.nominal_frequency(robot, robot.stiffness, start)
     nu = plant_mod.resonant_cycles_per_rad(f_n, 1.875 * np.abs(target - start) / 3.0)
     amplitude = np.zeros(7)
-    amplitude[3] = 0.5
+    # 1 Nm: at 0.5 Nm the crests of the resulting vibration (largest on joint 2) rose by only
+    # ~0.05 Nm (2.10 -> 2.15 Nm), so with 0.05 Nm sensor noise whether "any" mode fired depended
+    # on the noise seed (seed 0: never, once noise maxima on one crest stopped counting as
+    # separate occurrences; before, it fired at 0.82 s on five of them). At 1 Nm both modes fire
+    # for noise seeds 0-9.
+    amplitude[3] = 1.0
     p = plant_mod.plant_params(robot.stiffness,
                                plant_mod.damping_for_ratio(robot, robot.stiffness, start, 0.01),
                                amplitude, nu, 0.05)

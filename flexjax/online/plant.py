@@ -49,7 +49,7 @@ f_n = √(K/J)/2π = 5.033 Hz; quintic 0 → 40° in T = 20 s, peak speed 1.875 
   of the experiment cannot absorb; and at 0.9 Nm the DKA's catch-up acceleration, which must
   again run near the initial peak speed, fires twice more and the arm does not settle by T + 2 s.
 * ζ = 1 % of critical damping (D = 2 ζ √(K J) = 1.26 Nm s/rad), the top of the usual 0.2-1 %
-  for harmonic drives with torque sensors: the vibration left at the switch (peaks of 1.6 Nm)
+  for harmonic drives with torque sensors: the vibration left at the switch (peaks of about 2.0 Nm)
   decays with time constant 1/(ζ ω_n) = 3.2 s, to within the 0.01° band before T (0.5 %:
   6.3 s, and the link is still up to 0.011° off at T + 2 s).
 * σ = 0.05 Nm sensor noise: 5 % of τ_elimit, so noise alone never fires the monitor.

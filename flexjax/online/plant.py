@@ -42,7 +42,7 @@ f_n = √(K/J)/2π = 5.033 Hz; quintic 0 → 40° in T = 20 s, peak speed 1.875 
   resonance at the initial trajectory's peak speed (t = T/2), approaching it from below.
 * K ε = 0.2 Nm (ε = 1.0e-4 rad = 0.0057°). The torque error's quasi-steady amplitude is
   K ε r²/(1 − r²): it crosses τ_elimit = 1 Nm where r = 0.91 and Algorithm 1 (1 Nm, 1 s, 5
-  rising peaks) fires at 8.2-8.4 s (noise seeds 0-5; paper: 6.1 s), and the unmodified error
+  rising crests) fires at 8.47-8.58 s (noise seeds 0-49; paper: 6.1 s), and the unmodified error
   grows to 5.9 Nm near 11.7 s (paper: "obvious vibration" above 2 Nm). Why not 6.1 s: there
   r = 0.72, which needs K ε ≈ 0.9 Nm, i.e. ε = 0.026°; but ε is also the drive's static position
   error at the target (ε sin(2π ν θ_B), |sin| = 0.999 for 40°), which the 0.01° arrival tolerance

@@ -175,7 +175,7 @@ def waypoints(problem: Problem, increments: jax.Array) -> jax.Array:
     return traj.waypoints_from_increments(problem.base_waypoints, increments)
 
 
-def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool):
+def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool, remat: bool = False):
     """One scan over the motion and the settle window (the basis rows after T hold the target).
 
     Carries the state at T (for the energies) and the running peaks over the settle window.
@@ -218,22 +218,31 @@ def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool):
 
     n_total = problem.basis_pos.shape[0]
     rows = (jnp.arange(n_total), problem.basis_pos, problem.basis_vel, problem.basis_acc)
+    if remat:
+        # Reverse mode keeps only each step's carry and recomputes the step's internals: the
+        # backward pass then needs O(steps × state) memory instead of O(steps × intermediates).
+        body = jax.checkpoint(body)
     return jax.lax.scan(body, (state0, state0, zero, zero, zero), rows)
 
 
-def simulate(problem: Problem, increments: jax.Array, record: bool = False, tip: bool = True):
+def simulate(problem: Problem, increments: jax.Array, record: bool = False, tip: bool = True,
+             remat: bool = False):
     """Simulates the trajectory with waypoint increments (N, n) [rad] from rest at the start.
 
     Args:
       record: also return the time series (static).
       tip: compute the tip amplitude (static; the optimiser's fitness does not need it).
+      remat: rematerialise each step in reverse mode (static): bounded memory for ``jax.grad``
+        through long horizons at the cost of one more forward evaluation per step.
 
     Returns:
       ``Metrics`` (and a ``Rollout`` when ``record``).
     """
     w = waypoints(problem, increments)
     target = w[-1]
-    (_, state_T, torque_max, tip_max, newton_residual), rec = _scan(problem, w, record, tip)
+    (_, state_T, torque_max, tip_max, newton_residual), rec = _scan(
+        problem, w, record, tip, remat
+    )
     d_T, v_T = state_T.deflection, state_T.deflection_rate
     k = problem.stiffness
     v_d = elastic_energy(k, d_T)

@@ -44,3 +44,18 @@ def test_divergence_reported_as_failure_in_result_json(tmp_path, capsys):
     assert code == 1
     assert r["ok"] is False and "Newton" in r["error"]
     assert "warning" in capsys.readouterr().err
+
+
+def test_rematerialised_gradient_equals_plain_gradient():
+    """remat=True recomputes each step in reverse mode: the same gradient, bounded memory."""
+    robot = fj.load_robot("lbr4")
+    p = fj.make_problem(robot, fj.initial_waypoints(A, B, 3), 0.5, dt=0.01, settle=0.1,
+                        newton_iterations=1)
+    x = jnp.asarray(np.random.default_rng(1).uniform(-0.01, 0.01, (3, 4)))
+
+    def energy(inc, remat):
+        return fj.simulate(p, inc, tip=False, remat=remat).residual_vibration_energy
+
+    g_plain = jax.jit(jax.grad(lambda i: energy(i, False)))(x)
+    g_remat = jax.jit(jax.grad(lambda i: energy(i, True)))(x)
+    np.testing.assert_allclose(g_remat, g_plain, rtol=1e-10, atol=1e-16)

@@ -26,6 +26,9 @@ SHIPPED = (
     "paper_b_case3",
     "paper_b_case4",
     "paper_c",
+    "batch_a",
+    "hybrid_a",
+    "robust_a",
 )
 
 

@@ -14,7 +14,9 @@ import fcntl
 import json
 import os
 import platform
+import resource
 import statistics
+import tempfile
 import time
 from collections.abc import Callable
 
@@ -28,7 +30,7 @@ from flexjax import rollout
 HERE = os.path.dirname(os.path.abspath(__file__))
 RESULTS_JSON = os.path.join(HERE, "results.json")
 RESULTS_MD = os.path.join(HERE, "RESULTS.md")
-_LOCK = os.path.join(HERE, ".results.lock")
+_LOCK = os.path.join(tempfile.gettempdir(), "flexjax_benchmark_results.lock")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -73,10 +75,12 @@ def versions() -> dict[str, str]:
         "scipy": scipy.__version__,
     }
     out["flexjax_commit"] = git_commit()
+    from importlib import metadata
+
     for name in ("diffrax", "pyswarms", "evosax", "equinox"):
         try:
-            out[name] = __import__(name).__version__
-        except Exception:  # noqa: BLE001 - optional peers
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:  # optional peers
             pass
     return out
 
@@ -115,10 +119,19 @@ def timed(fn: Callable[[], object]) -> float:
     return time.perf_counter() - t0
 
 
+def _cpu_seconds() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def interleaved(fns: dict[str, Callable[[], object]], repeats: int,
-                warmup: bool = True) -> dict[str, list[float]]:
+                warmup: bool = True, cores: dict | None = None) -> dict[str, list[float]]:
     """Runs each fn once untimed (warm-up, unless ``warmup`` is False: every fn already ran
     since it was compiled), then ``repeats`` rounds of all of them in turn.
+
+    Args:
+      cores: if given, filled with name -> process CPU seconds / wall seconds over the repeats
+        (≈ 1: one core busy; ≈ 2: both; lower when other jobs take the cores).
 
     Returns name -> list of wall seconds.
     """
@@ -126,9 +139,14 @@ def interleaved(fns: dict[str, Callable[[], object]], repeats: int,
         for fn in fns.values():
             jax.block_until_ready(fn())
     out: dict[str, list[float]] = {name: [] for name in fns}
+    cpu = {name: 0.0 for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
+            c0 = _cpu_seconds()
             out[name].append(timed(fn))
+            cpu[name] += _cpu_seconds() - c0
+    if cores is not None:
+        cores.update({name: cpu[name] / max(sum(out[name]), 1e-12) for name in fns})
     return out
 
 
@@ -260,7 +278,8 @@ def update_results_md(section: str, text: str, path: str = RESULTS_MD) -> None:
         if begin in body and end in body:
             head, rest = body.split(begin, 1)
             _, tail = rest.split(end, 1)
-            body = head + block + tail.lstrip("\n")
+            tail = tail.lstrip("\n")
+            body = head + block + ("\n" + tail if tail else "")
         else:
             body = body.rstrip() + "\n\n" + block
         tmp = f"{path}.{os.getpid()}.tmp"

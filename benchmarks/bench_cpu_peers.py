@@ -16,8 +16,10 @@ accuracy target: V_d and E_vib of lanes 0 and 1 within 0.5 % of SciPy Radau at r
    MuJoCo at its accuracy-meeting step, controls precomputed.
 4. diffrax ``Kvaerno5`` (adaptive, jitted, vmapped over ``--diffrax-batch`` lanes) at the loosest
    of rtol 1e-7, 1e-8 meeting the target, interleaved with flexjax runs at the same batch.
-5. Experiment A at paper scale (200 × 64): flexjax ``run_pso`` (a few iterations, extrapolated)
-   against pyswarms + SciPy Radau (a few evaluations, extrapolated), as in ``bench_pso.py``.
+5. Experiment A at paper scale (200 × 64): flexjax ``run_pso`` (a few iterations, extrapolated;
+   at the shipped setting and at the fastest accurate one) against pyswarms + SciPy Radau (a few
+   evaluations, extrapolated, timed before, between and after the flexjax runs), as in
+   ``bench_pso.py``.
 
 Usage::
 
@@ -146,7 +148,7 @@ def main(argv=None) -> int:
         mj_step = MUJOCO_STEPS_MS[0] * 1e-3
         print("  no step met the target; using the smallest", flush=True)
 
-    # 2. flexjax settings.
+    # 2. flexjax settings: compile and check each, then time them all in interleaved rounds.
     print(f"\n[2] flexjax settings at batch {B}", flush=True)
     sims, fx_rows, fx_sweep = {}, [], []
     for label, dt, k, dtype in settings(args.quick):
@@ -154,23 +156,29 @@ def main(argv=None) -> int:
         name = _label(dt, k, dtype, sim.step) + (" [default]" if label == "default" else "")
         inc = sim.increments(increments[:B])
         sim.compile(inc)
-        m = jax.block_until_ready(sim(inc))
+        m = jax.block_until_ready(sim(inc))  # warm-up and accuracy
         vals = [peers.Energies(float(m.residual_elastic_energy[i]),
                                float(m.residual_vibration_energy[i])) for i in (0, 1)]
         errs = lane_errors(vals, refs)
         ok = max(errs) <= peers.ACCURACY and bool(np.all(m.ok))
-        times = [common.timed(lambda: sim(inc)) for _ in range(repeats)]  # noqa: B023
-        rate = B / common.median(times)
         sims[name] = (sim, inc)
-        entry = {"setting": name, "step_s": sim.step, "newton": k, "dtype": dtype,
-                 "errors": errs, "meets": ok, "compile_s": sim.compile_s, "run_s": times,
-                 "sims_per_s": rate, "newton_residual_Nm": float(np.max(m.newton_residual)),
-                 "default": label == "default"}
-        fx_sweep.append(entry)
-        fx_rows.append([name, f"{errs[0]:.1e}", f"{errs[1]:.1e}", "yes" if ok else "no",
-                        f"{sim.compile_s:.1f}", f"{rate:.3g}"])
+        fx_sweep.append({"setting": name, "step_s": sim.step, "newton": k, "dtype": dtype,
+                         "errors": errs, "meets": ok, "compile_s": sim.compile_s,
+                         "newton_residual_Nm": float(np.max(m.newton_residual)),
+                         "default": label == "default"})
         print(f"  {name}: rel err {errs[0]:.1e} / {errs[1]:.1e} {'meets' if ok else 'misses'}; "
-              f"compile {sim.compile_s:.1f} s; {rate:.3g} sims/s", flush=True)
+              f"compile {sim.compile_s:.1f} s", flush=True)
+    sweep_times = common.interleaved(
+        {e["setting"]: (lambda s=sims[e["setting"]]: s[0](s[1])) for e in fx_sweep}, repeats,
+        warmup=False)
+    for e in fx_sweep:
+        e["run_s"] = sweep_times[e["setting"]]
+        e["sims_per_s"] = B / common.median(e["run_s"])
+        fx_rows.append([e["setting"], f"{e['errors'][0]:.1e}", f"{e['errors'][1]:.1e}",
+                        "yes" if e["meets"] else "no", f"{e['compile_s']:.1f}",
+                        f"{e['sims_per_s']:.3g}"])
+        print(f"  {e['setting']}: {common.spread(e['run_s'])} → {e['sims_per_s']:.3g} sims/s",
+              flush=True)
     out["flexjax_sweep"] = fx_sweep
     accurate = [e for e in fx_sweep if e["meets"]]
     best = max(accurate, key=lambda e: e["sims_per_s"]) if accurate else None
@@ -195,18 +203,20 @@ def main(argv=None) -> int:
                "mujoco.rollout": lambda: mb.run(prepared)}
         if default["setting"] != best["setting"]:
             fns["flexjax default"] = lambda: def_sim(def_inc)
-        head = common.interleaved(fns, head_repeats)
+        cores: dict = {}
+        head = common.interleaved(fns, head_repeats, cores=cores)
     head_rate = {k: B / common.median(v) for k, v in head.items()}
     head_rate.setdefault("flexjax default", head_rate["flexjax best"])
     speedup_mj = head_rate["flexjax best"] / head_rate["mujoco.rollout"]
     speedup_mj_default = head_rate["flexjax default"] / head_rate["mujoco.rollout"]
     for k, v in head.items():
-        print(f"  {k:16s} {common.spread(v)} per batch → {B / common.median(v):.3g} sims/s",
-              flush=True)
+        print(f"  {k:16s} {common.spread(v)} per batch → {B / common.median(v):.3g} sims/s; "
+              f"CPU time / wall {cores[k]:.2f}", flush=True)
     print(f"  mujoco.rollout batch accuracy: lane 0 {mj_batch_errs[0]:.1e}, lane 1 "
           f"{mj_batch_errs[1]:.1e}", flush=True)
     out["headline"] = {"times_s": head, "sims_per_s": head_rate, "mujoco_step_s": mp.timestep,
                        "mujoco_batch_errors": mj_batch_errs, "speedup": speedup_mj,
+                       "cpu_time_per_wall": cores,
                        "speedup_default": speedup_mj_default}
 
     # 4. diffrax Kvaerno5, vmapped.
@@ -226,18 +236,19 @@ def main(argv=None) -> int:
     if not args.no_expa:
         print("\n[5] experiment A at paper scale: flexjax run_pso vs pyswarms + SciPy Radau",
               flush=True)
-        flex = bench_pso.flexjax_experiment_a(iterations=2, chunk=2, full=False)
-        print(f"  flexjax ({flex['setting']}): {flex['per_iteration_s']:.3f} s/iteration",
-              flush=True)
-        flex_best = None
+        runs = [lambda: bench_pso.flexjax_experiment_a(iterations=2, chunk=2, full=False)]
         if not best["default"]:  # the same run at the fastest accurate setting
-            flex_best = bench_pso.flexjax_experiment_a(
+            runs.append(lambda: bench_pso.flexjax_experiment_a(
                 iterations=2, chunk=2, full=False,
                 simulation={"dt": best["step_s"], "newton_iterations": best["newton"],
-                            "dtype": best["dtype"]})
-            print(f"  flexjax ({flex_best['setting']}): {flex_best['per_iteration_s']:.3f} "
-                  "s/iteration", flush=True)
-        ps = bench_pso.pyswarms_experiment_a(radau_evals=1 if args.quick else 2)
+                            "dtype": best["dtype"]}))
+        # Radau evaluations before, between and after the flexjax runs.
+        results, ps = bench_pso.expa_interleaved(1 if args.quick else 3, runs)
+        flex = results[0]
+        flex_best = results[1] if len(results) > 1 else None
+        for r in results:
+            print(f"  flexjax ({r['setting']}): {r['per_iteration_s']:.3f} s/iteration",
+                  flush=True)
         expa = {"flexjax": {k: v for k, v in flex.items() if k != "opt"}, "pyswarms": ps,
                 "speedup": ps["paper_scale_s"] / flex["paper_scale_s"]}
         if flex_best is not None:
@@ -260,24 +271,25 @@ def main(argv=None) -> int:
     fx_header = ["flexjax setting", "err lane 0", "err lane 1", "meets 0.5%", "compile [s]",
                  "sims/s"]
     peer_header = ["implementation", "setting", "accuracy (max rel err, lanes 0/1)", "sims/s",
-                   "fastest flexjax ÷ this"]
+                   "fastest flexjax ÷ this", "CPU time / wall"]
     mj_acc = next(e for e in mj_sweep if abs(e["h_ms"] - mj_step * 1e3) < 1e-9)["errors"]
     peer_rows = [
         ["flexjax (fastest accurate)", best["setting"],
          f"{best['errors'][0]:.1e} / {best['errors'][1]:.1e}", f"{head_rate['flexjax best']:.3g}",
-         "1×"],
+         "1×", f"{cores['flexjax best']:.2f}"],
         ["flexjax (shipped default)", default["setting"],
          f"{default['errors'][0]:.1e} / {default['errors'][1]:.1e}",
          f"{head_rate['flexjax default']:.3g}",
-         f"{head_rate['flexjax best'] / head_rate['flexjax default']:.3g}×"],
+         f"{head_rate['flexjax best'] / head_rate['flexjax default']:.3g}×",
+         f"{cores.get('flexjax default', cores['flexjax best']):.2f}"],
         ["MuJoCo C mujoco.rollout, 2 threads", f"RK4 h {mp.timestep * 1e3:g} ms",
          f"{mj_acc[0]:.1e} / {mj_acc[1]:.1e}", f"{head_rate['mujoco.rollout']:.3g}",
-         f"{speedup_mj:.3g}×"],
+         f"{speedup_mj:.3g}×", f"{cores['mujoco.rollout']:.2f}"],
     ]
     if dfx and "error" not in dfx:
         peer_rows.append([f"diffrax Kvaerno5, vmap {Bd}", f"rtol {dfx['rtol']:g}",
                           f"{dfx['errors'][0]:.1e} / {dfx['errors'][1]:.1e}",
-                          f"{dfx['sims_per_s']:.3g}", f"{dfx['speedup']:.3g}×"])
+                          f"{dfx['sims_per_s']:.3g}", f"{dfx['speedup']:.3g}×", "–"])
     if expa:
         ps, fl = expa["pyswarms"], expa["flexjax"]
         expa_rows = [
@@ -383,7 +395,8 @@ def main(argv=None) -> int:
                common.md_table(expa_header, expa_rows), ""]
     md += ["### MuJoCo C: accuracy against step (serial `mj_step`)", "",
            common.md_table(mj_header, mj_rows), "",
-           f"### flexjax settings (batch {B}, median of {repeats} after a warm-up)", "",
+           f"### flexjax settings (batch {B}; median of {repeats} interleaved rounds after a "
+           "warm-up)", "",
            common.md_table(fx_header, fx_rows), "",
            f"**Fastest flexjax setting meeting 0.5 %: {best['setting']}.**", "",
            common.context_line(loads)]

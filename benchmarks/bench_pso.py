@@ -98,8 +98,11 @@ def flexjax_experiment_a(iterations: int, chunk: int, full: bool,
     }
 
 
-def pyswarms_experiment_a(radau_evals: int, seed: int = 0) -> dict:
-    """pyswarms GlobalBestPSO + SciPy Radau: a few real evaluations, extrapolated to 200 × 64."""
+def pyswarms_experiment_a(radau_evals: int, seed: int = 0, skip: int = 0) -> dict:
+    """pyswarms GlobalBestPSO + SciPy Radau: a few real evaluations, extrapolated to 200 × 64.
+
+    ``skip``: pass over the first particles of the (seeded) initial swarm, so that timed
+    evaluations can be split into groups before and after flexjax's run (``merge_pyswarms``)."""
     import pyswarms
 
     robot, waypoints = peers.experiment_a()
@@ -109,6 +112,7 @@ def pyswarms_experiment_a(radau_evals: int, seed: int = 0) -> dict:
     vmax = np.deg2rad(load_config("paper_a").optimizer.velocity_clamp_deg)
     objective = peers.RadauObjective(robot, waypoints, peers.PAPER_DURATION)
     objective.limit = radau_evals
+    objective.skip = skip
 
     def make():
         np.random.seed(seed)  # pyswarms draws its swarm from numpy's global generator
@@ -143,6 +147,37 @@ def pyswarms_experiment_a(radau_evals: int, seed: int = 0) -> dict:
         "options": PYSWARMS_OPTIONS,
         "rtol": peers.PEER_RTOL,
     }
+
+
+def merge_pyswarms(parts: list[dict]) -> dict:
+    """One pyswarms result from groups of evaluations timed at different moments of a run."""
+    times = [t for p in parts for t in p["radau_eval_s"]]
+    eval_s = common.median(times)
+    overhead = common.median([p["pyswarms_overhead_per_iteration_s"] for p in parts])
+    out = dict(parts[-1])
+    out.update({
+        "radau_evaluations_timed": len(times),
+        "radau_eval_s": times,
+        "radau_eval_median_s": eval_s,
+        "objective_values": [v for p in parts for v in p["objective_values"]],
+        "pyswarms_overhead_per_iteration_s": overhead,
+        "paper_scale_s": PAPER_ITERATIONS * PAPER_SWARM * eval_s + PAPER_ITERATIONS * overhead,
+        "groups": [len(p["radau_eval_s"]) for p in parts],
+    })
+    return out
+
+
+def expa_interleaved(radau_evals: int, flexjax_runs) -> tuple[list, dict]:
+    """Radau evaluations before, between and after the flexjax runs (callables), so that the
+    load of this shared machine changes both sides alike. Returns (flexjax results, pyswarms)."""
+    groups = np.array_split(np.arange(radau_evals), len(flexjax_runs) + 1)
+    parts, results = [], []
+    for i, g in enumerate(groups):
+        if len(g):
+            parts.append(pyswarms_experiment_a(len(g), skip=int(g[0])))
+        if i < len(flexjax_runs):
+            results.append(flexjax_runs[i]())
+    return results, merge_pyswarms(parts)
 
 
 def optimiser_overhead(opt, iterations: int, repeats: int) -> dict:
@@ -237,6 +272,7 @@ def main(argv=None) -> int:
 
     overrides = {k: v for k, v in (("dt", args.dt), ("newton_iterations", args.newton),
                                    ("dtype", args.dtype)) if v is not None}
+    ps_before = pyswarms_experiment_a(1) if radau_evals > 1 else None
     flex = flexjax_experiment_a(iterations, args.chunk, args.full, overrides or None)
     label = "measured" if not flex["extrapolated"] else (
         f"extrapolated from {flex['measured_iterations']} iterations")
@@ -254,7 +290,10 @@ def main(argv=None) -> int:
             evo = {"error": f"{type(err).__name__}: {err}"}
             print(f"  evosax PSO: not measured ({evo['error']})", flush=True)
 
-    ps = pyswarms_experiment_a(radau_evals)
+    if ps_before is None:
+        ps = pyswarms_experiment_a(radau_evals)
+    else:  # one evaluation before flexjax's run, the rest after it
+        ps = merge_pyswarms([ps_before, pyswarms_experiment_a(radau_evals - 1, skip=1)])
     print(f"  pyswarms + SciPy Radau: {ps['radau_evaluations_timed']} evaluations, median "
           f"{ps['radau_eval_median_s']:.1f} s each; pyswarms overhead "
           f"{ps['pyswarms_overhead_per_iteration_s'] * 1e3:.2f} ms per iteration → paper scale "

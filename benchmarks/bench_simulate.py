@@ -99,7 +99,10 @@ def main(argv=None) -> int:
         inc = sim.increments(increments[:b])
         sim.compile(inc)
         compile_s = sim.compile_s
-        metrics = jax.block_until_ready(sim(inc))  # warm-up, and the accuracy check
+        # Warm-up run (also the accuracy check); skipped for big batches, whose first timed
+        # run already follows AOT compilation and a warm-up at a smaller batch.
+        if b <= 64 or accuracy is None:
+            metrics = jax.block_until_ready(sim(inc))
         if b >= 2 and accuracy is None:
             errs = []
             for lane in (0, 1):

@@ -501,7 +501,8 @@ class RadauObjective:
 
     Records the wall time of every particle's simulation in ``times``; ``limit`` (if set) stops
     after that many particles (the rest get NaN), so a few evaluations can be timed and the
-    whole run extrapolated.
+    whole run extrapolated; ``skip`` particles are passed over first (NaN, not simulated), so
+    timed evaluations can be split into groups interleaved with other work.
     """
 
     def __init__(self, robot, waypoints, duration: float, method: str = "Radau",
@@ -513,11 +514,16 @@ class RadauObjective:
         self.times: list[float] = []
         self.values: list[float] = []
         self.limit: int | None = None
+        self.skip = 0
+        self._seen = 0
 
     def __call__(self, x) -> np.ndarray:
         x = np.atleast_2d(np.asarray(x, dtype=np.float64))
         out = np.full(x.shape[0], np.nan)
         for i, xi in enumerate(x):
+            self._seen += 1
+            if self._seen <= self.skip:
+                continue
             if self.limit is not None and len(self.times) >= self.limit:
                 break
             t0 = time.perf_counter()

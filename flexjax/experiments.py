@@ -457,10 +457,21 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
         import shutil
 
         shutil.rmtree(ckdir)  # a fresh run must not pick up another run's checkpoints
+    from flexjax.optim import robust
+
+    opt = robust.configured(opt)  # the robust objective, where the config asks for it
+    method = cfg.optimizer.method
+    if method != "cp-pso" and resume:
+        raise ConfigError("--resume", f"only cp-pso runs are checkpointed, not {method!r}")
     with res.output_dir(out_dir) as out:
-        run = run_pso(opt, seeds, ckdir, resume, progress, stop_after)
-        if run["iterations_done"] < cfg.optimizer.iterations:
-            raise _Stopped()
+        if method == "cp-pso":
+            run = run_pso(opt, seeds, ckdir, resume, progress, stop_after)
+            if run["iterations_done"] < cfg.optimizer.iterations:
+                raise _Stopped()
+        else:
+            from flexjax.optim.gradient import run_method
+
+            run = run_method(opt, seeds)
         result = evaluate_and_write(out, opt, run, figures)
     return result
 
@@ -577,6 +588,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
         "wall_time_s": run["wall_time_s"],
         "compile_time_s": run["compile_time_s"],
         "resumed_from_iteration": run["resumed_from_iteration"],
+        "method": setup.cfg.optimizer.method,
         "dt_s": opt.problem.step,
         "joint_names": list(setup.robot.joint_names),
         "seed": run["seeds"][best_index],

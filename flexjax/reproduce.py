@@ -186,9 +186,9 @@ def _report(results: dict, quick: bool, total: float, out_dir: str) -> str:
     out.append("## Experiment B (§IV.B): the circle, four penalty cases\n")
     out.append(f"The paper reports V_d = {PAPER['B_initial_Vd']} J for its initial circle "
                "trajectory (its arm and timing are not given in full).\n")
-    out.append("| case | constraints | initial E_vib [J] | optimised E_vib [J] | ratio | "
-               "max endpoint error [mm] | max increment [°] | satisfied |\n|---|---|---|---|---|"
-               "---|---|---|\n")
+    table = ["| case | constraints | initial E_vib [J] | optimised E_vib [J] | ratio | "
+             "max endpoint error [mm] | max increment [°] | satisfied |\n|---|---|---|---|---|"
+             "---|---|---|\n"]
     names = {1: "none", 2: "increments ≤ 2°", 3: "endpoint ≤ 10 mm", 4: "both"}
     for case in (1, 2, 3, 4):
         r = results[f"paper_b_case{case}"]
@@ -196,12 +196,13 @@ def _report(results: dict, quick: bool, total: float, out_dir: str) -> str:
         import numpy as np
 
         inc = float(np.max(np.abs(np.asarray(r["waypoint_increments_deg"]))))
-        out.append(
+        table.append(
             f"| {case} | {names[case]} | {_g(t['initial']['residual_vibration_energy_J'])} | "
             f"{_g(t['optimized']['residual_vibration_energy_J'])} | "
             f"{_g(100 * r.get('vibration_energy_ratio', float('nan')), '%')} | "
             f"{_g(r.get('max_endpoint_error_mm'))} | {_g(inc)} | {r['constraints_satisfied']} |\n"
         )
+    out.append("".join(table))
     for case in (1, 2, 3, 4):
         r = results[f"paper_b_case{case}"]
         out.append(_fig(r, "fig_tip_path.png", out_dir, f"case {case} tip path (Figs. 10-13)"))
@@ -211,15 +212,16 @@ def _report(results: dict, quick: bool, total: float, out_dir: str) -> str:
         trig = ", ".join(f"{t:.3f}" for t in c.get("trigger_times_s", [])) or "none"
         out.append(f"Trigger times (DKA run): {trig} s; the paper predicts vibration at "
                    f"{PAPER['C_trigger_s']} s.\n\n")
-        out.append("| method | peak abs torque error after trigger [Nm] | RMS [Nm] | "
-                   "arrival error [°] | arrival time [s] |\n|---|---|---|---|---|\n")
+        ctab = ["| method | peak abs torque error after trigger [Nm] | RMS [Nm] | "
+                "arrival error [°] | arrival time [s] |\n|---|---|---|---|---|\n"]
         pk = c.get("peak_abs_torque_error_after_trigger_Nm", {})
         rms = c.get("rms_torque_error_after_trigger_Nm", {})
         err = c.get("arrival_error_deg", {})
         at = c.get("arrival_time_s", {})
         for k in ("unmodified", "dka", "zv", "zvd"):
-            out.append(f"| {k} | {_g(pk.get(k))} | {_g(rms.get(k))} | {_g(err.get(k))} | "
-                       f"{_g(at.get(k))} |\n")
+            ctab.append(f"| {k} | {_g(pk.get(k))} | {_g(rms.get(k))} | {_g(err.get(k))} | "
+                        f"{_g(at.get(k))} |\n")
+        out.append("".join(ctab))
         for name, cap in (("online_trajectory.png", "initial trajectory (Fig. 14)"),
                           ("online_torque.png", "joint torque (Figs. 15, 18)"),
                           ("online_torque_error.png", "torque error and trigger (Figs. 16, 19)"),

@@ -25,9 +25,10 @@ Counting simulations. CP-PSO costs one simulation (motion + settle window, as it
 per particle and iteration. A gradient step costs one forward and one backward pass of the motion
 (plus the recomputation inside checkpointed segments); ``benchmarks/bench_hybrid.py`` measures its
 wall time against the CP-PSO fitness simulation at the same batch size, and the hybrid is charged
-``gradient_step_cost`` simulations per step (default ``GRADIENT_STEP_COST`` = 3, the usual
-forward + backward ≈ 3 forwards rule, rounded up from the measurement: see the benchmark), plus one
-forward per polished point for the final loss and one for re-scoring.
+``gradient_step_cost`` simulations per gradient (default ``GRADIENT_STEP_COST`` = 4: measured
+3.86), plus one forward per polished point for the final loss and one for re-scoring. (The rule
+"forward + backward ≈ 3 forwards" would undercount: the backward pass of the implicit step is
+dearer than its forward, and checkpointing recomputes the motion twice.)
 
 References: Cao et al. 2019, eq. (15) (penalised objective); Kingma & Ba 2015 (Adam); Griewank &
 Walther 2000 (checkpointing, O(√S) memory); flexjax DESIGN §5–6, issue 6.
@@ -52,11 +53,12 @@ from flexjax.energy import elastic_energy, vibration_energy
 from flexjax.integrate import StageDrive, gl2_step, initial_state
 from flexjax.optim import pso
 
-#: Simulation-equivalents charged per gradient step (forward + backward through the motion).
-#: Measured by benchmarks/bench_hybrid.py on experiment A's move (lbr4, 10 waypoints, dt 4 ms,
-#: √S checkpointing) against the CP-PSO fitness simulation: see that script's output; 3 is the
-#: conventional forward + backward ≈ 3 forwards bound and is at or above the measured ratio.
-GRADIENT_STEP_COST = 3.0
+#: Simulation-equivalents charged per gradient evaluation (forward + backward through the
+#: motion, nested checkpointing). Measured by benchmarks/bench_hybrid.py on experiment A's move
+#: (lbr4, 10 waypoints × 4 joints, dt 4 ms, 2-core CPU): 26.7 ms per gradient and point (17
+#: points vmapped, the final loss and re-scoring included) against 6.9 ms per CP-PSO fitness
+#: simulation (motion + 1 s settle window, 128 particles vmapped), 3.86; rounded up.
+GRADIENT_STEP_COST = 4.0
 
 #: ``GradientHistory.status`` codes.
 OK = 0

@@ -15,15 +15,17 @@ Sections (``--sections``, default all three):
   final loss and the re-scoring, so it errs high). The number of Adam steps is fixed beforehand
   from ``--planned-step-cost``; the comparison then uses the measured cost, and CP-PSO alone is
   read off its history at the hybrid's simulation count.
-* ``robust``: CP-PSO (then the gradient polish) on the robust objective, the worst E_vib over 9
-  stiffness samples within ±20 % per joint (nominal + Latin hypercube), against the nominal
+* ``robust``: the hybrid (CP-PSO, then Adam from each swarm's best and from the initial
+  trajectory) on the robust objective, the worst E_vib over 9 stiffness samples within ±20 % per
+  joint (nominal + the 8 half-fraction corners, ``robust.stiffness_samples``), against the nominal
   optimum (the best hybrid trajectory of the first section, or a CP-PSO run), the initial spline
   and the point-to-point baselines (quintic, cycloid; no input shaping). Each trajectory's E_vib
   is evaluated over the full-factorial grid of 3⁴ stiffness levels {0.8, 1, 1.2} per joint plus
   64 independent uniform samples in the box (seed 12345, not the optimised set).
 * ``memory``: peak temporary memory (XLA's buffer assignment, ``memory_analysis()`` of the
-  compiled function, one trajectory) of the forward simulation and of the gradient, plain and
-  checkpointed, at S = 500 motion steps (this move) and S = 5000 (T = 20 s).
+  compiled function, one trajectory; the inputs, e.g. the basis arrays of S·0.6 kB, are the same
+  for all and not counted) of the forward simulation and of the gradient, plain and with L = 1,
+  2, 3 levels of checkpointing, at S = 500 motion steps (this move) and S = 5000 (T = 20 s).
 
 Usage::
 
@@ -330,21 +332,22 @@ def section_robust(args, nominal_position=None) -> dict:
         fit = np.asarray(sw.state.global_best_fitness)
         nominal_position = np.asarray(sw.state.global_best_position)[int(np.argmin(fit))]
     fitness = robust.robust_fitness(opt, rel, M, mode)
-    log(f"robust: CP-PSO on the worst of {M} samples (±{rel:.0%}), {len(seeds)} seeds × "
-        f"{args.swarm} particles × {args.robust_iterations} it")
+    log(f"robust: hybrid on the worst of {M} samples (±{rel:.0%}, "
+        f"{robust.default_scheme(opt.problem.n_joints, M)}), {len(seeds)} seeds × {args.swarm} "
+        f"particles × {args.robust_iterations} it, then {args.robust_gradient_steps} Adam steps "
+        "from each swarm's best and from the initial trajectory")
     sw = Swarms(opt, seeds, fitness)
     sw.advance(args.robust_iterations)
     timing["pso_compile"], timing["pso_run"] = sw.compile_s, sw.run_s
     rfit = np.asarray(sw.state.global_best_fitness)
     robust_position = np.asarray(sw.state.global_best_position)[int(np.argmin(rfit))]
-    robust_pso_fit = float(rfit.min())
+    best_fit = float(rfit.min())
     robust_polished_fit = None
     if args.robust_gradient_steps > 0:
         loss = robust.optimisation_robust_loss(opt, rel, M, mode)
         starts, _ = gradient.top_personal_bests(sw.state, 1)
-        polisher = gradient.make_polisher(opt, args.robust_gradient_steps,
-                                          args.lr, fitness, loss)
-        starts = starts.reshape(-1, D)
+        starts = jnp.concatenate([starts.reshape(-1, D), jnp.zeros((1, D), opt.setup.dtype)])
+        polisher = gradient.make_polisher(opt, args.robust_gradient_steps, args.lr, fitness, loss)
         t0 = time.perf_counter()
         c = polisher.lower(opt.problem, starts).compile()
         timing["polish_compile"] = time.perf_counter() - t0
@@ -353,9 +356,13 @@ def section_robust(args, nominal_position=None) -> dict:
         pf = np.asarray(out.fitness)
         timing["polish_run"] = time.perf_counter() - t0
         robust_polished_fit = pf.tolist()
-        if pf.min() < robust_pso_fit:
+        if pf.min() < best_fit:
             robust_position = np.asarray(out.position)[int(np.argmin(pf))]
-        log(f"robust polish: {rfit} -> {pf}")
+            best_fit = float(pf.min())
+        log(f"robust polish: swarms {rfit}; polished (swarm bests, initial) {pf}")
+    sims = (args.swarm * (1 + args.robust_iterations) * M
+            + (2 + gradient.GRADIENT_STEP_COST * args.robust_gradient_steps) * M
+            * (len(seeds) + 1) / len(seeds))
 
     rng = np.random.default_rng(EVAL_SEED)
     k0 = np.asarray(opt.problem.stiffness, dtype=np.float64)
@@ -382,6 +389,11 @@ def section_robust(args, nominal_position=None) -> dict:
         "gradient_steps": args.robust_gradient_steps,
         "evaluation": f"3^4 grid + {EVAL_RANDOM} uniform samples (seed {EVAL_SEED}) + nominal",
         "table": table,
+        "sample_scheme": robust.default_scheme(opt.problem.n_joints, M),
+        "training_samples": robust.stiffness_samples(
+            np.asarray(opt.problem.stiffness), rel, M).tolist(),
+        "simulations_per_seed": sims,
+        "robust_objective": best_fit,
         "robust_pso_fitness": rfit.tolist(),
         "robust_polished_fitness": robust_polished_fit,
         "robust_constraints_satisfied": bool(np.all(margins >= 0)),
@@ -425,23 +437,20 @@ def section_memory(args) -> dict:
         p = opt.problem
         x = jnp.zeros((p.n_waypoints, p.n_joints), opt.setup.dtype) + 1e-3
         S = p.n_steps
-        seg = gradient.auto_segment_steps(S)
+        def grad(checkpoint):
+            return jax.grad(lambda x: gradient.arrival_energies(
+                p, x, checkpoint).residual_vibration_energy)
+
         variants = {
             "forward (rollout.simulate, CP-PSO's)": lambda x: rollout.simulate(
                 p, x, tip=False).residual_vibration_energy,
             "forward (motion only)": lambda x: gradient.arrival_energies(
                 p, x, None).residual_vibration_energy,
-            "gradient, plain": jax.grad(lambda x: gradient.arrival_energies(
-                p, x, None).residual_vibration_energy),
-            f"gradient, checkpoint segments of {seg}": jax.grad(
-                lambda x: gradient.arrival_energies(
-                    p, x, gradient.Checkpoint(0, nested=False)).residual_vibration_energy),
-            f"gradient, nested checkpoint ({seg} × step)": jax.grad(
-                lambda x: gradient.arrival_energies(
-                    p, x, gradient.DEFAULT_CHECKPOINT).residual_vibration_energy),
+            "gradient, plain": grad(None),
+            "gradient, checkpoint every step (L = 1)": grad(gradient.Checkpoint(1)),
+            "gradient, checkpoint L = 2 (default)": grad(gradient.Checkpoint(2)),
+            "gradient, checkpoint L = 3": grad(gradient.Checkpoint(3)),
         }
-        if args.quick or duration != args.memory_durations[0]:
-            variants.pop(f"gradient, checkpoint segments of {seg}")
         rows = {}
         for name, fn in variants.items():
             b, ct = _temp_bytes(fn, x)
@@ -490,8 +499,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rel", type=float, default=0.2)
     ap.add_argument("--robust-samples", type=int, default=9)
     ap.add_argument("--robust-seeds", type=int, default=2)
-    ap.add_argument("--robust-iterations", type=int, default=30)
-    ap.add_argument("--robust-gradient-steps", type=int, default=40)
+    ap.add_argument("--robust-iterations", type=int, default=10)
+    ap.add_argument("--robust-gradient-steps", type=int, default=150)
     ap.add_argument("--memory-durations", type=float, nargs="+", default=[2.0, 20.0])
     args = ap.parse_args(argv)
     if args.quick:

@@ -55,9 +55,10 @@ def hybrid_result(opt):
 
 
 def test_checkpointed_gradient_equals_plain_gradient(opt):
-    """Nested jax.checkpoint in ⌈√S⌉-step segments (50 = 7·7 + 1 steps: a tail segment too)
-    changes memory, not values: the same E_vib as rollout.simulate and the same gradient as the
-    plain scan's."""
+    """Three levels of jax.checkpoint (S = 50 → segments of 13, 13, 13, 11 → of 4, 4, 4, 1 and
+    3, 3, 3, 2 steps: every tail path; two levels, the default, is the inner part of it) change
+    memory, not values: the same E_vib as rollout.simulate and the same gradient as the plain
+    scan's."""
     p = opt.problem
     x = jnp.asarray(np.deg2rad([[1.0], [-0.5], [0.7]]), opt.setup.dtype)
 
@@ -66,7 +67,7 @@ def test_checkpointed_gradient_equals_plain_gradient(opt):
 
     def both(x):
         plain = jax.value_and_grad(energy)(x, None)
-        ckpt = jax.value_and_grad(energy)(x, gradient.DEFAULT_CHECKPOINT)
+        ckpt = jax.value_and_grad(energy)(x, gradient.Checkpoint(levels=3))
         return plain, ckpt, rollout.simulate(p, x, tip=False).residual_vibration_energy
 
     (e_plain, g_plain), (e_ckpt, g_ckpt), e_sim = jax.jit(both)(x)
@@ -76,7 +77,7 @@ def test_checkpointed_gradient_equals_plain_gradient(opt):
     assert np.all(np.isfinite(g_plain)) and np.max(np.abs(g_plain)) > 0
     np.testing.assert_allclose(g_ckpt, g_plain, rtol=CHECKPOINT_TOLERANCE,
                                atol=CHECKPOINT_TOLERANCE * np.max(np.abs(g_plain)))
-    assert p.n_steps % gradient.auto_segment_steps(p.n_steps) != 0  # the tail path is exercised
+    assert p.n_steps == 50 and gradient.Checkpoint(3).branching(50) == 4
 
 
 def test_gradient_path_decreases_loss_and_respects_bound_exactly(opt, hybrid_result):
@@ -151,13 +152,27 @@ def test_robust_mean_is_the_average_of_separate_simulations(opt):
     assert np.all(np.ptp(per_sample, axis=0) > 0)  # the samples do differ
 
 
-def test_stiffness_samples_are_a_latin_hypercube():
-    ks = robust.stiffness_samples([1.0, 2.0, 4.0], 0.2, 9, seed=3)
+def test_stiffness_samples_latin_hypercube_and_corners():
+    ks = robust.stiffness_samples([1.0, 2.0, 4.0], 0.2, 9, seed=3, scheme="lhs")
     np.testing.assert_array_equal(ks[0], [1.0, 2.0, 4.0])
     levels = np.linspace(0.8, 1.2, 8)
     for j, k in enumerate([1.0, 2.0, 4.0]):
         np.testing.assert_allclose(np.sort(ks[1:, j] / k), levels, rtol=1e-15)
-    np.testing.assert_array_equal(ks, robust.stiffness_samples([1.0, 2.0, 4.0], 0.2, 9, seed=3))
+    np.testing.assert_array_equal(ks, robust.stiffness_samples([1.0, 2.0, 4.0], 0.2, 9, seed=3,
+                                                               scheme="lhs"))
     corners = robust.stiffness_samples([1.0, 2.0], 0.1, 0, scheme="corners")
     assert corners.shape == (5, 2)
     assert robust.stiffness_grid([1.0, 2.0], 0.2, 3).shape == (9, 2)
+
+
+def test_half_corner_design_covers_every_pair_of_joints():
+    """robust_samples = 9 on four joints (robust_a): the nominal K and the 2^(4-1) half-fraction
+    corners, in which every pair of joints takes all four (±, ±) combinations."""
+    ks = robust.stiffness_samples(np.ones(4), 0.2, 9)  # auto → half-corners
+    np.testing.assert_array_equal(ks, robust.stiffness_samples(np.ones(4), 0.2, 9,
+                                                               scheme="half-corners"))
+    signs = np.sign(ks[1:] - 1.0)
+    assert ks.shape == (9, 4) and np.all(ks[0] == 1.0) and np.all(np.abs(ks[1:] - 1.0) > 0.19)
+    for a in range(4):
+        for b in range(a + 1, 4):
+            assert len({(x, y) for x, y in signs[:, [a, b]]}) == 4

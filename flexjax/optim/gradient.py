@@ -6,12 +6,12 @@ descent on the waypoint increments Δθ (N, n). Three pieces:
 
 * ``arrival_energies``: the motion-only simulation (the settle window after T does not affect
   the energies at T, so it is not run), differentiable with bounded memory by ``jax.checkpoint``
-  (``Checkpoint``). Plain reverse mode stores the residuals of every step, R ≈ 25 kB per step
-  on lbr4 (measured), i.e. O(S·R). Checkpointed, the step scan is cut into segments of s steps:
-  the backward pass stores one carry (C ≈ 0.3 kB: δ, δ̇, stage accelerations, M̄) per segment,
-  recomputes one segment at a time and, ``nested``, checkpoints each step inside it too, so the
-  peak is (S/s + s)·C + R — O(√S·C) at s = ⌈√S⌉ (the default) — for two extra forward passes
-  of the motion; not nested, (S/s)·C + s·R for one.
+  (``Checkpoint``). Plain reverse mode stores the residuals of every step (≈ 25 kB per step on
+  lbr4, measured), O(S). Checkpointed, the step scan is split recursively into ⌈S^(1/L)⌉
+  segments per level, L levels, every step checkpointed at the last: the backward pass holds
+  about L·S^(1/L) carries (δ, δ̇, stage accelerations, M̄) and one step's residuals, for L
+  recomputations of the motion. Default L = 2: measured peak 4.1× the forward pass's at
+  S = 500, 6.4× at S = 5000, against 560× and 5600× without (benchmarks/bench_hybrid.py).
 * ``optimize_gradient``: projected Adam (optax) under ``lax.scan``: after every step the
   increments are clipped onto the box |Δθ| ≤ bound, so the result meets the increment bound
   exactly; a non-finite loss or gradient freezes the iterate (status ``NONFINITE``), never
@@ -37,6 +37,7 @@ Walther 2000 (checkpointing, O(√S) memory); flexjax DESIGN §5–6, issue 6.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -94,36 +95,58 @@ class GradientHistory(NamedTuple):
 # The motion, differentiable with bounded memory.
 
 
-def _motion_rows(problem: rollout.Problem):
-    s = problem.n_steps
-    return problem.basis_pos[:s], problem.basis_vel[:s], problem.basis_acc[:s]
-
-
-def auto_segment_steps(n_steps: int) -> int:
-    """⌈√S⌉: the segment length that minimises S/s + s."""
-    return max(1, int(math.ceil(math.sqrt(n_steps))))
-
-
 @dataclasses.dataclass(frozen=True)
 class Checkpoint:
     """How the backward pass through the motion scan bounds its memory (static, hashable).
 
-    Peak memory of the backward pass, S steps, carry C, per-step residuals R (R ≫ C):
-    plain (``checkpoint=None``) S·R; ``Checkpoint(s, nested=False)`` (S/s)·C + s·R;
-    ``Checkpoint(s, nested=True)`` (S/s + s)·C + R. ``segment_steps=1`` checkpoints every step:
-    S·C + R.
+    ``levels`` = L: the S steps are split into b = ⌈S^(1/L)⌉ segments, each segment (under
+    ``jax.checkpoint``) again into b, and so on; at the last level every step is checkpointed.
+    The backward pass then holds about L·b carries and one step's residuals, peak
+    ≈ L·⌈S^(1/L)⌉·C + R, against S·R for the plain scan (C the carry, R the residuals of a
+    step, R ≫ C), and recomputes the motion L times (L extra forward passes). L = 1
+    checkpoints every step (S·C + R); L = 2 (default) gives O(√S·C).
     """
 
-    segment_steps: int = 0  # s; 0: ⌈√S⌉
-    nested: bool = True  # checkpoint every step inside a segment's recomputation as well
+    levels: int = 2
 
     def __post_init__(self):
-        if self.segment_steps < 0:
-            raise ValueError(f"segment_steps must be >= 0, got {self.segment_steps}")
+        if self.levels < 1:
+            raise ValueError(f"checkpoint levels must be >= 1, got {self.levels}")
+
+    def branching(self, n_steps: int) -> int:
+        """b = ⌈S^(1/L)⌉, the segments per level."""
+        return max(1, int(math.ceil(n_steps ** (1.0 / self.levels) - 1e-9)))
 
 
-#: The default: nested checkpointing in ⌈√S⌉-step segments.
+#: The default: two levels, ⌈√S⌉ segments of checkpointed steps.
 DEFAULT_CHECKPOINT = Checkpoint()
+
+
+def _checkpointed_scan(step, carry, index, levels: int):
+    """``lax.scan(step, carry, index)`` (final carry only) with ``levels`` of checkpointing.
+
+    The scan runs over step indices, and ``step`` reads its inputs (the basis rows) by index:
+    the saved inputs of a checkpointed segment are then its few int32 indices, not a copy of
+    its slice of the (S, 2, N+2) basis arrays."""
+    n = index.shape[0]
+    if levels == 1 or n <= 1:
+        inner = jax.checkpoint(step, prevent_cse=False)
+        return jax.lax.scan(lambda c, i: (inner(c, i), None), carry, index)[0]
+    b = Checkpoint(levels).branching(n)
+    seg = -(-n // b)  # ⌈n / b⌉ steps per segment
+    n_full = n // seg
+
+    # Inside a scan the recomputation cannot be merged with the forward pass, so common
+    # subexpression elimination need not be prevented (JAX docs on jax.checkpoint).
+    @functools.partial(jax.checkpoint, prevent_cse=False)
+    def segment(c, seg_index):
+        return _checkpointed_scan(step, c, seg_index, levels - 1)
+
+    head = index[: n_full * seg].reshape(n_full, seg)
+    carry = jax.lax.scan(lambda c, i: (segment(c, i), None), carry, head)[0]
+    if n_full * seg < n:
+        carry = segment(carry, index[n_full * seg:])
+    return carry
 
 
 def arrival_energies(
@@ -149,41 +172,24 @@ def arrival_energies(
     dyn = problem.dynamics
     w = rollout.waypoints(problem, increments)
     target = w[-1]
-    n_steps = problem.n_steps
     state0 = initial_state(dyn, problem.start_deflection, w[0])
     carry0 = (state0, jnp.zeros((), target.dtype))
 
-    def step(carry, row, w):
+    def step(carry, i):
         state, res_max = carry
-        bp, bv, ba = row
-        drive = StageDrive(bp @ w, bv @ w, ba @ w)
+        drive = StageDrive(problem.basis_pos[i] @ w, problem.basis_vel[i] @ w,
+                           problem.basis_acc[i] @ w)
         state, res = gl2_step(
             dyn, problem.stiffness, problem.damping, problem.step, state, drive,
             problem.newton_iterations,
         )
-        return (state, jnp.maximum(res_max, res)), None
+        return state, jnp.maximum(res_max, res)
 
-    rows = _motion_rows(problem)
+    index = jnp.arange(problem.n_steps, dtype=jnp.int32)  # motion steps only: no settle window
     if checkpoint is None:
-        carry = jax.lax.scan(lambda c, r: step(c, r, w), carry0, rows)[0]
+        carry = jax.lax.scan(lambda c, i: (step(c, i), None), carry0, index)[0]
     else:
-        # Inside a scan the recomputation cannot be merged with the forward pass, so common
-        # subexpression elimination need not be prevented (JAX docs on jax.checkpoint).
-        inner = jax.checkpoint(step, prevent_cse=False) if checkpoint.nested else step
-
-        def run(carry, rows, w):
-            return jax.lax.scan(lambda c, r: inner(c, r, w), carry, rows)[0]
-
-        run_segment = jax.checkpoint(run, prevent_cse=False)
-        seg = checkpoint.segment_steps or auto_segment_steps(n_steps)
-        n_seg, rest = divmod(n_steps, seg)
-        head = jax.tree_util.tree_map(
-            lambda r: r[: n_seg * seg].reshape((n_seg, seg) + r.shape[1:]), rows
-        )
-        carry, _ = jax.lax.scan(lambda c, r: (run_segment(c, r, w), None), carry0, head)
-        if rest:
-            tail = jax.tree_util.tree_map(lambda r: r[n_seg * seg:], rows)
-            carry = run_segment(carry, tail, w)
+        carry = _checkpointed_scan(step, carry0, index, checkpoint.levels)
     state_T, newton_residual = carry
     d_T, v_T = state_T.deflection, state_T.deflection_rate
     k = problem.stiffness
@@ -528,6 +534,7 @@ def hybrid(
     checkpoint: Checkpoint | None = DEFAULT_CHECKPOINT,
     gradient_step_cost: float = GRADIENT_STEP_COST,
     solver: str = "adam",
+    simulations_per_evaluation: int = 1,
 ) -> HybridResult:
     """CP-PSO for ``pso_iterations``, then projected Adam on the best ``polish_top_k`` personal
     bests of each swarm, all seeds and points at once (vmapped).
@@ -547,6 +554,8 @@ def hybrid(
       gradient_step_cost: simulation-equivalents charged per gradient evaluation.
       solver: ``adam`` or ``lbfgs`` (see ``optimize_gradient``; L-BFGS is charged for every
         line-search gradient too).
+      simulations_per_evaluation: simulations per fitness or loss evaluation, for the count
+        (M for a robust objective over M stiffness samples).
 
     Returns:
       ``HybridResult``; per seed the better of the PSO global best and the polished points,
@@ -573,12 +582,13 @@ def hybrid(
     pos = jnp.where(use[:, None], polished[jnp.arange(B), best_k], state.global_best_position)
     fit = jnp.where(use, best_polished, state.global_best_fitness)
     evaluations = np.asarray(hist.gradient_evaluations).sum(axis=(1, 2))  # (B,)
-    sims = S * (1 + pso_iterations) + polish_top_k * 2 + gradient_step_cost * evaluations
+    sims = simulations_per_evaluation * (
+        S * (1 + pso_iterations) + polish_top_k * 2 + gradient_step_cost * evaluations)
     result = HybridResult(
         position=pos, fitness=fit, pso_fitness=state.global_best_fitness,
         polished_fitness=scored, polished_from=start_fitness, from_gradient=use,
         history=hist, pso_state=state, pso_history=pso_history, simulations=sims,
-        pso_simulations=S * (1 + pso_iterations),
+        pso_simulations=simulations_per_evaluation * S * (1 + pso_iterations),
     )
     if batched:
         return result
@@ -629,11 +639,13 @@ def run_method(opt, seeds: Sequence[int], fitness=None, loss_fn: LossFn | None =
     ``history`` per seed: the PSO stage's global best per iteration (hybrid), then per gradient
     step the best of it and the polished points' loss so far (smooth penalty; equal to the
     fitness for feasible points). ``evaluations`` counts simulation-equivalents
-    (``GRADIENT_STEP_COST`` per gradient step).
+    (``GRADIENT_STEP_COST`` per gradient step; × ``robust_samples`` for a robust objective).
     """
     o = opt.setup.cfg.optimizer
     seeds = [int(s) for s in seeds]
-    if loss_fn is None and o.robust_stiffness_rel > 0 and o.robust_samples > 1:
+    robust_config = o.robust_stiffness_rel > 0 and o.robust_samples > 1
+    per_evaluation = o.robust_samples if robust_config else 1
+    if loss_fn is None and robust_config:
         from flexjax.optim import robust  # robust builds on this module
 
         loss_fn = robust.optimisation_robust_loss(
@@ -648,11 +660,13 @@ def run_method(opt, seeds: Sequence[int], fitness=None, loss_fn: LossFn | None =
         position = jnp.broadcast_to(out.position[0], (B,) + out.position.shape[1:])
         fit = jnp.broadcast_to(out.fitness[0], (B,))
         iters = o.gradient_steps
-        sims = 2 + GRADIENT_STEP_COST * float(np.asarray(out.history.gradient_evaluations).sum())
+        sims = per_evaluation * (
+            2 + GRADIENT_STEP_COST * float(np.asarray(out.history.gradient_evaluations).sum()))
         history = [best.tolist() for _ in seeds]
     elif o.method == "hybrid":
         r = hybrid(opt, seeds, o.hybrid_pso_iterations, o.gradient_steps, 1, fitness=fitness,
-                   loss_fn=loss_fn, checkpoint=checkpoint, solver=solver)
+                   loss_fn=loss_fn, checkpoint=checkpoint, solver=solver,
+                   simulations_per_evaluation=per_evaluation)
         position, fit = r.position, r.fitness
         pso_hist = np.asarray(r.pso_history)  # (B, 1 + iters)
         loss = np.asarray(r.history.loss)[:, 0]  # (B, steps + 1)

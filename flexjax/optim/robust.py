@@ -7,12 +7,12 @@ samples K_i = K ⊙ (1 + r_i), r_i ∈ [−rel, rel]ⁿ, each with its own stati
 and target (they depend on K), evaluated for the whole swarm in one call: a vmap over samples of
 a vmap over particles, (M, S) simulations.
 
-Samples (``stiffness_samples``), fixed and seeded so the objective is deterministic:
-
-* ``lhs`` (default): the nominal K first, then a Latin hypercube of M − 1 points on the levels
-  linspace(−rel, rel, M − 1) of every joint (each level used once per joint, the pairing of
-  joints a seeded random permutation), so every joint's extremes ±rel are in the set.
-* ``corners``: the nominal K and the 2ⁿ corners of the box (M = 2ⁿ + 1).
+Samples (``stiffness_samples``), fixed and seeded so the objective is deterministic, the
+nominal K first: the box's corners (M = 2ⁿ + 1), the half-fraction of them in which every pair
+of joints takes all four extreme combinations (M = 2ⁿ⁻¹ + 1: 9 for four joints), or a Latin
+hypercube whose levels include every joint's extremes (other M). The worst case of a
+trajectory tuned to fewer, interior samples is easily elsewhere: on experiment A a worst-of-9
+Latin-hypercube optimum left 2.8× the nominal optimum's worst E_vib over the 3⁴ grid.
 
 ``stiffness_grid`` gives a full-factorial grid (levelsⁿ points) for reporting E_vib across the
 range (``stiffness_report``), independent of the samples optimised over.
@@ -36,7 +36,7 @@ from flexjax import rollout
 from flexjax.energy import static_deflection
 from flexjax.optim import gradient
 
-SCHEMES = ("lhs", "corners")
+SCHEMES = ("auto", "lhs", "corners", "half-corners")
 MODES = ("mean", "worst")
 
 
@@ -48,16 +48,38 @@ class StiffnessSet(NamedTuple):
     target_deflection: jax.Array  # (M, n) static δ* at the target [rad]
 
 
+def _half_fraction(n: int) -> np.ndarray:
+    """(2ⁿ⁻¹, n) ±1 rows of the half-fraction two-level design: the full design of the first
+    n − 1 joints, the last joint the product of the others (resolution n)."""
+    if n == 1:
+        return np.array([[-1.0], [1.0]])
+    base = np.array(list(itertools.product((-1.0, 1.0), repeat=n - 1)))
+    return np.concatenate([base, np.prod(base, axis=1, keepdims=True)], axis=1)
+
+
+def default_scheme(n_joints: int, count: int) -> str:
+    """``auto``'s choice: the corner design of M = count samples if there is one, else ``lhs``."""
+    if count == 2 ** n_joints + 1:
+        return "corners"
+    if n_joints > 1 and count == 2 ** (n_joints - 1) + 1:
+        return "half-corners"
+    return "lhs"
+
+
 def stiffness_samples(stiffness, rel: float, count: int, seed: int = 0,
-                      scheme: str = "lhs") -> np.ndarray:
+                      scheme: str = "auto") -> np.ndarray:
     """(M, n) stiffness samples [Nm/rad] about the nominal ``stiffness`` (n,), row 0 nominal.
 
     Args:
       stiffness: (n,) nominal K [Nm/rad].
       rel: relative half-width of the box, K ⊙ (1 ± rel).
-      count: M for ``lhs`` (≥ 1; 1 gives the nominal K alone); ignored for ``corners``.
+      count: M ≥ 1 (1 gives the nominal K alone); ignored by ``corners`` / ``half-corners``.
       seed: numpy seed of the Latin hypercube's pairing.
-      scheme: ``lhs`` or ``corners`` (see the module docstring).
+      scheme: ``corners`` (nominal + the 2ⁿ corners), ``half-corners`` (nominal + the 2ⁿ⁻¹
+        corners of the half-fraction design, in which every pair of joints takes all four
+        extreme combinations), ``lhs`` (nominal + a Latin hypercube of M − 1 points on the
+        levels linspace(−rel, rel, M − 1) of every joint, the pairing seeded), or ``auto``: the
+        corner design whose size is M (M = 2ⁿ + 1 or 2ⁿ⁻¹ + 1), else ``lhs``.
 
     Returns:
       (M, n) numpy float64.
@@ -66,8 +88,12 @@ def stiffness_samples(stiffness, rel: float, count: int, seed: int = 0,
     n = k.shape[0]
     if rel < 0:
         raise ValueError(f"rel must be >= 0, got {rel}")
+    if scheme == "auto":
+        scheme = default_scheme(n, count)
     if scheme == "corners":
         offsets = np.array(list(itertools.product((-1.0, 1.0), repeat=n)))
+    elif scheme == "half-corners":
+        offsets = _half_fraction(n)
     elif scheme == "lhs":
         if count < 1:
             raise ValueError(f"count must be >= 1, got {count}")
@@ -138,14 +164,14 @@ def sampled_metrics(problem: rollout.Problem, samples: StiffnessSet, increments:
 
 
 def relative_offsets(n: int, rel: float, count: int, seed: int = 0,
-                     scheme: str = "lhs") -> np.ndarray:
+                     scheme: str = "auto") -> np.ndarray:
     """(M, n) relative stiffness offsets r_i (K_i = K ⊙ (1 + r_i)), row 0 zero: the
     ``stiffness_samples`` of a unit stiffness, minus one."""
     return stiffness_samples(np.ones(n), rel, count, seed, scheme) - 1.0
 
 
 def robust_fitness_of(opt, rel: float, samples: int, mode: str = "mean", seed: int = 0,
-                      scheme: str = "lhs"):
+                      scheme: str = "auto"):
     """``robust_fitness`` as a function of the problem too: fitness_of(problem, x (S, D)) →
     (S,), the samples taken relative to ``problem.stiffness`` and their static deflections
     solved inside (2M small Newton solves per call), so it vmaps over a batch of tasks like
@@ -169,7 +195,7 @@ def robust_fitness_of(opt, rel: float, samples: int, mode: str = "mean", seed: i
 
 
 def robust_fitness(opt, rel: float, samples: int, mode: str = "mean", seed: int = 0,
-                   scheme: str = "lhs"):
+                   scheme: str = "auto"):
     """CP-PSO fitness (S, D) → (S,) of the robust objective: the mean or worst over the stiffness
     samples of the configured energy, plus the configured constraint penalty (once: the
     constraints do not depend on K). A failed simulation under any sample gives +inf.
@@ -220,7 +246,7 @@ def robust_loss(samples: StiffnessSet, mode: str = "mean",
 
 
 def optimisation_robust_loss(opt, rel: float, samples: int, mode: str = "mean", seed: int = 0,
-                             scheme: str = "lhs",
+                             scheme: str = "auto",
                              checkpoint: gradient.Checkpoint | None = gradient.DEFAULT_CHECKPOINT):
     """``robust_loss`` of a configured experiment (its objective, margins and K_penalty), on
     the same samples as ``robust_fitness(opt, rel, samples, mode, seed, scheme)``."""

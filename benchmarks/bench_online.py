@@ -2,7 +2,7 @@
 
 Measures, after warm-up, with ``time.perf_counter_ns`` and the garbage collector off:
 
-* ``DKAPlanner`` (AOT-compiled closed-form DKA plan): p50 / p99 over 10,000 calls, numpy inputs
+* ``DKAPlanner.replan`` (AOT-compiled closed-form DKA plan, packed numpy output): p50 / p99 over 10,000 calls, numpy inputs
   to numpy outputs, for 1 and 7 joints; each call plans from a different state. Peer in the same
   run: Ruckig's ``calculate`` for the comparable replan (from the same current state to the target
   with zero final velocity and acceleration, the remaining time as ``minimum_duration``).
@@ -41,6 +41,10 @@ def _parse():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--json", help="write the records (a JSON list) to this path")
     parser.add_argument("--calls", type=int, default=10_000, help="timed calls per latency")
+    parser.add_argument(
+        "--repeats", type=int, default=5,
+        help="DKA: independent runs of --calls calls; p50/p99 reported as the median over runs",
+    )
     parser.add_argument(
         "--async-dispatch", action="store_true", help="leave JAX's CPU async dispatch on"
     )
@@ -115,7 +119,7 @@ def bench_dka(n_joints: int, n_calls: int):
     statuses = np.empty(n_calls, np.int32)
 
     def call(i):
-        plan = planner(t_sd0[i], T, pos[i], vel[i], acc[i], target[i])
+        plan = planner.replan(t_sd0[i], T, pos[i], vel[i], acc[i], target[i])
         statuses[i] = plan.overall_status
 
     lat = _latencies_us(call, n_calls)
@@ -234,13 +238,16 @@ def main(args):
 
     rows = []
     for n_joints, tag in ((1, "_1dof"), (7, "")):
-        lat = bench_dka(n_joints, args.calls)
-        p50, p99 = np.percentile(lat, [50, 99])
+        runs = np.array([np.percentile(bench_dka(n_joints, args.calls), [50, 99])
+                         for _ in range(max(1, args.repeats))])
+        p50, p99 = np.median(runs, axis=0)
+        print(f"dka {n_joints} joint(s): p99 per run of {args.calls} calls "
+              + ", ".join(f"{x:.1f}" for x in runs[:, 1]) + " us")
         peer = "ruckig.calculate"
         met = "met" if p99 <= TARGET_P99_US else "MISSED"
         rows.append(
             (f"dka {n_joints} joint(s){suffix}", f"{p50:.1f}", f"{p99:.1f}",
-             f"numpy in/out; p99 target {TARGET_P99_US:.0f} us {met}")
+             f"numpy in/out, median of {len(runs)} runs; p99 target {TARGET_P99_US:.0f} us {met}")
         )  # fmt: skip
         r50 = r99 = None
         if not args.dka_only:
@@ -264,6 +271,7 @@ def main(args):
         records.append(
             _record(f"dka_p99_us{tag}{suffix}", p99, "us", r99 is not None and peer, r99, device)
         )
+        records[-1]["p99_per_run_us"] = runs[:, 1].tolist()
 
     if not args.dka_only:
         for n_joints, tag in ((1, "_1dof"), (7, "")):
@@ -291,7 +299,8 @@ def main(args):
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "async.json")
             cmd = [sys.executable, os.path.abspath(__file__), "--async-dispatch", "--dka-only",
-                   "--calls", str(args.calls), "--json", path]  # fmt: skip
+                   "--calls", str(args.calls), "--repeats", str(args.repeats),
+                   "--json", path]  # fmt: skip
             child = subprocess.run(cmd, capture_output=True, text=True)
             if child.returncode == 0:
                 with open(path) as f:

@@ -403,6 +403,10 @@ def test_planner_matches_dka_plan(inputs, n_joints):
     want = dka.dka_plan(*state)
     _assert_plans_close(got, want)
     assert got.status.dtype == np.int32 and isinstance(got.dec_coef, np.ndarray)
+    packed = planner.replan(*state)  # the low-latency path: the same numbers, lazily named
+    assert packed.overall_status == int(want.overall_status)
+    for name in dka.DKAPlan._fields:
+        np.testing.assert_array_equal(getattr(packed, name), getattr(got, name), err_msg=name)
 
 
 def test_paper_experiment_c():

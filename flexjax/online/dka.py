@@ -440,11 +440,12 @@ def dka_evaluate(plan: DKAPlan, t, fallback_pos, fallback_vel, fallback_acc):
     )
 
 
-# Rows of the packed (30, n) output of the compiled planner: DKAPlan's fields, status last.
+# Rows of the packed (31, n) output of the compiled planner: DKAPlan's fields, then the status
+# per joint and the overall status (broadcast over the joints).
 _PACKED_FIELDS = (
     ("t_sd0", 1), ("t_sd2", 1), ("t_sd3", 1), ("t_lvk0", 1), ("t_a0", 1), ("t_end", 1),
     ("dec_coef", 14), ("pos_lvk0", 1), ("vel_low", 1), ("acc_coef", 6), ("target", 1),
-    ("status", 1),
+    ("status", 1), ("overall_status", 1),
 )  # fmt: skip
 _PACKED_ROWS = sum(w for _, w in _PACKED_FIELDS)
 _PACK_CHUNK = 8  # rows per fused block, see _packed_plan
@@ -453,7 +454,7 @@ _PACK_CHUNK = 8  # rows per fused block, see _packed_plan
 def _packed_index():
     """(row index or slice, is_block) of each float field in _PACKED_FIELDS, in order."""
     index, row = [], 0
-    for name, width in _PACKED_FIELDS[:-1]:
+    for name, width in _PACKED_FIELDS[:-2]:
         index.append((row, False) if width == 1 else (slice(row, row + width), True))
         row += width
     return tuple(index)
@@ -463,7 +464,7 @@ _PACKED_INDEX = _packed_index()
 
 
 def _packed_plan(inputs, factors, min_time, min_speed):
-    """dka_plan on a packed (6, n) input [t_sd0, T, pos0, vel0, acc0, target] -> (30, n).
+    """dka_plan on a packed (6, n) input [t_sd0, T, pos0, vel0, acc0, target] -> (31, n).
 
     Shaped for XLA:CPU latency, measured on a 2-core machine: rows are built in blocks of
     ``_PACK_CHUNK`` behind optimization barriers, so the program is a handful of fused loops.
@@ -477,6 +478,8 @@ def _packed_plan(inputs, factors, min_time, min_speed):
     rows = []
     for name, width in _PACKED_FIELDS:
         x = getattr(plan, name).astype(inputs.dtype)
+        if name == "overall_status":  # () -> J: one row like the others
+            x = jnp.broadcast_to(x, inputs.shape[1:])
         rows += [x] if width == 1 else [x[..., i] for i in range(width)]
     blocks = [
         jax.lax.optimization_barrier(jnp.stack(rows[i : i + _PACK_CHUNK]))
@@ -489,7 +492,7 @@ class DKAPlanner:
     """Low-latency numpy-in / numpy-out DKA planning for a fixed number of joints.
 
     The factors are fixed at construction; the plan is compiled ahead of time
-    (``jax.jit(...).lower(...).compile()``) for one packed (6, n) input and one packed (30, n)
+    (``jax.jit(...).lower(...).compile()``) for one packed (6, n) input and one packed (31, n)
     output, so a call is one transfer each way, with no tracing and no cache lookup.
 
     For a 1 kHz loop, start JAX with ``jax.config.update("jax_cpu_enable_async_dispatch",
@@ -531,20 +534,60 @@ class DKAPlanner:
         self._compiled = jax.jit(packed).lower(spec).compile()
         self._inputs = np.empty((6, self.n_joints), dtype=self.dtype)
 
-    def __call__(self, t_sd0, T, pos0, vel0, acc0, target) -> DKAPlan:
-        """Plans from numpy inputs (times scalar or (n,), states (n,)); returns numpy fields.
-
-        Field shapes as in :class:`DKAPlan` with J = (n,); the arrays are views of one buffer.
-        """
+    def replan(self, t_sd0, T, pos0, vel0, acc0, target) -> "PackedPlan":
+        """The low-latency call: numpy inputs (times scalar or (n,), states (n,)) to the packed
+        (31, n) numpy plan, wrapped in a :class:`PackedPlan` whose fields are views taken on
+        access. One copy in, one compiled call, no per-field work."""
         inputs = self._inputs
         inputs[0], inputs[1] = t_sd0, T
         inputs[2], inputs[3], inputs[4], inputs[5] = pos0, vel0, acc0, target
         # Refilling the buffer next call is safe even if jax aliased it: np.asarray waits for
         # the result, and the computation reads its input only before producing it.
-        packed = np.asarray(self._compiled(inputs))
-        status = packed[-1].astype(np.int32)
+        return PackedPlan(np.asarray(self._compiled(inputs)))
+
+    def __call__(self, t_sd0, T, pos0, vel0, acc0, target) -> DKAPlan:
+        """Plans from numpy inputs (times scalar or (n,), states (n,)); returns numpy fields.
+
+        Field shapes as in :class:`DKAPlan` with J = (n,); the arrays are views of one buffer.
+        ``replan`` is the same without building the named tuple (about half the latency).
+        """
+        return self.replan(t_sd0, T, pos0, vel0, acc0, target).to_plan()
+
+
+class PackedPlan:
+    """A plan as the compiled planner returns it: one (31, n) numpy array (rows: DKAPlan's
+    fields in order, coefficient blocks row by row, then the status per joint and the overall
+    status). Attributes give DKAPlan's fields as numpy views (status as int32)."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: np.ndarray):
+        self.array = array
+
+    @property
+    def overall_status(self) -> int:
+        """The largest status over the joints (``OK`` = 0 when every joint is feasible)."""
+        return int(self.array[-1, 0])
+
+    @property
+    def status(self) -> np.ndarray:
+        """(n,) int32 status per joint."""
+        return self.array[-2].astype(np.int32)
+
+    def to_plan(self) -> DKAPlan:
+        """The fields as a :class:`DKAPlan` of numpy arrays (views of ``array``)."""
+        a = self.array
+        status = a[-2].astype(np.int32)
         return DKAPlan(
-            *(packed[rows].T if block else packed[rows] for rows, block in _PACKED_INDEX),
+            *(a[rows].T if block else a[rows] for rows, block in _PACKED_INDEX),
             status=status,
-            overall_status=status.max(),
+            overall_status=np.int32(a[-1, 0]),
         )
+
+
+def _packed_field(rows, block):
+    return property(lambda self: self.array[rows].T if block else self.array[rows])
+
+
+for (_name, _), (_rows, _block) in zip(_PACKED_FIELDS, _PACKED_INDEX):
+    setattr(PackedPlan, _name, _packed_field(_rows, _block))

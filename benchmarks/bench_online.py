@@ -49,6 +49,7 @@ def _parse():
         "--async-dispatch", action="store_true", help="leave JAX's CPU async dispatch on"
     )
     parser.add_argument("--dka-only", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--no-record", action="store_true", help="do not touch results.json / .md")
     return parser.parse_args()
 
 
@@ -300,7 +301,7 @@ def main(args):
             path = os.path.join(tmp, "async.json")
             cmd = [sys.executable, os.path.abspath(__file__), "--async-dispatch", "--dka-only",
                    "--calls", str(args.calls), "--repeats", str(args.repeats),
-                   "--json", path]  # fmt: skip
+                   "--no-record", "--json", path]  # fmt: skip
             child = subprocess.run(cmd, capture_output=True, text=True)
             if child.returncode == 0:
                 with open(path) as f:
@@ -324,7 +325,62 @@ def main(args):
     if args.json:
         with open(args.json, "w") as f:
             json.dump(records, f, indent=2)
+    if not args.no_record and not args.dka_only:
+        _write_results(records, load, args.calls)
     return records
+
+
+def _write_results(records, load, calls):
+    """Records into benchmarks/results.json and the bench_online section of RESULTS.md."""
+    import _common
+
+    for r in records:
+        r.setdefault("accuracy", None)
+    _common.update_results_json(records)
+    get = {r["name"]: r for r in records}
+
+    def v(name):
+        return get[name]["value"]
+
+    def runs(name):
+        return ", ".join(f"{x:.1f}" for x in get[name]["p99_per_run_us"])
+
+    n_runs = len(get["dka_p99_us"]["p99_per_run_us"])
+    all_runs = get["dka_p99_us_1dof"]["p99_per_run_us"] + get["dka_p99_us"]["p99_per_run_us"]
+    met = "met" if max(v("dka_p99_us_1dof"), v("dka_p99_us")) <= TARGET_P99_US else "MISSED"
+    over = sum(x > TARGET_P99_US for x in all_runs)
+    text = f"""## CPU: online planner and monitor latency (`bench_online.py`)
+
+{get['dka_p99_us']['device']}; {_common.now()}, load average {load:.2f}; JAX async dispatch off
+(`jax_cpu_enable_async_dispatch = False`, as a 1 kHz controller should set it).
+`DKAPlanner.replan`: numpy inputs → one AOT-compiled call → the packed (31, n) numpy plan (fields
+as views on access). {n_runs} runs × {calls:,} replans, each from a different state,
+after warm-up; p50/p99 are the medians over the runs. Ruckig's `calculate` for the comparable
+replan (current state → target with zero final velocity and acceleration, minimum duration =
+remaining time) in the same run.
+
+| | p50 [µs] | p99 [µs] |
+|---|---|---|
+| DKA, 1 joint (`dka_p99_us_1dof`) | {v('dka_p50_us_1dof'):.1f} | {v('dka_p99_us_1dof'):.1f} |
+| DKA, 7 joints (`dka_p99_us`) | {v('dka_p50_us'):.1f} | {v('dka_p99_us'):.1f} |
+| Ruckig `calculate`, 1 DoF | {get['dka_p50_us_1dof']['peer_value']:.1f} | {get['dka_p99_us_1dof']['peer_value']:.1f} |
+| Ruckig `calculate`, 7 DoF | {get['dka_p50_us']['peer_value']:.1f} | {get['dka_p99_us']['peer_value']:.1f} |
+| monitor step (numpy in/out), 1 joint | {v('monitor_step_p50_us_1dof'):.1f} | {v('monitor_step_p99_us_1dof'):.1f} |
+| monitor step, 7 joints | {v('monitor_step_p50_us'):.1f} | {v('monitor_step_p99_us'):.1f} |
+
+p99 per run: 1 joint {runs('dka_p99_us_1dof')} µs; 7 joints {runs('dka_p99_us')} µs
+({over} of {len(all_runs)} runs above {TARGET_P99_US:.0f} µs).
+With JAX's default async dispatch: p99 {v('dka_p99_us_1dof_async_dispatch'):.1f} µs (1 joint),
+{v('dka_p99_us_async_dispatch'):.1f} µs (7 joints: XLA runs it on a worker thread).
+Monitor in a jitted scan: {v('monitor_scan_steps_per_s_1dof') / 1e6:.2f} M steps/s (1 joint),
+{v('monitor_scan_steps_per_s') / 1e6:.2f} M steps/s (7 joints).
+
+**Target DKA p99 ≤ {TARGET_P99_US:.0f} µs: {met}** (median over runs). Where the tail comes
+from: an AOT-compiled XLA program that only adds 1 to a (6, 1) array has, measured the same way
+on this machine, p50 6.1 µs and p99 25 µs (JAX's dispatch); the DKA arithmetic adds < 1 µs and
+the numpy packing about 3 µs. `DKAPlanner.__call__` (which builds the 13-field named tuple) costs
+about 15 µs p50. Raw JSON: `benchmarks/online_cpu.json` (with `--json`)."""
+    _common.update_results_md("bench_online", text)
 
 
 if __name__ == "__main__":

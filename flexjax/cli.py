@@ -51,8 +51,12 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true")
 
     b = sub.add_parser("bench", help="run the benchmark scripts of benchmarks/")
-    b.add_argument("--quick", action="store_true")
-    b.add_argument("--out", default="benchmarks", help="where results.json goes")
+    b.add_argument("--quick", action="store_true", help="smaller smoke-test variants")
+    b.add_argument("--out", default="benchmarks",
+                   help="benchmarks (record into results.json / RESULTS.md) or a directory for "
+                        "one JSON per script")
+    b.add_argument("--only", help="comma-separated: simulate, cpu_peers, pso, online, gpu "
+                                  "(default: the CPU set, or gpu on a GPU)")
     return p
 
 
@@ -152,7 +156,7 @@ def _dispatch(args) -> int:
         _enable_x64()
         from flexjax import bench
 
-        return bench.run_bench(args.out, quick=args.quick)
+        return bench.run_bench(args.out, quick=args.quick, only=args.only)
     raise ConfigError("command", f"unknown command {cmd!r}")
 
 

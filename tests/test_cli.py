@@ -83,6 +83,24 @@ def test_bad_input_one_line_exit_2_nothing_left(case, command, tmp_path, capsys)
     assert not out.exists()
 
 
+def test_bench_unknown_name_one_line_exit_2(tmp_path, capsys):
+    out = tmp_path / "bench"
+    code = main(["bench", "--only", "simulate,nope", "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("flexjax: error: only"), err
+    assert "nope" in err[0] and not out.exists()
+
+
+def test_bench_plan_picks_the_set_for_the_device():
+    from flexjax import bench
+
+    assert bench.plan(None, "cpu") == list(bench.CPU_SET)
+    assert bench.plan(None, "gpu") == ["gpu"]
+    assert bench.plan("online, pso", "gpu") == ["online", "pso"]
+    for name in bench.SCRIPTS:  # every script named exists in the checkout
+        assert (bench.benchmarks_dir() / bench.SCRIPTS[name][0]).is_file()
+
+
 def test_bad_input_from_a_real_process(tmp_path):
     """The same through the installed entry point: exit 2, one stderr line, no traceback."""
     cfg = _write(tmp_path, "bad.toml", BAD["unknown robot"][0])

@@ -1,0 +1,102 @@
+"""``flexjax bench``: run the benchmark scripts of a source checkout's ``benchmarks/``.
+
+The scripts themselves (``benchmarks/bench_*.py``) are the measurement; this module only picks
+the set for the device JAX sees, runs each in its own process (one JAX configuration per script,
+as each sets ``jax_enable_x64`` and, for the online latency, async dispatch before first use),
+streams their output, and prints a summary. Each script writes its records into
+``benchmarks/results.json`` and its section of ``benchmarks/RESULTS.md``, or, with ``--out DIR``
+other than the checkout's ``benchmarks``, a JSON per script into ``DIR`` and nothing else.
+
+Sets (``--only`` picks a subset by name):
+
+* CPU: ``simulate`` (throughput vs SciPy Radau), ``cpu_peers`` (MuJoCo C, diffrax, pyswarms),
+  ``pso`` (experiment A vs pyswarms + Radau, evosax), ``online`` (DKA / monitor latency vs Ruckig);
+* GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs swarm).
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from flexjax.errors import ConfigError
+
+#: name -> (script, arguments added by --quick, raw JSON kept in benchmarks/ when recording,
+#: whether the script takes --no-record)
+SCRIPTS = {
+    "simulate": ("bench_simulate.py", ["--quick"], None, True),
+    "cpu_peers": ("bench_cpu_peers.py", ["--quick"], None, True),
+    "pso": ("bench_pso.py", ["--quick"], None, True),
+    "online": ("bench_online.py", ["--calls", "2000", "--repeats", "2"], "online_cpu.json", True),
+    "gpu": ("bench_gpu.py", ["--max-batch", "4096", "--swarms", "1,64"], "gpu.json", False),
+}
+CPU_SET = ("simulate", "cpu_peers", "pso", "online")
+GPU_SET = ("gpu",)
+
+
+def benchmarks_dir() -> Path:
+    """The checkout's ``benchmarks/`` (beside the ``flexjax`` package), or a ConfigError."""
+    here = Path(__file__).resolve().parent.parent / "benchmarks"
+    if not (here / "_common.py").is_file():
+        raise ConfigError(
+            "bench", f"no benchmarks/ beside the package ({here}): flexjax bench runs the "
+            "scripts of a source checkout (git clone, then pip install -e .)",
+        )
+    return here
+
+
+def _platform() -> str:
+    import jax
+
+    return jax.default_backend()
+
+
+def plan(only: str | None, platform: str) -> list[str]:
+    """The script names to run: ``only`` (comma-separated) or the set for ``platform``."""
+    if only:
+        names = [n.strip() for n in only.split(",") if n.strip()]
+        bad = [n for n in names if n not in SCRIPTS]
+        if bad or not names:
+            raise ConfigError("only", f"unknown benchmark {', '.join(bad) or only!r}; "
+                              f"allowed: {', '.join(SCRIPTS)}")
+        return names
+    return list(GPU_SET if platform in ("gpu", "cuda", "rocm") else CPU_SET)
+
+
+def run_bench(out: str, quick: bool = False, only: str | None = None) -> int:
+    """Runs the selected scripts one after another; returns 0 if all succeeded, else 1.
+
+    Args:
+      out: ``benchmarks`` (the checkout's: results go into results.json / RESULTS.md) or another
+        directory (each script's JSON goes there; the checkout's records are left alone).
+      quick: smaller, faster variants (smoke runs; their numbers are not the recorded ones).
+      only: comma-separated names of ``SCRIPTS``.
+    """
+    bench = benchmarks_dir()
+    names = plan(only, _platform())
+    out_path = Path(out).resolve()
+    record = out_path == bench.resolve()
+    if not record:
+        out_path.mkdir(parents=True, exist_ok=True)
+    summary = []
+    for i, name in enumerate(names, 1):
+        script, quick_args, raw_json, takes_no_record = SCRIPTS[name]
+        cmd = [sys.executable, str(bench / script)] + (quick_args if quick else [])
+        if not record:
+            cmd += ["--json", str(out_path / f"{name}.json")]
+            cmd += ["--no-record"] if takes_no_record else []
+        elif raw_json:
+            cmd += ["--json", str(bench / raw_json)]
+        print(f"flexjax bench [{i}/{len(names)}] {name}: {' '.join(cmd[1:])}", flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.call(cmd, env=dict(os.environ))
+        summary.append((name, rc, time.perf_counter() - t0))
+    print("flexjax bench summary:")
+    for name, rc, wall in summary:
+        print(f"  {name:10s} {'ok' if rc == 0 else f'FAILED (exit {rc})':18s} {wall:8.1f} s")
+    where = "benchmarks/results.json and benchmarks/RESULTS.md" if record else str(out_path)
+    print(f"flexjax bench: results in {where}")
+    return 0 if all(rc == 0 for _, rc, _ in summary) else 1

@@ -51,7 +51,7 @@ import numpy as np  # noqa: E402
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
 
-from flexjax import rollout  # noqa: E402
+from flexjax import baselines, rollout  # noqa: E402
 from flexjax.experiments import make_optimisation, make_problem, make_setup  # noqa: E402
 from flexjax.io import config as cfgmod  # noqa: E402
 from flexjax.optim import gradient, pso, robust  # noqa: E402
@@ -315,6 +315,35 @@ def print_hybrid(r: dict) -> None:
 # Robust vs nominal.
 
 
+def _hybrid_run(args, opt, seeds, fitness, loss, timing, tag):
+    """CP-PSO (``--robust-iterations``) for each seed, then ``--robust-gradient-steps`` Adam
+    steps from each swarm's best and from the initial trajectory; the best point found."""
+    D = opt.params.lower.shape[0]
+    sw = Swarms(opt, seeds, fitness)
+    sw.advance(args.robust_iterations)
+    timing[f"{tag}_pso_compile"], timing[f"{tag}_pso_run"] = sw.compile_s, sw.run_s
+    pso_fit = np.asarray(sw.state.global_best_fitness)
+    position = np.asarray(sw.state.global_best_position)[int(np.argmin(pso_fit))]
+    best_fit, polished = float(pso_fit.min()), None
+    if args.robust_gradient_steps > 0:
+        starts, _ = gradient.top_personal_bests(sw.state, 1)
+        starts = jnp.concatenate([starts.reshape(-1, D), jnp.zeros((1, D), opt.setup.dtype)])
+        polisher = gradient.make_polisher(opt, args.robust_gradient_steps, args.lr, fitness, loss)
+        t0 = time.perf_counter()
+        c = polisher.lower(opt.problem, starts).compile()
+        timing[f"{tag}_polish_compile"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        out = c(opt.problem, starts)
+        pf = np.asarray(out.fitness)
+        timing[f"{tag}_polish_run"] = time.perf_counter() - t0
+        polished = pf.tolist()
+        if pf.min() < best_fit:
+            position = np.asarray(out.position)[int(np.argmin(pf))]
+            best_fit = float(pf.min())
+        log(f"{tag}: swarms {pso_fit}; polished (swarm bests, initial) {pf}")
+    return position, best_fit, pso_fit.tolist(), polished
+
+
 def section_robust(args, nominal_position=None) -> dict:
     rel, M, mode = args.rel, args.robust_samples, "worst"
     cfg = small_a(args.swarm, **{"optimizer.robust_stiffness_rel": rel,
@@ -322,44 +351,23 @@ def section_robust(args, nominal_position=None) -> dict:
                                  "optimizer.robust_mode": mode})
     setup = make_setup(cfg)
     opt = make_optimisation(setup)
-    D = opt.params.lower.shape[0]
     seeds = list(range(args.robust_seeds))
     timing = {}
+    method = (f"{len(seeds)} seeds × {args.swarm} particles × {args.robust_iterations} it, then "
+              f"{args.robust_gradient_steps} Adam steps from each swarm's best and from the "
+              "initial trajectory")
+    nominal_from = "the hybrid section's best"
     if nominal_position is None:
-        log("robust: nominal optimum by CP-PSO (no hybrid section run)")
-        sw = Swarms(opt, seeds)
-        sw.advance(args.robust_iterations)
-        fit = np.asarray(sw.state.global_best_fitness)
-        nominal_position = np.asarray(sw.state.global_best_position)[int(np.argmin(fit))]
+        nominal_from = "the same hybrid procedure on the nominal objective"
+        log(f"robust: nominal optimum by the hybrid on the nominal objective, {method}")
+        nominal_position, _, _, _ = _hybrid_run(
+            args, opt, seeds, opt.fitness, gradient.optimisation_loss(opt), timing, "nominal")
     fitness = robust.robust_fitness(opt, rel, M, mode)
+    loss = robust.optimisation_robust_loss(opt, rel, M, mode)
     log(f"robust: hybrid on the worst of {M} samples (±{rel:.0%}, "
-        f"{robust.default_scheme(opt.problem.n_joints, M)}), {len(seeds)} seeds × {args.swarm} "
-        f"particles × {args.robust_iterations} it, then {args.robust_gradient_steps} Adam steps "
-        "from each swarm's best and from the initial trajectory")
-    sw = Swarms(opt, seeds, fitness)
-    sw.advance(args.robust_iterations)
-    timing["pso_compile"], timing["pso_run"] = sw.compile_s, sw.run_s
-    rfit = np.asarray(sw.state.global_best_fitness)
-    robust_position = np.asarray(sw.state.global_best_position)[int(np.argmin(rfit))]
-    best_fit = float(rfit.min())
-    robust_polished_fit = None
-    if args.robust_gradient_steps > 0:
-        loss = robust.optimisation_robust_loss(opt, rel, M, mode)
-        starts, _ = gradient.top_personal_bests(sw.state, 1)
-        starts = jnp.concatenate([starts.reshape(-1, D), jnp.zeros((1, D), opt.setup.dtype)])
-        polisher = gradient.make_polisher(opt, args.robust_gradient_steps, args.lr, fitness, loss)
-        t0 = time.perf_counter()
-        c = polisher.lower(opt.problem, starts).compile()
-        timing["polish_compile"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        out = c(opt.problem, starts)
-        pf = np.asarray(out.fitness)
-        timing["polish_run"] = time.perf_counter() - t0
-        robust_polished_fit = pf.tolist()
-        if pf.min() < best_fit:
-            robust_position = np.asarray(out.position)[int(np.argmin(pf))]
-            best_fit = float(pf.min())
-        log(f"robust polish: swarms {rfit}; polished (swarm bests, initial) {pf}")
+        f"{robust.default_scheme(opt.problem.n_joints, M)}), {method}")
+    robust_position, best_fit, rfit, robust_polished_fit = _hybrid_run(
+        args, opt, seeds, fitness, loss, timing, "robust")
     sims = (args.swarm * (1 + args.robust_iterations) * M
             + (2 + gradient.GRADIENT_STEP_COST * args.robust_gradient_steps) * M
             * (len(seeds) + 1) / len(seeds))
@@ -376,6 +384,8 @@ def section_robust(args, nominal_position=None) -> dict:
         "nominal-optimised": (opt.problem, np.asarray(nominal_position).reshape(shape)),
         "robust-optimised": (opt.problem, robust_position.reshape(shape)),
     }
+    trajectories.update({name: (p, zero) for name, p in baselines.shaped_problems(
+        setup.robot, setup.waypoints, setup.duration, opt.problem, cfg.simulation).items()})
     table = {}
     for name, (p, x) in trajectories.items():
         table[name] = robust.stiffness_report(p, x, rel, levels=3, extra=extra)
@@ -394,12 +404,15 @@ def section_robust(args, nominal_position=None) -> dict:
             np.asarray(opt.problem.stiffness), rel, M).tolist(),
         "simulations_per_seed": sims,
         "robust_objective": best_fit,
-        "robust_pso_fitness": rfit.tolist(),
+        "robust_pso_fitness": rfit,
         "robust_polished_fitness": robust_polished_fit,
         "robust_constraints_satisfied": bool(np.all(margins >= 0)),
         "robust_worst_over_nominal_worst": rob_worst / nom_worst,
         "acceptance_2_met": bool(rob_worst <= 0.5 * nom_worst),
         "robust_position": robust_position.tolist(),
+        "nominal_from": nominal_from,
+        "shaped_arrival_s": {name: p.duration for name, (p, _) in trajectories.items()
+                             if name.startswith("ZVD")},
         "timing_s": timing,
     }
 

@@ -72,6 +72,7 @@ def make_problem(
     dtype=None,
     backend: str = "chain",
     stiffness=None,
+    shaper=None,
 ) -> Problem:
     """Sets up the simulation of one commanded trajectory.
 
@@ -84,16 +85,30 @@ def make_problem(
       kind: ``spline`` (paper IV.A), ``quintic`` or ``cycloid`` (baselines, DESIGN §4).
       dtype: float dtype of the device arrays (default: JAX's default float).
       stiffness: (n,) override of the robot's K [Nm/rad].
+      shaper: optional input shaper ``(times (m,) [s], amplitudes (m,))``, times[0] = 0,
+        amplitudes summing to 1, the same for every joint: the command becomes
+        θ_s(t) = Σ_i A_i θ(t − t_i), which arrives at T + times[-1]; the simulation then runs to
+        that arrival (``duration`` of the Problem) and the energies are taken there.
     """
     if kind not in TRAJECTORY_KINDS:
         raise ValueError(f"trajectory kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
     dtype = dtype or jnp.zeros(()).dtype
     w = np.asarray(waypoints, dtype=np.float64)
-    n_steps = max(1, int(round(duration / dt)))
-    h = duration / n_steps
+    if shaper is None:
+        delays, weights = np.zeros(1), np.ones(1)
+    else:
+        delays, weights = (np.asarray(a, dtype=np.float64).reshape(-1) for a in shaper)
+        if (delays.shape != weights.shape or delays[0] != 0 or np.any(np.diff(delays) < 0)
+                or abs(weights.sum() - 1.0) > 1e-12):
+            raise ValueError("shaper: times must start at 0 and increase, amplitudes sum to 1")
+    arrival = float(duration) + float(delays[-1])
+    n_steps = max(1, int(round(arrival / dt)))
+    h = arrival / n_steps
     n_settle = int(round(settle / h))
     times = stage_times(0.0, h, n_steps + n_settle).reshape(-1)
-    basis = _basis(kind, times, duration, w.shape[0] - 2)
+    parts = [_basis(kind, times - d, duration, w.shape[0] - 2) for d in delays]
+    basis = traj.Basis(*(sum(a * getattr(b, f) for a, b in zip(weights, parts))
+                         for f in ("pos", "vel", "acc")))
     shape = (n_steps + n_settle, 2, w.shape[0])
     dyn = make_dynamics(robot, backend, dtype)
     k = jnp.asarray(robot.stiffness if stiffness is None else stiffness, dtype)
@@ -113,7 +128,7 @@ def make_problem(
         n_steps=n_steps,
         n_settle=n_settle,
         newton_iterations=int(newton_iterations),
-        duration=float(duration),
+        duration=arrival,
     )
 
 

@@ -1,0 +1,109 @@
+"""Input-shaped baselines for the offline problem: ZVD shapers tuned to the arm's elastic modes.
+
+A trajectory optimised for the nominal stiffness K cancels vibration at the nominal mode
+frequencies; input shaping is the classical, model-light alternative: convolve the command with
+impulses that cancel the response at a mode's frequency, ZVD (zero vibration and derivative)
+being the shaper that tolerates frequency error best among the short ones. They cost a fixed
+delay (one damped period per shaped mode), so the shaped move arrives late by that much.
+
+Modes. With the motors held at the target θ* the links' small motion e about the static
+equilibrium q* obeys M(q*) ë + D ė + (K + G(q*)) e = 0 (G = ∂g/∂q, the gravity curvature;
+linearising eq. 7 of the paper), so ω_i² are the eigenvalues of (K + G, M) and the modal damping
+ratios ζ_i = φ_iᵀ D φ_i / (2 ω_i φ_iᵀ M φ_i).
+
+References: Singer & Seering 1990 (ZVD); Singhose 2009 (multi-mode shapers by convolution).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flexjax import rollout
+
+SHAPED_MODES = ("first", "all")
+
+
+def mode_frequencies(problem: rollout.Problem, q=None) -> tuple[np.ndarray, np.ndarray]:
+    """Natural frequencies [Hz] and damping ratios of the link modes about the static
+    equilibrium at the target (or at motor angle ``q``), ascending; shapes (n,), (n,)."""
+    dyn = problem.dynamics
+    theta = np.asarray(problem.target if q is None else q, dtype=np.float64)
+    q_eq = theta - np.asarray(problem.target_deflection, dtype=np.float64)
+    m, _ = dyn.terms(q_eq, np.zeros_like(q_eq))
+    m = np.asarray(m, dtype=np.float64)
+    stiff = np.diag(np.asarray(problem.stiffness, np.float64)) + np.asarray(
+        dyn.gravity_curvature(q_eq), dtype=np.float64)
+    # Symmetric-definite generalised eigenproblem via the Cholesky factor of M.
+    chol = np.linalg.cholesky(m)
+    inv = np.linalg.inv(chol)
+    w2, y = np.linalg.eigh(inv @ stiff @ inv.T)
+    phi = inv.T @ y
+    omega = np.sqrt(np.maximum(w2, 0.0))
+    d = np.diag(np.asarray(problem.damping, np.float64))
+    zeta = np.einsum("ji,jk,ki->i", phi, d, phi) / (2.0 * omega * np.einsum(
+        "ji,jk,ki->i", phi, m, phi))
+    return omega / (2.0 * np.pi), zeta
+
+
+def zvd(frequency_hz: float, damping_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """ZVD impulses (times (3,) [s], amplitudes (3,)) for one mode."""
+    zeta = float(damping_ratio)
+    root = np.sqrt(1.0 - zeta * zeta)
+    k = np.exp(-zeta * np.pi / root)
+    half = 0.5 / (float(frequency_hz) * root)
+    return np.array([0.0, half, 2.0 * half]), np.array([1.0, 2.0 * k, k * k]) / (1.0 + k) ** 2
+
+
+def convolve(*shapers) -> tuple[np.ndarray, np.ndarray]:
+    """The impulse sequence of shapers applied one after another (times sorted, merged)."""
+    times, amps = np.zeros(1), np.ones(1)
+    for t, a in shapers:
+        times = (times[:, None] + np.asarray(t)[None, :]).reshape(-1)
+        amps = (amps[:, None] * np.asarray(a)[None, :]).reshape(-1)
+    order = np.argsort(times, kind="stable")
+    times, amps = times[order], amps[order]
+    keep = np.concatenate([[True], np.diff(times) > 1e-12])
+    groups = np.cumsum(keep) - 1
+    return times[keep], np.bincount(groups, weights=amps)
+
+
+def zvd_shaper(problem: rollout.Problem, modes: str = "first") -> tuple[np.ndarray, np.ndarray]:
+    """ZVD for the lowest mode (``first``) or every mode convolved (``all``) of ``problem``'s arm
+    at its target; returns (times, amplitudes) for ``rollout.make_problem(shaper=...)``."""
+    if modes not in SHAPED_MODES:
+        raise ValueError(f"modes must be one of {SHAPED_MODES}, got {modes!r}")
+    f, z = mode_frequencies(problem)
+    pick = range(1) if modes == "first" else range(len(f))
+    return convolve(*(zvd(f[i], z[i]) for i in pick))
+
+
+def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
+                    simulation) -> dict[str, rollout.Problem]:
+    """The ZVD baselines of a task, name → Problem (simulate each with zero increments):
+
+    * ``ZVD first mode, spline, late`` / ``ZVD all modes, spline, late``: the initial waypoint
+      spline shaped for the lowest mode / for every mode; it arrives late by the shaper's
+      duration (one damped period per shaped mode);
+    * ``ZVD all modes, spline, on time`` / ``ZVD all modes, cycloid, on time``: the spline or the
+      cycloid compressed to T − Δ and then shaped, so the move still arrives at T (faster, so
+      larger peak speeds).
+
+    ``problem`` is the task's nominal Problem (modes at its target); ``simulation`` the config's
+    ``[simulation]`` section (dt, settle_s, newton_iterations).
+    """
+    first, every = zvd_shaper(problem, "first"), zvd_shaper(problem, "all")
+    delay = float(every[0][-1])
+    out = {}
+    for name, kind, shaper, length in (
+        ("ZVD first mode, spline, late", "spline", first, duration),
+        ("ZVD all modes, spline, late", "spline", every, duration),
+        ("ZVD all modes, spline, on time", "spline", every, duration - delay),
+        ("ZVD all modes, cycloid, on time", "cycloid", every, duration - delay),
+    ):
+        if length <= 0:
+            continue  # the shaper is longer than the move: no on-time variant
+        out[name] = rollout.make_problem(
+            robot, waypoints, length, dt=simulation.dt, settle=simulation.settle_s, kind=kind,
+            newton_iterations=simulation.newton_iterations, dtype=problem.basis_pos.dtype,
+            stiffness=problem.stiffness, shaper=shaper)
+    return out

@@ -78,7 +78,7 @@ def zvd_shaper(problem: rollout.Problem, modes: str = "first") -> tuple[np.ndarr
 
 
 def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
-                    simulation) -> dict[str, rollout.Problem]:
+                    simulation, on_time_only: bool = False) -> dict[str, rollout.Problem]:
     """The ZVD baselines of a task, name → Problem (simulate each with zero increments):
 
     * ``ZVD first mode, spline, late`` / ``ZVD all modes, spline, late``: the initial waypoint
@@ -89,7 +89,9 @@ def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
       larger peak speeds).
 
     ``problem`` is the task's nominal Problem (modes at its target); ``simulation`` the config's
-    ``[simulation]`` section (dt, settle_s, newton_iterations).
+    ``[simulation]`` section (dt, settle_s, newton_iterations). ``on_time_only``: only the
+    variants arriving at T (they share the nominal problem's step count, hence its compiled
+    simulation).
     """
     first, every = zvd_shaper(problem, "first"), zvd_shaper(problem, "all")
     delay = float(every[0][-1])
@@ -100,8 +102,8 @@ def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
         ("ZVD all modes, spline, on time", "spline", every, duration - delay),
         ("ZVD all modes, cycloid, on time", "cycloid", every, duration - delay),
     ):
-        if length <= 0:
-            continue  # the shaper is longer than the move: no on-time variant
+        if length <= 0 or (on_time_only and length == duration):
+            continue  # no on-time variant when the shaper outlasts the move
         out[name] = rollout.make_problem(
             robot, waypoints, length, dt=simulation.dt, settle=simulation.settle_s, kind=kind,
             newton_iterations=simulation.newton_iterations, dtype=problem.basis_pos.dtype,

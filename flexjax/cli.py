@@ -195,19 +195,35 @@ def _summary_simulate(r, out):
 
 def _summary_optimize(r, out):
     t = r["trajectories"]
-    lines = [f"{'trajectory':<10} {'E_vib [J]':>12} {'V_d [J]':>12} {'torque [Nm]':>12} "
+    lines = [f"{'trajectory':<12} {'E_vib [J]':>12} {'V_d [J]':>12} {'torque [Nm]':>12} "
              f"{'tip [mm]':>10}"]
     for k in ("initial", "quintic", "cycloid", "optimized"):
         m = t[k]
         if "note" in m:
-            lines.append(f"{k:<10} {m['note']}")
+            lines.append(f"{k:<12} {m['note']}")
             continue
         lines.append(
-            f"{k:<10} {_fmt(m['residual_vibration_energy_J']):>12} "
+            f"{k:<12} {_fmt(m['residual_vibration_energy_J']):>12} "
             f"{_fmt(m['residual_elastic_energy_J']):>12} {_fmt(m['peak_residual_torque_Nm']):>12} "
             f"{_fmt(m['tip_amplitude_mm']):>10}"
         )
+    for k, m in r.get("shaped_baselines", {}).items():
+        if isinstance(m, dict) and "residual_vibration_energy_J" in m:
+            label = k.replace("ZVD all modes, ", "ZVD ").replace(", on time", "")  # ZVD spline
+            lines.append(
+                f"{label:<12} {_fmt(m['residual_vibration_energy_J']):>12} "
+                f"{_fmt(m['residual_elastic_energy_J']):>12} "
+                f"{_fmt(m['peak_residual_torque_Nm']):>12} {_fmt(m['tip_amplitude_mm']):>10}")
+    if "shaped_baselines" in r:
+        lines.append(f"(ZVD: the spline or the cycloid, shortened by the shaper's "
+                     f"{r['shaped_baselines']['shaper_duration_s']:.3f} s and shaped for all "
+                     "modes at the target, arriving at T; not bound by the increment limits)")
     print("\n".join(lines))
+    if "robustness" in r:
+        rb = r["robustness"]
+        print(f"flexjax: E_vib over stiffness ±{100 * rb['stiffness_rel']:.0f}% (worst / nominal): "
+              + "; ".join(f"{k} {_fmt(v['worst_J'])} / {_fmt(v['nominal_J'])} J"
+                          for k, v in rb["trajectories"].items()))
     if "seed_summary" in r:
         q = r["seed_summary"]["vibration_energy_ratio"]
         print(f"flexjax: over {r['seed_summary']['n_seeds']} seeds, optimised/initial E_vib: "

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flexjax import baselines
 from flexjax import objective as obj
 from flexjax import rollout
 from flexjax import trajectory as traj
@@ -608,6 +609,22 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
     opt_e = table["optimized"]["residual_vibration_energy_J"]
     if init_e and opt_e is not None:
         result["vibration_energy_ratio"] = opt_e / init_e
+    if not closed:
+        result["shaped_baselines"] = _shaped_baselines(setup, opt.problem)
+    o = cfg.optimizer
+    if o.robust_stiffness_rel > 0 and o.robust_samples > 1:
+        from flexjax.optim import robust
+
+        shaped = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration,
+                                           opt.problem, cfg.simulation, on_time_only=True)
+        result["robustness"] = {
+            "stiffness_rel": o.robust_stiffness_rel,
+            "evaluation": f"nominal K and the 3^{opt.problem.n_joints} grid of K (1 + r), "
+                          f"r in {{-{o.robust_stiffness_rel}, 0, {o.robust_stiffness_rel}}}",
+            "trajectories": robust.robustness_report(
+                {**{k: (problems[k], incs[k]) for k in problems},
+                 **{k: (p, zero) for k, p in shaped.items()}}, o.robust_stiffness_rel),
+        }
     if len(run["seeds"]) > 1:
         result["seeds"] = _seed_table(opt, run, positions, fitness, table)
         result["seed_summary"] = _seed_summary(result["seeds"])
@@ -615,6 +632,20 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
         _figures_optimize(out, opt, problems, incs, runs, result)
     res.write_json(out.path("result.json"), result)
     return result
+
+
+def _shaped_baselines(setup: Setup, problem: rollout.Problem) -> dict:
+    """Metrics of the on-time ZVD baselines (``flexjax.baselines``), with the modes shaped."""
+    shaped = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration, problem,
+                                       setup.cfg.simulation, on_time_only=True)
+    freq, zeta = baselines.mode_frequencies(problem)
+    zero = np.zeros((problem.n_waypoints, problem.n_joints))
+    out = {"mode_frequencies_hz": freq.tolist(), "mode_damping_ratios": zeta.tolist(),
+           "shaper_duration_s": float(baselines.zvd_shaper(problem, "all")[0][-1])}
+    for name, p in shaped.items():
+        m = jax.device_get(_simulate(p, jnp.asarray(zero, p.basis_pos.dtype)))
+        out[name] = {**metrics_dict(m), "arrival_time_s": p.duration}
+    return out
 
 
 def _seed_table(opt, run, positions, fitness, table):

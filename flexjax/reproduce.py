@@ -71,6 +71,19 @@ def run_reproduce(out_dir: str, quick: bool = False, progress: bool = True) -> s
         results["paper_c"] = loop.run_online(cfg_c, os.path.join(out_dir, "C_online"))
         results["paper_c"]["_elapsed_s"] = time.perf_counter() - t0
         results["paper_c"]["_dir"] = os.path.join(out_dir, "C_online")
+    # Beyond the paper (issue 6): the hybrid, the robust objective, a batch of tasks, and the
+    # seven-joint online loop.
+    beyond_quick = {"optimizer.swarm": 16, "optimizer.iterations": 10,
+                    "optimizer.hybrid_pso_iterations": 5, "optimizer.gradient_steps": 40}
+    for name in ("hybrid_a", "robust_a", "batch_a"):
+        results[name] = _run_opt(name, os.path.join(out_dir, f"X_{name}"), quick, [0], progress,
+                                 beyond_quick if quick else None)
+    if loop is not None:
+        t0 = time.perf_counter()
+        d = os.path.join(out_dir, "X_online_iiwa7")
+        results["online_iiwa7"] = loop.run_online(cfgmod.load_config("online_iiwa7"), d)
+        results["online_iiwa7"]["_elapsed_s"] = time.perf_counter() - t0
+        results["online_iiwa7"]["_dir"] = d
     total = time.perf_counter() - t_start
     path = os.path.join(out_dir, "REPORT.md")
     with open(path + ".tmp", "w") as f:
@@ -175,6 +188,7 @@ def _report(results: dict, quick: bool, total: float, out_dir: str) -> str:
         _fig(a, "fig_joint_acceleration.png", out_dir, "joint accelerations (Fig. 4)"),
         _fig(a, "fig_fitness.png", out_dir, "residual energy against iteration (Fig. 5)"),
         _fig(a, "fig_residual_torque.png", out_dir, "residual torque after arrival (Figs. 6-7)"),
+        _shaped_lines(a),
     ]
     p = results["paper_a"]
     out += [
@@ -212,19 +226,101 @@ def _report(results: dict, quick: bool, total: float, out_dir: str) -> str:
         trig = ", ".join(f"{t:.3f}" for t in c.get("trigger_times_s", [])) or "none"
         out.append(f"Trigger times (DKA run): {trig} s; the paper predicts vibration at "
                    f"{PAPER['C_trigger_s']} s.\n\n")
-        ctab = ["| method | peak abs torque error after trigger [Nm] | RMS [Nm] | "
-                "arrival error [°] | arrival time [s] |\n|---|---|---|---|---|\n"]
-        pk = c.get("peak_abs_torque_error_after_trigger_Nm", {})
-        rms = c.get("rms_torque_error_after_trigger_Nm", {})
-        err = c.get("arrival_error_deg", {})
-        at = c.get("arrival_time_s", {})
-        for k in ("unmodified", "dka", "zv", "zvd"):
-            ctab.append(f"| {k} | {_g(pk.get(k))} | {_g(rms.get(k))} | {_g(err.get(k))} | "
-                        f"{_g(at.get(k))} |\n")
-        out.append("".join(ctab))
+        out.append(_online_table(c))
         for name, cap in (("online_trajectory.png", "initial trajectory (Fig. 14)"),
                           ("online_torque.png", "joint torque (Figs. 15, 18)"),
                           ("online_torque_error.png", "torque error and trigger (Figs. 16, 19)"),
                           ("online_modified.png", "initial and modified trajectory (Fig. 17)")):
             out.append(_fig(c, name, out_dir, cap))
+    out += _beyond(results, out_dir)
     return "\n".join(x for x in out if x)
+
+
+def _online_table(c) -> str:
+    rows = ["| method | peak abs torque error after trigger [Nm] | RMS [Nm] | arrival error [°] | "
+            "arrival time [s] |\n|---|---|---|---|---|\n"]
+    pk = c.get("peak_abs_torque_error_after_trigger_Nm", {})
+    rms = c.get("rms_torque_error_after_trigger_Nm", {})
+    err, at = c.get("arrival_error_deg", {}), c.get("arrival_time_s", {})
+    for k in ("unmodified", "dka", "zv", "zvd"):
+        rows.append(f"| {k} | {_g(pk.get(k))} | {_g(rms.get(k))} | {_g(err.get(k))} | "
+                    f"{_g(at.get(k))} |\n")
+    return "".join(rows)
+
+
+def _shaped_lines(r) -> str:
+    sb = r.get("shaped_baselines")
+    if not sb:
+        return ""
+    rows = [f"{k}: E_vib {_g(v['residual_vibration_energy_J'])} J, peak residual torque "
+            f"{_g(v['peak_residual_torque_Nm'])} Nm" for k, v in sb.items() if isinstance(v, dict)]
+    return (f"Input-shaping baselines (modes at the target {', '.join(f'{f:.3g}' for f in sb['mode_frequencies_hz'])} Hz; "
+            f"the move shortened by the all-mode ZVD shaper's {sb['shaper_duration_s']:.3f} s and "
+            f"shaped, so it arrives at T): " + "; ".join(rows) + ".\n")
+
+
+def _beyond(results: dict, out_dir: str) -> list[str]:
+    """The report's section on the modes beyond the paper (issue 6)."""
+    out = ["## Beyond the paper\n"]
+    h = results.get("hybrid_a")
+    if h is not None:
+        o = h["config"]["optimizer"]
+        out += [
+            "### Hybrid: CP-PSO, then projected Adam through the simulator (`hybrid_a`)\n",
+            f"{o['hybrid_pso_iterations']} CP-PSO iterations (swarm {o['swarm']}), then "
+            f"{o['gradient_steps']} Adam steps from the best particle; {h['evaluations']} "
+            "simulation-equivalents (a gradient step counted at its measured cost).\n",
+            _traj_table(h),
+            f"Bounds satisfied: {h['constraints_satisfied']}. For the comparison with CP-PSO "
+            "alone at equal simulation counts over 8 seeds see `benchmarks/bench_hybrid.py` "
+            "(benchmarks/RESULTS.md).\n",
+        ]
+    r = results.get("robust_a")
+    if r is not None and "robustness" in r:
+        rb = r["robustness"]
+        rows = ["| trajectory | E_vib at nominal K [J] | worst [J] | median [J] | worst K / K_nom − 1 |"
+                "\n|---|---|---|---|---|\n"]
+        for k, v in rb["trajectories"].items():
+            worst_k = ", ".join(f"{x:+.2f}" for x in v["worst_stiffness_rel"])
+            rows.append(f"| {k} | {_g(v['nominal_J'])} | {_g(v['worst_J'])} | "
+                        f"{_g(v['median_J'])} | {worst_k} |\n")
+        o = r["config"]["optimizer"]
+        out += [
+            "### Robust to stiffness error (`robust_a`)\n",
+            f"Objective: the {o['robust_mode']} E_vib over {o['robust_samples']} stiffness samples "
+            f"within ±{100 * o['robust_stiffness_rel']:.0f}% per joint; evaluated over "
+            f"{rb['evaluation']} (not the optimised samples). `optimized` is the robust "
+            "trajectory; the nominal optimum is `fast_a`'s (above).\n",
+            "".join(rows),
+        ]
+    b = results.get("batch_a")
+    if b is not None and "tasks" in b:
+        rows = ["| task | start [°] | target [°] | initial E_vib [J] | optimised E_vib [J] | "
+                "ratio | constraints |\n|---|---|---|---|---|---|---|\n"]
+        for t in b["tasks"]:
+            fmt = lambda xs: ", ".join(f"{x:g}" for x in xs)  # noqa: E731
+            rows.append(
+                f"| {t['task']} | {fmt(t['start_deg'])} | {fmt(t['target_deg'])} | "
+                f"{_g(t['initial']['residual_vibration_energy_J'])} | "
+                f"{_g(t['optimized']['residual_vibration_energy_J'])} | "
+                f"{_g(100 * t['vibration_energy_ratio'] if t['vibration_energy_ratio'] else None, '%')}"
+                f" | {t['constraints_satisfied']} |\n")
+        out += [
+            "### A batch of tasks in one call (`batch_a`)\n",
+            f"{b['n_tasks']} tasks, each with its own swarm, simulated in the same vmapped call: "
+            f"{b['evaluations']} simulations in {b['wall_time_s']:.1f} s (compile "
+            f"{b['compile_time_s']:.1f} s).\n",
+            "".join(rows),
+        ]
+    c = results.get("online_iiwa7")
+    if c is not None:
+        trig = ", ".join(f"{t:.3f}" for t in c.get("trigger_times_s", [])) or "none"
+        out += [
+            "### Seven joints online (`online_iiwa7`)\n",
+            f"iiwa7dof, all seven joints monitored ({c['monitor']['mode']} criterion), a "
+            f"transmission error on joint 4 only; fired at {trig} s; DKA replanned every joint "
+            f"(final status {', '.join(c['dka_final_status_per_joint'])}).\n",
+            _online_table(c),
+            _fig(c, "online_torque_error.png", out_dir, "torque error, seven joints"),
+        ]
+    return out

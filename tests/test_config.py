@@ -29,6 +29,7 @@ SHIPPED = (
     "batch_a",
     "hybrid_a",
     "robust_a",
+    "online_iiwa7",
 )
 
 

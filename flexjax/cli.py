@@ -234,7 +234,8 @@ def _summary_optimize(r, out):
         f"flexjax: optimised E_vib = {_fmt(100 * ratio if ratio is not None else None, '%')} of "
         f"the initial trajectory's; constraints satisfied: {r['constraints_satisfied']}; "
         f"{r['evaluations']} simulations in {r['wall_time_s']:.1f} s "
-        f"(compile {r['compile_time_s']:.1f} s) -> {out}/result.json"
+        + (f"(compile {r['compile_time_s']:.1f} s)" if r.get("compile_time_s") is not None
+           else "(compile included)") + f" -> {out}/result.json"
     )
 
 

@@ -691,7 +691,7 @@ def run_method(opt, seeds: Sequence[int], fitness=None, loss_fn: LossFn | None =
         "evaluations": int(math.ceil(sims)) * B,
         "wall_time_s": wall,
         "run_time_s": wall,
-        "compile_time_s": 0.0,  # included in wall_time_s (compiled and run in one call)
+        "compile_time_s": None,  # included in wall_time_s (compiled and run in one call)
         "iterations_done": iters,
         "resumed_from_iteration": 0,
         "method": o.method,

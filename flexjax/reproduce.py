@@ -76,8 +76,12 @@ def run_reproduce(out_dir: str, quick: bool = False, progress: bool = True) -> s
     beyond_quick = {"optimizer.swarm": 16, "optimizer.iterations": 10,
                     "optimizer.hybrid_pso_iterations": 5, "optimizer.gradient_steps": 40}
     for name in ("hybrid_a", "robust_a", "batch_a"):
+        extra = dict(beyond_quick, **({"optimizer.iterations": 30} if name == "batch_a" else {}))
         results[name] = _run_opt(name, os.path.join(out_dir, f"X_{name}"), quick, [0], progress,
-                                 beyond_quick if quick else None)
+                                 extra if quick else None)
+    if "robustness" in results["robust_a"]:
+        results["robust_a"]["robustness"]["trajectories"]["fast_a optimum (nominal K)"] = (
+            _nominal_over_stiffness(results["robust_a"], results["fast_a"]))
     if loop is not None:
         t0 = time.perf_counter()
         d = os.path.join(out_dir, "X_online_iiwa7")
@@ -90,6 +94,20 @@ def run_reproduce(out_dir: str, quick: bool = False, progress: bool = True) -> s
         f.write(_report(results, quick, total, out_dir))
     os.replace(path + ".tmp", path)
     return path
+
+
+def _nominal_over_stiffness(robust_result: dict, nominal_result: dict) -> dict:
+    """``stiffness_report`` of the nominal optimum (fast_a's best increments) on the robust run's
+    problem and stiffness grid, so the two are compared on the same samples."""
+    import numpy as np
+
+    from flexjax import experiments
+    from flexjax.optim import robust
+
+    cfg = cfgmod.parse_config(robust_result["config"])
+    problem = experiments.make_problem(experiments.make_setup(cfg))
+    x = np.deg2rad(np.asarray(nominal_result["waypoint_increments_deg"], dtype=np.float64))
+    return robust.stiffness_report(problem, x, cfg.optimizer.robust_stiffness_rel)
 
 
 def _g(x, unit="", digits=4):
@@ -290,7 +308,8 @@ def _beyond(results: dict, out_dir: str) -> list[str]:
             f"Objective: the {o['robust_mode']} E_vib over {o['robust_samples']} stiffness samples "
             f"within ±{100 * o['robust_stiffness_rel']:.0f}% per joint; evaluated over "
             f"{rb['evaluation']} (not the optimised samples). `optimized` is the robust "
-            "trajectory; the nominal optimum is `fast_a`'s (above).\n",
+            "trajectory; `fast_a optimum (nominal K)` is experiment A's CP-PSO result above, on the "
+            "same grid.\n",
             "".join(rows),
         ]
     b = results.get("batch_a")

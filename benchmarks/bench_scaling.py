@@ -1,0 +1,139 @@
+"""Scaling curves of the batched simulator (issue 5): simulations per second and compile time
+against waypoints (10 → 100), joints (1, 4, 7) and horizon (2 s, 20 s), at one batch size, and
+against batch size (1 → ``--max-batch``) on experiment A's arm. Peak device memory where the
+backend reports it (GPU), else XLA's buffer assignment of the compiled program.
+
+Arms: ``single`` (1 joint), ``lbr4`` (4), ``iiwa7dof`` (7); each moves from its built-in home to
+a target 10–30° away per joint (lbr4: the paper's A → B) over the horizon; increments are random
+in ±1° (CP-PSO-like particles). Every point is AOT-compiled first, blocked until ready, the median
+of 3 repeats. Float64, dt 4 ms, 1 Newton iteration (the fastest setting meeting 0.5 % on
+experiment A, benchmarks/RESULTS.md), settle 0 (energies at T only).
+
+Usage::
+
+    python benchmarks/bench_scaling.py [--json PATH] [--png PATH] [--batch 64] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as common  # noqa: E402
+
+import flexjax as fj  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+MOVES = {  # start, target [deg]
+    "single": ([0.0], [30.0]),
+    "lbr4": ([-48.2, -20.4, 42.8, 66.9], [-40.7, -33.1, 70.1, 62.5]),
+    "iiwa7dof": ([0.0] * 7, [10.0, 20.0, 10.0, 30.0, 10.0, 10.0, 10.0]),
+}
+
+
+def _point(robot_name, waypoints, duration, batch, dt=0.004, repeats=3):
+    robot = fj.load_robot(robot_name)
+    a, b = (np.deg2rad(x) for x in MOVES[robot_name])
+    problem = fj.make_problem(robot, fj.initial_waypoints(a, b, waypoints), duration, dt=dt,
+                              settle=0.0, newton_iterations=1, dtype=jnp.float64)
+    fn = jax.jit(jax.vmap(lambda x: fj.simulate(problem, x, tip=False).residual_vibration_energy))
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.uniform(-1, 1, (batch, waypoints, robot.n_joints)) * np.deg2rad(1.0))
+    t0 = time.perf_counter()
+    c = fn.lower(x).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(c(x))
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(c(x))
+        ts.append(time.perf_counter() - t0)
+    t = float(np.median(ts))
+    try:
+        mem = c.memory_analysis()
+        temp = int(mem.temp_size_in_bytes + mem.output_size_in_bytes)
+    except Exception:  # not every backend implements it
+        temp = None
+    row = {"robot": robot_name, "joints": robot.n_joints, "waypoints": waypoints,
+           "horizon_s": duration, "batch": batch, "steps": problem.n_steps,
+           "sims_per_s": batch / t, "median_s": t, "times_s": ts, "compile_s": compile_s,
+           "temp_bytes": temp}
+    print(f"{robot_name:9s} N={waypoints:3d} T={duration:4.0f} s B={batch:6d}: "
+          f"{batch / t:9.1f} sims/s, compile {compile_s:5.1f} s", flush=True)
+    return row
+
+
+def _plot(out, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    for ax, key, rows, xlab in (
+        (axes[0], "batch", out["batch"], "batch size"),
+        (axes[1], "waypoints", out["waypoints"], "waypoints per joint"),
+        (axes[2], "joints", out["joints"], "joints"),
+        (axes[3], "horizon_s", out["horizon"], "horizon [s]"),
+    ):
+        x = [r[key] for r in rows]
+        ax.plot(x, [r["sims_per_s"] for r in rows], "o-", label="simulations / s")
+        ax.set_xlabel(xlab)
+        if key == "batch":
+            ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.grid(True, which="both", alpha=0.3)
+        ax2 = ax.twinx()
+        ax2.plot(x, [r["compile_s"] for r in rows], "s--", color="tab:red", label="compile [s]")
+        ax2.set_ylabel("compile [s]", color="tab:red")
+    axes[0].set_ylabel("simulations / s")
+    fig.suptitle(f"flexjax batched simulation, {out['device']} (float64, dt 4 ms)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--json", metavar="PATH")
+    p.add_argument("--png", metavar="PATH", help="figure (default benchmarks/scaling_<dev>.png)")
+    p.add_argument("--batch", type=int, default=64, help="batch of the non-batch curves")
+    p.add_argument("--max-batch", type=int, default=1024)
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args(argv)
+    dev = jax.devices()[0]
+    device = common.device() if dev.platform == "cpu" else f"{dev.platform}:{dev.device_kind}"
+    out = {"device": device, "versions": common.versions(), "date": common.now(),
+           "load_average": common.load_average()}
+    B = 4 if args.quick else args.batch
+    horizon = 2.0
+    batches = [1, 4] if args.quick else [b for b in (1, 8, 64, 256, 1024, 4096, 16384, 65536)
+                                          if b <= args.max_batch]
+    out["batch"] = [_point("lbr4", 10, 20.0, b) for b in batches]
+    out["waypoints"] = [_point("lbr4", n, horizon, B) for n in ((10, 30) if args.quick
+                                                               else (10, 30, 100))]
+    out["joints"] = [_point(r, 10, horizon, B) for r in ("single", "lbr4", "iiwa7dof")]
+    out["horizon"] = [_point("lbr4", 10, t, B) for t in (2.0, 20.0)]
+    tag = "cpu" if dev.platform == "cpu" else dev.device_kind.split()[1].lower()
+    png = args.png or os.path.join(HERE, f"scaling_{tag}.png")
+    _plot(out, png)
+    print(f"figure: {png}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

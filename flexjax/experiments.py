@@ -269,8 +269,12 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
 
     energy_field = o.objective  # a Metrics field name
 
+    at_arrival = energy_field in rollout.AT_ARRIVAL
+
     def fitness_of(prob, x):
         inc = x.reshape(x.shape[0], N, n)
+        if at_arrival:  # energies at T: the settle window after T is not needed
+            prob = rollout.motion_only(prob)
         m = jax.vmap(lambda x: rollout.simulate(prob, x, tip=False))(inc)
         f = getattr(m, energy_field)
         total = f + penalty(margins(inc))

@@ -183,6 +183,23 @@ class Rollout(NamedTuple):
     deflection_rate: jax.Array  # (S + S_settle + 1, n) δ̇ [rad/s]
 
 
+#: Metrics fields taken at arrival T: they do not depend on the settle window.
+AT_ARRIVAL = ("residual_elastic_energy", "residual_vibration_energy")
+
+
+def motion_only(problem: Problem) -> Problem:
+    """``problem`` without its settle window (n_settle = 0): the same state and energies at T
+    for fewer steps (a third fewer for a 2-s move with the default 1-s window). Peak residual
+    torque and tip amplitude, taken over the window, are then zero: use it only for the
+    ``AT_ARRIVAL`` fields. Traceable (static slicing), so it works under vmap over problems."""
+    if problem.n_settle == 0:
+        return problem
+    s = problem.n_steps
+    return dataclasses.replace(
+        problem, basis_pos=problem.basis_pos[:s], basis_vel=problem.basis_vel[:s],
+        basis_acc=problem.basis_acc[:s], n_settle=0)
+
+
 def waypoints(problem: Problem, increments: jax.Array) -> jax.Array:
     """(N+2, n) waypoints: the base ones with increments (N, n) [rad] added to the interior."""
     if problem.n_waypoints == 0:

@@ -59,3 +59,20 @@ def test_rematerialised_gradient_equals_plain_gradient():
     g_plain = jax.jit(jax.grad(lambda i: energy(i, False)))(x)
     g_remat = jax.jit(jax.grad(lambda i: energy(i, True)))(x)
     np.testing.assert_allclose(g_remat, g_plain, rtol=1e-10, atol=1e-16)
+
+
+def test_motion_only_problem_gives_the_same_energies_at_arrival():
+    """The CP-PSO fitness drops the settle window for energies at T: same V_d and E_vib as the
+    full run (bitwise: the scan over the motion is the same), zero-length window otherwise."""
+    robot = fj.load_robot("lbr4")
+    p = fj.make_problem(robot, fj.initial_waypoints(A, B, 4), 0.5, dt=0.005, settle=0.3,
+                        newton_iterations=1)
+    short = fj.rollout.motion_only(p)
+    assert short.n_settle == 0 and short.basis_pos.shape[0] == p.n_steps == 100
+    x = jnp.asarray(np.random.default_rng(0).uniform(-0.02, 0.02, (3, 4, 4)))
+    sim = jax.jit(jax.vmap(lambda prob, xi: fj.simulate(prob, xi, tip=False),
+                           in_axes=(None, 0)))
+    full, cut = sim(p, x), sim(short, x)
+    for field in fj.rollout.AT_ARRIVAL:
+        np.testing.assert_allclose(getattr(cut, field), getattr(full, field), rtol=1e-13)
+    assert np.all(np.asarray(cut.ok)) and float(jnp.max(full.peak_residual_torque)) > 0

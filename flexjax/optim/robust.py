@@ -187,6 +187,8 @@ def robust_fitness_of(opt, rel: float, samples: int, mode: str = "mean", seed: i
         k = problem.stiffness[None, :] * (1.0 + jnp.asarray(offsets, problem.stiffness.dtype))
         sset = _deflections(problem, k)
         inc = x.reshape(x.shape[0], N, n)
+        if field in rollout.AT_ARRIVAL:  # energies at T: no settle window needed
+            problem = rollout.motion_only(problem)
         m = sampled_metrics(problem, sset, inc)
         f = jnp.where(m.ok, getattr(m, field), jnp.inf)
         return _aggregate(f, mode) + penalty(opt.margins(inc))

@@ -42,6 +42,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import peers  # noqa: E402
+from bench_gpu import _median_time, _peak_bytes  # noqa: E402
 
 import flexjax as fj  # noqa: E402
 
@@ -80,25 +81,8 @@ def _reference():
     return robot, w0, refs
 
 
-def _median_time(fn, *args, repeats=3):
-    jax.block_until_ready(fn(*args))
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), ts
-
-
 def _accuracy(energies, refs) -> float:
     return max(peers.relative_error(e, r) for e, r in zip(energies, refs))
-
-
-def _peak_bytes():
-    try:
-        return int(jax.devices()[0].memory_stats().get("peak_bytes_in_use", 0))
-    except Exception:  # CPU backends have no memory stats
-        return None
 
 
 # ---------------------------------------------------------------------------------------------

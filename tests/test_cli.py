@@ -173,3 +173,11 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     assert resumed["fitness_history"] == reference["fitness_history"]
     assert resumed["waypoint_increments_deg"] == reference["waypoint_increments_deg"]
     assert resumed["trajectories"] == reference["trajectories"]
+    # The on-time ZVD baselines are reported beside the result and arrive at T.
+    shaped = reference["shaped_baselines"]
+    initial = reference["trajectories"]["initial"]["residual_vibration_energy_J"]
+    for name in ("ZVD all modes, spline, on time", "ZVD all modes, cycloid, on time"):
+        assert shaped[name]["ok"] and shaped[name]["arrival_time_s"] == pytest.approx(
+            reference["config"]["task"]["duration_s"])
+        assert shaped[name]["residual_vibration_energy_J"] < 1e-2 * initial
+    assert len(shaped["mode_frequencies_hz"]) == 4 and resumed["shaped_baselines"] == shaped

@@ -109,23 +109,79 @@ def chain_model(robot: Robot, dtype: Any = None) -> ChainModel:
         tip_pos = m.site_pos[robot.tip_site]
     else:
         tip_pos = np.zeros(3)
+    arrays = _merge_fixed_bodies(
+        np.array(m.body_pos[1:], np.float64), _quat_to_mat(m.body_quat[1:]),
+        np.array(m.body_ipos[1:], np.float64), inertia, np.array(m.body_mass[1:], np.float64),
+        axis, anchor, [int(p) - 1 for p in m.body_parentid[1:]], dof, int(robot.tip_body) - 1,
+        np.array(tip_pos, np.float64),
+    )
+    body_pos, body_rot, com, inertia, mass, axis, anchor, parent, dof, tip_body, tip_pos = arrays
     as_ = lambda a: jnp.asarray(a, dtype=dtype)  # noqa: E731
     return ChainModel(
-        body_pos=as_(m.body_pos[1:]),
-        body_rot=as_(_quat_to_mat(m.body_quat[1:])),
-        com=as_(m.body_ipos[1:]),
+        body_pos=as_(body_pos),
+        body_rot=as_(body_rot),
+        com=as_(com),
         inertia=as_(inertia),
-        mass=as_(m.body_mass[1:]),
+        mass=as_(mass),
         axis=as_(axis),
         anchor=as_(anchor),
         armature=as_(m.dof_armature),
         gravity=as_(m.opt.gravity),
         tip_pos=as_(tip_pos),
-        parent=tuple(int(p) - 1 for p in m.body_parentid[1:]),
+        parent=tuple(parent),
         dof=tuple(dof),
-        tip_body=int(robot.tip_body) - 1,
+        tip_body=int(tip_body),
         n_joints=int(m.nv),
     )
+
+
+def _merge_fixed_bodies(body_pos, body_rot, com, inertia, mass, axis, anchor, parent, dof,
+                        tip_body, tip_pos):
+    """Folds every body without a joint into its parent (rigidly attached: one rigid body, its
+    mass, centre of mass and inertia combined by the parallel-axis theorem) and drops bodies
+    fixed to the world (they neither move nor load a joint; they shift the potential by a
+    constant only). M, the bias and the tip are unchanged; the kernel then visits only bodies
+    that carry a joint: 4 instead of 8 on ``lbr4`` (its wrist and base are welded).
+
+    Arrays in MuJoCo body order (parents before children); returns them compacted, with
+    parent indices and the tip body remapped and the tip point in its new body's frame.
+    """
+    nb = len(parent)
+    parent, dof = list(parent), list(dof)
+    keep = [True] * nb
+    for b in range(nb - 1, -1, -1):  # children first, so chains of fixed bodies fold up
+        if dof[b] >= 0:
+            continue
+        p = parent[b]
+        pos_b, rot_b = body_pos[b], body_rot[b]
+        if p >= 0:
+            c_b = pos_b + rot_b @ com[b]  # b's COM and inertia in p's frame
+            i_b = rot_b @ inertia[b] @ rot_b.T
+            m_tot = mass[p] + mass[b]
+            c_new = (mass[p] * com[p] + mass[b] * c_b) / m_tot if m_tot > 0 else com[p]
+
+            def shifted(i_c, m_c, c):
+                d = c - c_new
+                return i_c + m_c * (d @ d * np.eye(3) - np.outer(d, d))
+
+            inertia[p] = shifted(inertia[p], mass[p], com[p]) + shifted(i_b, mass[b], c_b)
+            com[p], mass[p] = c_new, m_tot
+        for c in range(b + 1, nb):  # re-parent b's children onto p, poses composed
+            if parent[c] == b:
+                body_pos[c] = pos_b + rot_b @ body_pos[c]
+                body_rot[c] = rot_b @ body_rot[c]
+                parent[c] = p
+        if tip_body == b:
+            tip_pos = pos_b + rot_b @ tip_pos
+            tip_body = p
+        keep[b] = False
+    if tip_body < 0:
+        raise ValueError("the tip is fixed to the world: choose a tip on a moving body")
+    index = np.cumsum(keep) - 1
+    kept = [b for b in range(nb) if keep[b]]
+    new_parent = [int(index[parent[b]]) if parent[b] >= 0 else -1 for b in kept]
+    return (body_pos[kept], body_rot[kept], com[kept], inertia[kept], mass[kept], axis[kept],
+            anchor[kept], new_parent, [dof[b] for b in kept], int(index[tip_body]), tip_pos)
 
 
 def _forward_kinematics(cm: ChainModel, q: jax.Array):

@@ -1,0 +1,122 @@
+"""flexjax on both CPU cores against ``mujoco.rollout`` on both cores (issue 5, target 1).
+
+XLA runs one simulation program on one thread (``bench_cpu_peers.py`` measures CPU time / wall
+≈ 1.1 for flexjax against 1.9 for MuJoCo's two-thread rollout). Here the host is split into two
+XLA CPU devices (``--xla_force_host_platform_device_count=2``, set before JAX starts) and the
+batch is sharded over them (``NamedSharding`` on the lane axis), so each core simulates half of
+it. Same arm, trajectory and accuracy target as ``bench_cpu_peers.py`` (experiment A, T = 20 s,
+lanes from ``peers.swarm_increments``; V_d and E_vib of lanes 0 and 1 within 0.5 % of SciPy
+Radau at rtol 1e-11), flexjax at dt 4 ms, 1 Newton iteration, float64; MuJoCo RK4 at 3 ms (its
+largest step meeting the target); interleaved repeats, medians.
+
+Usage::
+
+    python benchmarks/bench_cpu_two_cores.py [--batch 64] [--repeats 5] [--no-record]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                           + " --xla_force_host_platform_device_count=2").strip()
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as common  # noqa: E402
+import peers  # noqa: E402
+
+import flexjax as fj  # noqa: E402
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--no-record", action="store_true")
+    args = p.parse_args(argv)
+    B = args.batch
+    robot, w0 = peers.experiment_a()
+    inc = peers.swarm_increments(B)
+    lanes_w = np.stack([peers.with_increments(w0, i) for i in inc])
+    refs = [peers.tight_reference(robot, lanes_w[i], peers.PAPER_DURATION)["energies"]
+            for i in (0, 1)]
+    devices = jax.devices()
+    print(f"{common.device()}; XLA devices {len(devices)}; batch {B}", flush=True)
+
+    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=0.004, settle=0.0,
+                              newton_iterations=1, dtype=jnp.float64)
+    sim = jax.vmap(lambda x: fj.simulate(problem, x, tip=False))
+    x = jnp.asarray(inc)
+    mesh = Mesh(np.array(devices[:2]), ("lanes",))
+    lanes = NamedSharding(mesh, PartitionSpec("lanes"))
+    x2 = jax.device_put(x, lanes)
+    one = jax.jit(sim).lower(x).compile()
+    two = jax.jit(sim, in_shardings=lanes, out_shardings=lanes).lower(x2).compile()
+    m1, m2 = jax.device_get(one(x)), jax.device_get(two(x2))
+    errs = []
+    for m in (m1, m2):
+        e = [peers.Energies(float(m.residual_elastic_energy[i]),
+                            float(m.residual_vibration_energy[i])) for i in (0, 1)]
+        errs.append(max(peers.relative_error(v, r) for v, r in zip(e, refs)))
+    same = float(np.max(np.abs(np.asarray(m2.residual_vibration_energy)
+                               / np.asarray(m1.residual_vibration_energy) - 1)))
+    print(f"accuracy: one device {errs[0]:.1e}, two devices {errs[1]:.1e} (target "
+          f"{peers.ACCURACY:g}); E_vib two vs one device max rel diff {same:.1e}", flush=True)
+
+    mp = peers.MujocoPeer(robot, peers.PAPER_DURATION, 0.003)
+    with peers.MujocoBatch(mp, nthread=2) as mb:
+        prepared = mb.prepare(lanes_w)
+        final = mb.run(prepared)
+        mj = [mp.energies(lanes_w[i][-1], final[i]) for i in (0, 1)]
+        mj_err = max(peers.relative_error(v, r) for v, r in zip(mj, refs))
+        fns = {"flexjax, 2 devices": lambda: jax.block_until_ready(two(x2)),
+               "flexjax, 1 device": lambda: jax.block_until_ready(one(x)),
+               "mujoco.rollout, 2 threads": lambda: mb.run(prepared)}
+        cores: dict = {}
+        times = common.interleaved(fns, args.repeats, cores=cores)
+    rate = {k: B / common.median(v) for k, v in times.items()}
+    for k, v in times.items():
+        print(f"  {k:26s} {common.spread(v)} per batch → {rate[k]:.3g} sims/s; CPU time / "
+              f"wall {cores[k]:.2f}", flush=True)
+    ratio = rate["flexjax, 2 devices"] / rate["mujoco.rollout, 2 threads"]
+    print(f"MuJoCo accuracy {mj_err:.1e}; flexjax (2 devices) / mujoco.rollout = {ratio:.2f}x "
+          f"(target 2x: {'met' if ratio >= 2 else 'missed'})", flush=True)
+    if not args.no_record:
+        rec = common.record(
+            "cpu_speedup_vs_mujoco_two_cores", rate["flexjax, 2 devices"], "sims/s",
+            "mujoco.rollout, 2 threads, RK4 3 ms", rate["mujoco.rollout, 2 threads"],
+            ratio=ratio, accuracy={"flexjax": errs[1], "mujoco": mj_err}, batch=B,
+            setting="dt 4 ms, 1 Newton, float64, settle 0, batch sharded over 2 XLA CPU devices",
+            one_device_sims_per_s=rate["flexjax, 1 device"], load_average=common.load_average())
+        common.update_results_json([rec])
+        text = (f"## CPU: flexjax on both cores vs `mujoco.rollout` (`bench_cpu_two_cores.py`)\n\n"
+                f"{common.device()}, {common.now()[:10]}, batch {B}, experiment A (20 s); "
+                f"interleaved, median of {args.repeats}.\n\n"
+                "| | sims/s | CPU time / wall | accuracy |\n|---|---|---|---|\n"
+                f"| flexjax, batch sharded over 2 XLA CPU devices (dt 4 ms, float64) | "
+                f"{rate['flexjax, 2 devices']:.1f} | {cores['flexjax, 2 devices']:.2f} | "
+                f"{errs[1]:.1e} |\n"
+                f"| flexjax, 1 device | {rate['flexjax, 1 device']:.1f} | "
+                f"{cores['flexjax, 1 device']:.2f} | {errs[0]:.1e} |\n"
+                f"| mujoco.rollout, 2 threads, RK4 3 ms | "
+                f"{rate['mujoco.rollout, 2 threads']:.1f} | "
+                f"{cores['mujoco.rollout, 2 threads']:.2f} | {mj_err:.1e} |\n\n"
+                f"Ratio **{ratio:.2f}×** (target 2×: {'met' if ratio >= 2 else 'missed'}). "
+                f"Two devices vs one: E_vib equal to {same:.0e} relative.")
+        common.update_results_md("bench_cpu_two_cores", text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -11,7 +11,7 @@ largest step meeting the target); interleaved repeats, medians.
 
 Usage::
 
-    python benchmarks/bench_cpu_two_cores.py [--batch 64] [--repeats 5] [--no-record]
+    python benchmarks/bench_cpu_two_cores.py [--batch 64] [--repeats 5] [--json PATH] [--no-record]
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                            + " --xla_force_host_platform_device_count=2").strip()
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import sys  # noqa: E402
 
 import jax  # noqa: E402
@@ -44,6 +45,7 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--no-record", action="store_true")
+    p.add_argument("--json", metavar="PATH", help="also write the measurements here")
     args = p.parse_args(argv)
     B = args.batch
     robot, w0 = peers.experiment_a()
@@ -92,6 +94,12 @@ def main(argv=None) -> int:
     ratio = rate["flexjax, 2 devices"] / rate["mujoco.rollout, 2 threads"]
     print(f"MuJoCo accuracy {mj_err:.1e}; flexjax (2 devices) / mujoco.rollout = {ratio:.2f}x "
           f"(target 2x: {'met' if ratio >= 2 else 'missed'})", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"device": common.device(), "date": common.now(), "batch": B,
+                       "sims_per_s": rate, "cpu_time_per_wall": cores, "times_s": times,
+                       "accuracy": {"flexjax_1": errs[0], "flexjax_2": errs[1], "mujoco": mj_err},
+                       "ratio": ratio}, f, indent=2)
     if not args.no_record:
         rec = common.record(
             "cpu_speedup_vs_mujoco_two_cores", rate["flexjax, 2 devices"], "sims/s",

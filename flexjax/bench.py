@@ -10,8 +10,10 @@ other than the checkout's ``benchmarks``, a JSON per script into ``DIR`` and not
 Sets (``--only`` picks a subset by name):
 
 * CPU: ``simulate`` (throughput vs SciPy Radau), ``cpu_peers`` (MuJoCo C, diffrax, pyswarms),
-  ``pso`` (experiment A vs pyswarms + Radau, evosax), ``online`` (DKA / monitor latency vs Ruckig);
-* GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs swarm).
+  ``two_cores`` (flexjax on both cores vs ``mujoco.rollout`` on both), ``pso`` (experiment A vs
+  pyswarms + Radau, evosax), ``online`` (DKA / monitor latency vs Ruckig);
+* GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs
+  swarm), ``gpu_peers`` (flexjax vs MJX and diffrax at the accuracy target).
 """
 
 from __future__ import annotations
@@ -29,12 +31,14 @@ from flexjax.errors import ConfigError
 SCRIPTS = {
     "simulate": ("bench_simulate.py", ["--quick"], None, True),
     "cpu_peers": ("bench_cpu_peers.py", ["--quick"], None, True),
+    "two_cores": ("bench_cpu_two_cores.py", ["--batch", "16", "--repeats", "2"], None, True),
     "pso": ("bench_pso.py", ["--quick"], None, True),
     "online": ("bench_online.py", ["--calls", "2000", "--repeats", "2"], "online_cpu.json", True),
     "gpu": ("bench_gpu.py", ["--max-batch", "4096", "--swarms", "1,64"], "gpu.json", False),
+    "gpu_peers": ("bench_gpu_peers.py", ["--quick"], "gpu_peers.json", False),
 }
-CPU_SET = ("simulate", "cpu_peers", "pso", "online")
-GPU_SET = ("gpu",)
+CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online")
+GPU_SET = ("gpu", "gpu_peers")
 
 
 def benchmarks_dir() -> Path:

@@ -55,8 +55,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="benchmarks",
                    help="benchmarks (record into results.json / RESULTS.md) or a directory for "
                         "one JSON per script")
-    b.add_argument("--only", help="comma-separated: simulate, cpu_peers, pso, online, gpu "
-                                  "(default: the CPU set, or gpu on a GPU)")
+    b.add_argument("--only", help="comma-separated: simulate, cpu_peers, two_cores, pso, online, "
+                                  "gpu, gpu_peers (default: the CPU set, or the GPU set on a GPU)")
     return p
 
 

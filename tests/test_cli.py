@@ -95,7 +95,7 @@ def test_bench_plan_picks_the_set_for_the_device():
     from flexjax import bench
 
     assert bench.plan(None, "cpu") == list(bench.CPU_SET)
-    assert bench.plan(None, "gpu") == ["gpu"]
+    assert bench.plan(None, "gpu") == ["gpu", "gpu_peers"]
     assert bench.plan("online, pso", "gpu") == ["online", "pso"]
     for name in bench.SCRIPTS:  # every script named exists in the checkout
         assert (bench.benchmarks_dir() / bench.SCRIPTS[name][0]).is_file()

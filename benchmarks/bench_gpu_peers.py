@@ -111,17 +111,12 @@ def flexjax_section(robot, w0, refs, settings, batches, log):
         if row["meets"] and (best is None or dt > best[0] or (dt == best[0] and newton < best[1])):
             best = (dt, newton, dtype_name, problem)
     out["fastest_accurate"] = None if best is None else list(best[:3])
-    for label, setting in (("accurate", best), ("float32", None)):
-        if label == "float32":
-            dt = best[0] if best else 0.004
-            problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=dt, settle=0.0,
-                                      newton_iterations=1, dtype=jnp.float32)
-            dtype = jnp.float32
-        else:
-            if setting is None:
-                continue
-            problem = setting[3]
-            dtype = problem.basis_pos.dtype
+    timed = {} if best is None else {"accurate": best[3]}
+    timed["float32"] = fj.make_problem(robot, w0, peers.PAPER_DURATION,
+                                       dt=best[0] if best else 0.004, settle=0.0,
+                                       newton_iterations=1, dtype=jnp.float32)
+    for label, problem in timed.items():
+        dtype = problem.basis_pos.dtype
         fn = jax.jit(jax.vmap(lambda x, p=problem: fj.simulate(p, x, tip=False)))
         rows = []
         for b in batches:

@@ -385,7 +385,8 @@ def section_robust(args, nominal_position=None) -> dict:
         "robust-optimised": (opt.problem, robust_position.reshape(shape)),
     }
     trajectories.update({name: (p, zero) for name, p in baselines.shaped_problems(
-        setup.robot, setup.waypoints, setup.duration, opt.problem, cfg.simulation).items()})
+        setup.robot, setup.waypoints, setup.duration, opt.problem, cfg.simulation
+    ).problems.items()})
     table = {}
     for name, (p, x) in trajectories.items():
         table[name] = robust.stiffness_report(p, x, rel, levels=3, extra=extra)

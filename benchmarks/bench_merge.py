@@ -27,8 +27,7 @@ MOVES = {"lbr4": ([-48.2, -20.4, 42.8, 66.9], [-40.7, -33.1, 70.1, 62.5]),
 
 
 def _unmerged(*arrays):
-    (body_pos, body_rot, com, inertia, mass, axis, anchor, parent, dof, tip_body,
-     tip_pos) = arrays
+    """``_merge_fixed_bodies`` switched off: every body kept as MuJoCo has it."""
     return arrays
 
 

@@ -16,9 +16,12 @@ References: Singer & Seering 1990 (ZVD); Singhose 2009 (multi-mode shapers by co
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from flexjax import rollout
+from flexjax.online import shaping
 
 SHAPED_MODES = ("first", "all")
 
@@ -46,12 +49,13 @@ def mode_frequencies(problem: rollout.Problem, q=None) -> tuple[np.ndarray, np.n
 
 
 def zvd(frequency_hz: float, damping_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """ZVD impulses (times (3,) [s], amplitudes (3,)) for one mode."""
-    zeta = float(damping_ratio)
-    root = np.sqrt(1.0 - zeta * zeta)
-    k = np.exp(-zeta * np.pi / root)
-    half = 0.5 / (float(frequency_hz) * root)
-    return np.array([0.0, half, 2.0 * half]), np.array([1.0, 2.0 * k, k * k]) / (1.0 + k) ** 2
+    """ZVD impulses (times (3,) [s], amplitudes (3,)) for one mode: ``shaping.zvd_shaper``'s,
+    as float64 numpy (amplitudes renormalised so they sum to 1 in float64 whatever JAX's
+    default float)."""
+    s = shaping.zvd_shaper(np.array([float(frequency_hz)]), float(damping_ratio))
+    times = np.asarray(s.times, np.float64)[:, 0]
+    amps = np.asarray(s.amplitudes, np.float64)[:, 0]
+    return times, amps / amps.sum()
 
 
 def convolve(*shapers) -> tuple[np.ndarray, np.ndarray]:
@@ -67,19 +71,31 @@ def convolve(*shapers) -> tuple[np.ndarray, np.ndarray]:
     return times[keep], np.bincount(groups, weights=amps)
 
 
+def _zvd_of_modes(frequency_hz, damping_ratio, modes: str):
+    if modes not in SHAPED_MODES:
+        raise ValueError(f"modes must be one of {SHAPED_MODES}, got {modes!r}")
+    pick = range(1) if modes == "first" else range(len(frequency_hz))
+    return convolve(*(zvd(frequency_hz[i], damping_ratio[i]) for i in pick))
+
+
 def zvd_shaper(problem: rollout.Problem, modes: str = "first") -> tuple[np.ndarray, np.ndarray]:
     """ZVD for the lowest mode (``first``) or every mode convolved (``all``) of ``problem``'s arm
     at its target; returns (times, amplitudes) for ``rollout.make_problem(shaper=...)``."""
-    if modes not in SHAPED_MODES:
-        raise ValueError(f"modes must be one of {SHAPED_MODES}, got {modes!r}")
-    f, z = mode_frequencies(problem)
-    pick = range(1) if modes == "first" else range(len(f))
-    return convolve(*(zvd(f[i], z[i]) for i in pick))
+    return _zvd_of_modes(*mode_frequencies(problem), modes)
+
+
+class ShapedBaselines(NamedTuple):
+    """The ZVD baselines of a task (``shaped_problems``) and the modes they were tuned to."""
+
+    problems: dict  # name -> rollout.Problem (simulate each with zero increments)
+    frequency_hz: np.ndarray  # (n,) modes at the target, ascending
+    damping_ratio: np.ndarray  # (n,)
+    delay_s: float  # duration of the all-mode shaper (how much the on-time moves are shortened)
 
 
 def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
-                    simulation, on_time_only: bool = False) -> dict[str, rollout.Problem]:
-    """The ZVD baselines of a task, name → Problem (simulate each with zero increments):
+                    simulation, on_time_only: bool = False) -> ShapedBaselines:
+    """The ZVD baselines of a task, name → Problem in ``.problems``:
 
     * ``ZVD first mode, spline, late`` / ``ZVD all modes, spline, late``: the initial waypoint
       spline shaped for the lowest mode / for every mode; it arrives late by the shaper's
@@ -93,7 +109,8 @@ def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
     variants arriving at T (they share the nominal problem's step count, hence its compiled
     simulation).
     """
-    first, every = zvd_shaper(problem, "first"), zvd_shaper(problem, "all")
+    f, z = mode_frequencies(problem)
+    first, every = _zvd_of_modes(f, z, "first"), _zvd_of_modes(f, z, "all")
     delay = float(every[0][-1])
     out = {}
     for name, kind, shaper, length in (
@@ -108,4 +125,4 @@ def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
             robot, waypoints, length, dt=simulation.dt, settle=simulation.settle_s, kind=kind,
             newton_iterations=simulation.newton_iterations, dtype=problem.basis_pos.dtype,
             stiffness=problem.stiffness, shaper=shaper)
-    return out
+    return ShapedBaselines(out, f, z, delay)

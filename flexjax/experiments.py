@@ -613,14 +613,16 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
     opt_e = table["optimized"]["residual_vibration_energy_J"]
     if init_e and opt_e is not None:
         result["vibration_energy_ratio"] = opt_e / init_e
+    shaped = {}  # the ZVD baselines need a point-to-point move
     if not closed:
-        result["shaped_baselines"] = _shaped_baselines(setup, opt.problem)
+        sb = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration,
+                                       opt.problem, cfg.simulation, on_time_only=True)
+        result["shaped_baselines"] = _shaped_baselines(sb)
+        shaped = sb.problems
     o = cfg.optimizer
-    if o.robust_stiffness_rel > 0 and o.robust_samples > 1:
+    if o.robust:
         from flexjax.optim import robust
 
-        shaped = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration,
-                                           opt.problem, cfg.simulation, on_time_only=True)
         result["robustness"] = {
             "stiffness_rel": o.robust_stiffness_rel,
             "evaluation": f"nominal K and the 3^{opt.problem.n_joints} grid of K (1 + r), "
@@ -638,17 +640,15 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
     return result
 
 
-def _shaped_baselines(setup: Setup, problem: rollout.Problem) -> dict:
+def _shaped_baselines(shaped: baselines.ShapedBaselines) -> dict:
     """Metrics of the on-time ZVD baselines (``flexjax.baselines``), with the modes shaped."""
-    shaped = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration, problem,
-                                       setup.cfg.simulation, on_time_only=True)
-    freq, zeta = baselines.mode_frequencies(problem)
-    zero = np.zeros((problem.n_waypoints, problem.n_joints))
-    out = {"mode_frequencies_hz": freq.tolist(), "mode_damping_ratios": zeta.tolist(),
-           "shaper_duration_s": float(baselines.zvd_shaper(problem, "all")[0][-1])}
-    for name, p in shaped.items():
-        m = jax.device_get(_simulate(p, jnp.asarray(zero, p.basis_pos.dtype)))
-        out[name] = {**metrics_dict(m), "arrival_time_s": p.duration}
+    out = {"mode_frequencies_hz": shaped.frequency_hz.tolist(),
+           "mode_damping_ratios": shaped.damping_ratio.tolist(),
+           "shaper_duration_s": shaped.delay_s}
+    for name, p in shaped.problems.items():
+        zero = jnp.zeros((p.n_waypoints, p.n_joints), p.basis_pos.dtype)
+        out[name] = {**metrics_dict(jax.device_get(_simulate(p, zero))),
+                     "arrival_time_s": p.duration}
     return out
 
 

@@ -46,6 +46,14 @@ def _run_opt(name: str, out: str, quick: bool, seeds, progress: bool, extra=None
     return r
 
 
+def _run_online(loop, name: str, out: str) -> dict:
+    t0 = time.perf_counter()
+    r = loop.run_online(cfgmod.load_config(name), out)
+    r["_elapsed_s"] = time.perf_counter() - t0
+    r["_dir"] = out
+    return r
+
+
 def run_reproduce(out_dir: str, quick: bool = False, progress: bool = True) -> str:
     """Runs every experiment into ``out_dir`` and writes ``out_dir/REPORT.md``; returns its path."""
     os.makedirs(out_dir, exist_ok=True)
@@ -66,28 +74,21 @@ def run_reproduce(out_dir: str, quick: bool = False, progress: bool = True) -> s
     except ImportError:  # the online experiment is optional in this build
         loop = None
     if loop is not None:
-        cfg_c = cfgmod.load_config("paper_c")
-        t0 = time.perf_counter()
-        results["paper_c"] = loop.run_online(cfg_c, os.path.join(out_dir, "C_online"))
-        results["paper_c"]["_elapsed_s"] = time.perf_counter() - t0
-        results["paper_c"]["_dir"] = os.path.join(out_dir, "C_online")
+        results["paper_c"] = _run_online(loop, "paper_c", os.path.join(out_dir, "C_online"))
     # Beyond the paper (issue 6): the hybrid, the robust objective, a batch of tasks, and the
     # seven-joint online loop.
-    beyond_quick = {"optimizer.swarm": 16, "optimizer.iterations": 10,
-                    "optimizer.hybrid_pso_iterations": 5, "optimizer.gradient_steps": 40}
-    for name in ("hybrid_a", "robust_a", "batch_a"):
-        extra = dict(beyond_quick, **({"optimizer.iterations": 30} if name == "batch_a" else {}))
+    beyond_quick = {"optimizer.swarm": 16, "optimizer.hybrid_pso_iterations": 5,
+                    "optimizer.gradient_steps": 40}
+    for name, iterations in (("hybrid_a", 10), ("robust_a", 10), ("batch_a", 30)):
+        extra = dict(beyond_quick, **{"optimizer.iterations": iterations})
         results[name] = _run_opt(name, os.path.join(out_dir, f"X_{name}"), quick, [0], progress,
                                  extra if quick else None)
     if "robustness" in results["robust_a"]:
         results["robust_a"]["robustness"]["trajectories"]["fast_a optimum (nominal K)"] = (
             _nominal_over_stiffness(results["robust_a"], results["fast_a"]))
     if loop is not None:
-        t0 = time.perf_counter()
-        d = os.path.join(out_dir, "X_online_iiwa7")
-        results["online_iiwa7"] = loop.run_online(cfgmod.load_config("online_iiwa7"), d)
-        results["online_iiwa7"]["_elapsed_s"] = time.perf_counter() - t0
-        results["online_iiwa7"]["_dir"] = d
+        results["online_iiwa7"] = _run_online(loop, "online_iiwa7",
+                                              os.path.join(out_dir, "X_online_iiwa7"))
     total = time.perf_counter() - t_start
     path = os.path.join(out_dir, "REPORT.md")
     with open(path + ".tmp", "w") as f:

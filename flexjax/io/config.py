@@ -160,6 +160,11 @@ class OptimizerConfig:
     robust_samples: int = 1  # stiffness samples per fitness evaluation, >= 1
     robust_mode: str = "mean"  # "mean" | "worst" over the samples
 
+    @property
+    def robust(self) -> bool:
+        """Whether the objective is the robust one (a stiffness spread and several samples)."""
+        return self.robust_stiffness_rel > 0 and self.robust_samples > 1
+
 
 @dataclasses.dataclass(frozen=True)
 class ConstraintsConfig:

@@ -576,13 +576,8 @@ class PackedPlan:
 
     def to_plan(self) -> DKAPlan:
         """The fields as a :class:`DKAPlan` of numpy arrays (views of ``array``)."""
-        a = self.array
-        status = a[-2].astype(np.int32)
-        return DKAPlan(
-            *(a[rows].T if block else a[rows] for rows, block in _PACKED_INDEX),
-            status=status,
-            overall_status=np.int32(a[-1, 0]),
-        )
+        floats = (getattr(self, name) for name, _ in _PACKED_FIELDS[:-2])
+        return DKAPlan(*floats, status=self.status, overall_status=np.int32(self.overall_status))
 
 
 def _packed_field(rows, block):

@@ -643,9 +643,8 @@ def run_method(opt, seeds: Sequence[int], fitness=None, loss_fn: LossFn | None =
     """
     o = opt.setup.cfg.optimizer
     seeds = [int(s) for s in seeds]
-    robust_config = o.robust_stiffness_rel > 0 and o.robust_samples > 1
-    per_evaluation = o.robust_samples if robust_config else 1
-    if loss_fn is None and robust_config:
+    per_evaluation = o.robust_samples if o.robust else 1
+    if loss_fn is None and o.robust:
         from flexjax.optim import robust  # robust builds on this module
 
         loss_fn = robust.optimisation_robust_loss(

@@ -318,7 +318,7 @@ def configured(opt):
     E over ``robust_samples`` samples), else ``opt`` itself. Replaces ``fitness`` and, where the
     ``Optimisation`` has it, ``fitness_of`` (task batches)."""
     o = opt.setup.cfg.optimizer
-    if not (o.robust_stiffness_rel > 0 and o.robust_samples > 1):
+    if not o.robust:
         return opt
     fitness_of = robust_fitness_of(opt, o.robust_stiffness_rel, o.robust_samples, o.robust_mode)
     problem = opt.problem

@@ -239,11 +239,13 @@ def main(args):
 
     rows = []
     for n_joints, tag in ((1, "_1dof"), (7, "")):
-        runs = np.array([np.percentile(bench_dka(n_joints, args.calls), [50, 99])
-                         for _ in range(max(1, args.repeats))])
+        lats = [bench_dka(n_joints, args.calls) for _ in range(max(1, args.repeats))]
+        runs = np.array([np.percentile(lat, [50, 99]) for lat in lats])
         p50, p99 = np.median(runs, axis=0)
+        pooled_p99 = float(np.percentile(np.concatenate(lats), 99))
         print(f"dka {n_joints} joint(s): p99 per run of {args.calls} calls "
-              + ", ".join(f"{x:.1f}" for x in runs[:, 1]) + " us")
+              + ", ".join(f"{x:.1f}" for x in runs[:, 1])
+              + f" us; p99 of all {len(lats) * args.calls} calls pooled {pooled_p99:.1f} us")
         peer = "ruckig.calculate"
         met = "met" if p99 <= TARGET_P99_US else "MISSED"
         rows.append(
@@ -273,6 +275,7 @@ def main(args):
             _record(f"dka_p99_us{tag}{suffix}", p99, "us", r99 is not None and peer, r99, device)
         )
         records[-1]["p99_per_run_us"] = runs[:, 1].tolist()
+        records[-1]["p99_pooled_us"] = pooled_p99
 
     if not args.dka_only:
         for n_joints, tag in ((1, "_1dof"), (7, "")):
@@ -347,7 +350,8 @@ def _write_results(records, load, calls):
 
     n_runs = len(get["dka_p99_us"]["p99_per_run_us"])
     all_runs = get["dka_p99_us_1dof"]["p99_per_run_us"] + get["dka_p99_us"]["p99_per_run_us"]
-    met = "met" if max(v("dka_p99_us_1dof"), v("dka_p99_us")) <= TARGET_P99_US else "MISSED"
+    pooled = max(get["dka_p99_us_1dof"]["p99_pooled_us"], get["dka_p99_us"]["p99_pooled_us"])
+    met = "met" if pooled <= TARGET_P99_US else "MISSED"
     over = sum(x > TARGET_P99_US for x in all_runs)
     text = f"""## CPU: online planner and monitor latency (`bench_online.py`)
 
@@ -369,13 +373,14 @@ remaining time) in the same run.
 | monitor step, 7 joints | {v('monitor_step_p50_us'):.1f} | {v('monitor_step_p99_us'):.1f} |
 
 p99 per run: 1 joint {runs('dka_p99_us_1dof')} µs; 7 joints {runs('dka_p99_us')} µs
-({over} of {len(all_runs)} runs above {TARGET_P99_US:.0f} µs).
+({over} of {len(all_runs)} runs above {TARGET_P99_US:.0f} µs); p99 of all calls pooled:
+{get['dka_p99_us_1dof']['p99_pooled_us']:.1f} µs (1 joint), {get['dka_p99_us']['p99_pooled_us']:.1f} µs (7 joints).
 With JAX's default async dispatch: p99 {v('dka_p99_us_1dof_async_dispatch'):.1f} µs (1 joint),
 {v('dka_p99_us_async_dispatch'):.1f} µs (7 joints: XLA runs it on a worker thread).
 Monitor in a jitted scan: {v('monitor_scan_steps_per_s_1dof') / 1e6:.2f} M steps/s (1 joint),
 {v('monitor_scan_steps_per_s') / 1e6:.2f} M steps/s (7 joints).
 
-**Target DKA p99 ≤ {TARGET_P99_US:.0f} µs: {met}** (median over runs). Where the tail comes
+**Target DKA p99 ≤ {TARGET_P99_US:.0f} µs: {met} in this run** (on the p99 of all calls pooled). Where the tail comes
 from: an AOT-compiled XLA program that only adds 1 to a (6, 1) array has, measured the same way
 on this machine, p50 6.1 µs and p99 25 µs (JAX's dispatch); the DKA arithmetic adds < 1 µs and
 the numpy packing about 3 µs. `DKAPlanner.__call__` (which builds the 13-field named tuple) costs

@@ -25,8 +25,8 @@ Counting simulations. CP-PSO costs one simulation (motion + settle window, as it
 per particle and iteration. A gradient step costs one forward and one backward pass of the motion
 (plus the recomputation inside checkpointed segments); ``benchmarks/bench_hybrid.py`` measures its
 wall time against the CP-PSO fitness simulation at the same batch size, and the hybrid is charged
-``gradient_step_cost`` simulations per gradient (default ``GRADIENT_STEP_COST`` = 4: measured
-3.86), plus one forward per polished point for the final loss and one for re-scoring. (The rule
+``gradient_step_cost`` simulations per gradient (default ``GRADIENT_STEP_COST`` = 7: measured
+6.60 against the settle-free fitness), plus one forward per polished point for the final loss and one for re-scoring. (The rule
 "forward + backward ≈ 3 forwards" would undercount: the backward pass of the implicit step is
 dearer than its forward, and checkpointing recomputes the motion twice.)
 
@@ -55,11 +55,11 @@ from flexjax.integrate import StageDrive, gl2_step, initial_state
 from flexjax.optim import pso
 
 #: Simulation-equivalents charged per gradient evaluation (forward + backward through the
-#: motion, nested checkpointing). Measured by benchmarks/bench_hybrid.py on experiment A's move
-#: (lbr4, 10 waypoints × 4 joints, dt 4 ms, 2-core CPU): 26.7 ms per gradient and point (17
-#: points vmapped, the final loss and re-scoring included) against 6.9 ms per CP-PSO fitness
-#: simulation (motion + 1 s settle window, 128 particles vmapped), 3.86; rounded up.
-GRADIENT_STEP_COST = 4.0
+#: motion, two levels of checkpointing). Measured by benchmarks/bench_hybrid.py on experiment
+#: A's move (lbr4, 10 waypoints × 4 joints, dt 4 ms, 2-core CPU): 13.5 ms per gradient and
+#: point (17 points vmapped, the final loss and re-scoring included) against 2.04 ms per CP-PSO
+#: fitness simulation (motion only, 128 particles vmapped), 6.60; rounded up.
+GRADIENT_STEP_COST = 7.0
 
 #: ``GradientHistory.status`` codes.
 OK = 0

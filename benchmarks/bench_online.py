@@ -2,8 +2,10 @@
 
 Measures, after warm-up, with ``time.perf_counter_ns`` and the garbage collector off:
 
-* ``DKAPlanner.replan`` (AOT-compiled closed-form DKA plan, packed numpy output): p50 / p99 over 10,000 calls, numpy inputs
-  to numpy outputs, for 1 and 7 joints; each call plans from a different state. Peer in the same
+* ``DKAPlanner.replan`` (the closed-form DKA plan compiled by Numba, packed numpy output; the
+  planner's default): p50 / p99 over 10,000 calls, numpy inputs to numpy outputs, for 1 and 7
+  joints; each call plans from a different state. The same with ``backend="xla"`` (dka_plan
+  AOT-compiled by JAX) is reported beside it as ``*_xla``. Peer in the same
   run: Ruckig's ``calculate`` for the comparable replan (from the same current state to the target
   with zero final velocity and acceleration, the remaining time as ``minimum_duration``).
 * the monitor: a jitted ``lax.scan`` over a 20 s, 1 kHz record (steps per second, 1 and 7
@@ -11,8 +13,8 @@ Measures, after warm-up, with ``time.perf_counter_ns`` and the garbage collector
   from numpy input to a host bool (p50 / p99; the peer is the 1 ms control period).
 
 By default JAX runs with ``jax_cpu_enable_async_dispatch=False``, the setting a 1 kHz loop should
-use (see ``DKAPlanner``); the DKA numbers with JAX's default (async dispatch on) come from a child
-process of this script and are reported as ``*_async_dispatch``.
+use with the XLA backend (see ``DKAPlanner``); the XLA-backend numbers with JAX's default (async
+dispatch on) come from a child process of this script and are reported as ``*_async_dispatch``.
 
 Usage::
 
@@ -114,8 +116,8 @@ def _replan_states(n_joints: int, n_calls: int, seed: int = 0):
     return t_sd0, T, pos, vel, acc, target
 
 
-def bench_dka(n_joints: int, n_calls: int):
-    planner = dka.DKAPlanner(n_joints)
+def bench_dka(n_joints: int, n_calls: int, backend: str = "numba"):
+    planner = dka.DKAPlanner(n_joints, backend=backend)
     t_sd0, T, pos, vel, acc, target = _replan_states(n_joints, n_calls)
     statuses = np.empty(n_calls, np.int32)
 
@@ -235,23 +237,12 @@ def main(args):
     async_note = "on" if args.async_dispatch else "off"
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"device: {device}; load average {load:.2f}; async dispatch {async_note}")
+    # The async-dispatch child measures only the XLA backend (the setting does not touch Numba).
+    backends = ("xla",) if args.async_dispatch else ("numba", "xla")
     suffix = "_async_dispatch" if args.async_dispatch else ""
 
     rows = []
     for n_joints, tag in ((1, "_1dof"), (7, "")):
-        lats = [bench_dka(n_joints, args.calls) for _ in range(max(1, args.repeats))]
-        runs = np.array([np.percentile(lat, [50, 99]) for lat in lats])
-        p50, p99 = np.median(runs, axis=0)
-        pooled_p99 = float(np.percentile(np.concatenate(lats), 99))
-        print(f"dka {n_joints} joint(s): p99 per run of {args.calls} calls "
-              + ", ".join(f"{x:.1f}" for x in runs[:, 1])
-              + f" us; p99 of all {len(lats) * args.calls} calls pooled {pooled_p99:.1f} us")
-        peer = "ruckig.calculate"
-        met = "met" if p99 <= TARGET_P99_US else "MISSED"
-        rows.append(
-            (f"dka {n_joints} joint(s){suffix}", f"{p50:.1f}", f"{p99:.1f}",
-             f"numpy in/out, median of {len(runs)} runs; p99 target {TARGET_P99_US:.0f} us {met}")
-        )  # fmt: skip
         r50 = r99 = None
         if not args.dka_only:
             r_lat, r_io, r_ok, r_on_time = bench_ruckig(n_joints, args.calls)
@@ -268,14 +259,27 @@ def main(args):
             records.append(
                 _record(f"ruckig_with_input_p99_us{tag}", io99, "us", None, None, device)
             )
-        records.append(
-            _record(f"dka_p50_us{tag}{suffix}", p50, "us", r50 is not None and peer, r50, device)
-        )
-        records.append(
-            _record(f"dka_p99_us{tag}{suffix}", p99, "us", r99 is not None and peer, r99, device)
-        )
-        records[-1]["p99_per_run_us"] = runs[:, 1].tolist()
-        records[-1]["p99_pooled_us"] = pooled_p99
+        for backend in backends:
+            name = tag + ("" if backend == "numba" else "_xla") + suffix
+            lats = [bench_dka(n_joints, args.calls, backend) for _ in range(max(1, args.repeats))]
+            runs = np.array([np.percentile(lat, [50, 99]) for lat in lats])
+            p50 = float(np.median(runs[:, 0]))
+            p99 = float(np.percentile(np.concatenate(lats), 99))  # pooled: the target's statistic
+            print(f"dka {backend} {n_joints} joint(s): p99 per run of {args.calls} calls "
+                  + ", ".join(f"{x:.1f}" for x in runs[:, 1])
+                  + f" us; p99 of all {len(lats) * args.calls} calls pooled {p99:.1f} us")
+            met = "met" if p99 <= TARGET_P99_US else "MISSED"
+            rows.append(
+                (f"dka {backend} {n_joints} joint(s){suffix}", f"{p50:.1f}", f"{p99:.1f}",
+                 f"numpy in/out; p99 of {len(runs)} x {args.calls} calls pooled; "
+                 f"target {TARGET_P99_US:.0f} us {met}")
+            )  # fmt: skip
+            peer = r50 is not None and "ruckig.calculate"
+            records.append(_record(f"dka_p50_us{name}", p50, "us", peer, r50, device))
+            records.append(_record(f"dka_p99_us{name}", p99, "us", peer, r99, device))
+            records[-1]["p99_per_run_us"] = runs[:, 1].tolist()
+            records[-1]["p99_pooled_us"] = p99
+            records[-1]["backend"] = backend
 
     if not args.dka_only:
         for n_joints, tag in ((1, "_1dof"), (7, "")):
@@ -349,42 +353,47 @@ def _write_results(records, load, calls):
         return ", ".join(f"{x:.1f}" for x in get[name]["p99_per_run_us"])
 
     n_runs = len(get["dka_p99_us"]["p99_per_run_us"])
-    all_runs = get["dka_p99_us_1dof"]["p99_per_run_us"] + get["dka_p99_us"]["p99_per_run_us"]
-    pooled = max(get["dka_p99_us_1dof"]["p99_pooled_us"], get["dka_p99_us"]["p99_pooled_us"])
+    pooled = max(v("dka_p99_us_1dof"), v("dka_p99_us"))
     met = "met" if pooled <= TARGET_P99_US else "MISSED"
-    over = sum(x > TARGET_P99_US for x in all_runs)
+
+    def row(label, key):
+        return f"| {label} (`dka_p99_us{key}`) | {v('dka_p50_us' + key):.1f} | {v('dka_p99_us' + key):.1f} | {runs('dka_p99_us' + key)} |"
+
     text = f"""## CPU: online planner and monitor latency (`bench_online.py`)
 
-{get['dka_p99_us']['device']}; {_common.now()}, load average {load:.2f}; JAX async dispatch off
-(`jax_cpu_enable_async_dispatch = False`, as a 1 kHz controller should set it).
-`DKAPlanner.replan`: numpy inputs → one AOT-compiled call → the packed (31, n) numpy plan (fields
-as views on access). {n_runs} runs × {calls:,} replans, each from a different state,
-after warm-up; p50/p99 are the medians over the runs. Ruckig's `calculate` for the comparable
-replan (current state → target with zero final velocity and acceleration, minimum duration =
-remaining time) in the same run.
+{get['dka_p99_us']['device']}; {_common.now()}, load average {load:.2f}.
+`DKAPlanner.replan`: numpy inputs → one compiled call → the packed (31, n) numpy plan (fields as
+views on access). Two compiled forms of the same closed form: the planner's default, compiled
+by Numba, and `backend="xla"` (`dka_plan` AOT-compiled by JAX, with async dispatch off, as a 1
+kHz controller using it should set). {n_runs} runs × {calls:,} replans each, every call from a
+different state, after warm-up. p50 is the median over the runs; **p99 is over all
+{n_runs * calls:,} calls pooled** (per-run p99 beside it). Ruckig's `calculate` for the
+comparable replan (current state → target with zero final velocity and acceleration, minimum
+duration = remaining time) in the same run.
 
-| | p50 [µs] | p99 [µs] |
-|---|---|---|
-| DKA, 1 joint (`dka_p99_us_1dof`) | {v('dka_p50_us_1dof'):.1f} | {v('dka_p99_us_1dof'):.1f} |
-| DKA, 7 joints (`dka_p99_us`) | {v('dka_p50_us'):.1f} | {v('dka_p99_us'):.1f} |
-| Ruckig `calculate`, 1 DoF | {get['dka_p50_us_1dof']['peer_value']:.1f} | {get['dka_p99_us_1dof']['peer_value']:.1f} |
-| Ruckig `calculate`, 7 DoF | {get['dka_p50_us']['peer_value']:.1f} | {get['dka_p99_us']['peer_value']:.1f} |
-| monitor step (numpy in/out), 1 joint | {v('monitor_step_p50_us_1dof'):.1f} | {v('monitor_step_p99_us_1dof'):.1f} |
-| monitor step, 7 joints | {v('monitor_step_p50_us'):.1f} | {v('monitor_step_p99_us'):.1f} |
+| | p50 [µs] | p99 pooled [µs] | p99 per run [µs] |
+|---|---|---|---|
+{row("DKA, 1 joint", "_1dof")}
+{row("DKA, 7 joints", "")}
+{row("DKA, XLA backend, 1 joint", "_1dof_xla")}
+{row("DKA, XLA backend, 7 joints", "_xla")}
+| Ruckig `calculate`, 1 DoF | {get['dka_p50_us_1dof']['peer_value']:.1f} | {get['dka_p99_us_1dof']['peer_value']:.1f} | |
+| Ruckig `calculate`, 7 DoF | {get['dka_p50_us']['peer_value']:.1f} | {get['dka_p99_us']['peer_value']:.1f} | |
+| monitor step (numpy in/out), 1 joint | {v('monitor_step_p50_us_1dof'):.1f} | {v('monitor_step_p99_us_1dof'):.1f} | |
+| monitor step, 7 joints | {v('monitor_step_p50_us'):.1f} | {v('monitor_step_p99_us'):.1f} | |
 
-p99 per run: 1 joint {runs('dka_p99_us_1dof')} µs; 7 joints {runs('dka_p99_us')} µs
-({over} of {len(all_runs)} runs above {TARGET_P99_US:.0f} µs); p99 of all calls pooled:
-{get['dka_p99_us_1dof']['p99_pooled_us']:.1f} µs (1 joint), {get['dka_p99_us']['p99_pooled_us']:.1f} µs (7 joints).
-With JAX's default async dispatch: p99 {v('dka_p99_us_1dof_async_dispatch'):.1f} µs (1 joint),
-{v('dka_p99_us_async_dispatch'):.1f} µs (7 joints: XLA runs it on a worker thread).
+XLA backend with JAX's default async dispatch: p99 {v('dka_p99_us_1dof_xla_async_dispatch'):.1f} µs (1 joint),
+{v('dka_p99_us_xla_async_dispatch'):.1f} µs (7 joints: XLA runs it on a worker thread).
 Monitor in a jitted scan: {v('monitor_scan_steps_per_s_1dof') / 1e6:.2f} M steps/s (1 joint),
 {v('monitor_scan_steps_per_s') / 1e6:.2f} M steps/s (7 joints).
 
-**Target DKA p99 ≤ {TARGET_P99_US:.0f} µs: {met} in this run** (on the p99 of all calls pooled). Where the tail comes
-from: an AOT-compiled XLA program that only adds 1 to a (6, 1) array has, measured the same way
-on this machine, p50 6.1 µs and p99 25 µs (JAX's dispatch); the DKA arithmetic adds < 1 µs and
-the numpy packing about 3 µs. `DKAPlanner.__call__` (which builds the 13-field named tuple) costs
-about 15 µs p50. Raw JSON: `benchmarks/online_cpu.json` (with `--json`)."""
+**Target DKA p99 ≤ {TARGET_P99_US:.0f} µs (default planner, pooled p99): {met} in this run.**
+Why the XLA backend's tail is 4-10× longer: a JAX call has a fixed host cost. An AOT-compiled XLA
+program that only adds 1 to a (6, 7) array has, measured the same way on this machine, p50
+6.5-11 µs and p99 22-45 µs across invocations, so the XLA backend's p99 sits at 30-65 µs on this
+VM, about the target. The Numba call costs well under 1 µs; what is left is the input copy and the
+arithmetic. `DKAPlanner.__call__` (which builds the 13-field named tuple) adds about 4 µs.
+Raw JSON: `benchmarks/online_cpu.json` (with `--json`)."""
     _common.update_results_md("bench_online", text)
 
 

@@ -393,9 +393,11 @@ def test_vmap_over_joints_equals_batched(inputs, plan):
             np.testing.assert_allclose(np.asarray(v)[i], np.asarray(s), rtol=1e-13, atol=1e-13)
 
 
+@pytest.mark.parametrize("backend", ["numba", "xla"])
 @pytest.mark.parametrize("n_joints", [1, 7])
-def test_planner_matches_dka_plan(inputs, n_joints):
-    planner = dka.DKAPlanner(n_joints)
+def test_planner_matches_dka_plan(inputs, n_joints, backend):
+    planner = dka.DKAPlanner(n_joints, backend=backend)
+    assert planner.backend == backend
     sl = slice(0, n_joints)
     state = [inputs[k][sl] for k in ("t_sd0", "T", "pos0", "vel0", "acc0", "target")]
     for _ in range(2):  # the input buffer is reused between calls
@@ -407,6 +409,43 @@ def test_planner_matches_dka_plan(inputs, n_joints):
     assert packed.overall_status == int(want.overall_status)
     for name in dka.DKAPlan._fields:
         np.testing.assert_array_equal(getattr(packed, name), getattr(got, name), err_msg=name)
+
+
+@pytest.mark.parametrize("backend", ["numba", "xla"])
+def test_planner_backends_on_random_and_infeasible_inputs(backend):
+    """1,000 joints in chunks of 7, a fifth of them infeasible (NaN, zero speed, no time left):
+    the compiled planner gives dka_plan's plan, statuses included, to 1e-12."""
+    rng = np.random.default_rng(7)
+    raw = _random_inputs(seed=3, n=1001)
+    state = np.stack([raw[k] for k in ("t_sd0", "T", "pos0", "vel0", "acc0", "target")])
+    bad = rng.choice(1001, 200, replace=False)
+    state[3, bad[:70]] = 0.0  # ZERO_VELOCITY
+    state[1, bad[70:140]] = state[0, bad[70:140]] + 0.01  # TOO_LITTLE_TIME
+    state[rng.integers(0, 6, 60), bad[140:]] = np.nan  # BAD_INPUT
+    planner = dka.DKAPlanner(7, 0.55, 0.25, 0.3, backend=backend)
+    statuses = set()
+    for j in range(0, 1001, 7):
+        chunk = state[:, j : j + 7]
+        got = planner(*chunk)
+        want = jax.tree.map(np.asarray, dka.dka_plan(*chunk, 0.55, 0.25, 0.3))
+        ok = want.status == dka.OK
+        pick = lambda plan, m: jax.tree.map(lambda x: x[m] if x.ndim else x, plan)  # noqa: E731
+        if ok.any():
+            _assert_plans_close(pick(got, ok), pick(want, ok), rtol=1e-12)
+        for name in dka.DKAPlan._fields:  # infeasible joints: the same (safe, finite) fields
+            np.testing.assert_allclose(getattr(pick(got, ~ok), name), getattr(pick(want, ~ok), name),
+                                       rtol=1e-12, atol=1e-12, err_msg=name)  # fmt: skip
+        statuses.update(want.status.tolist())
+    assert statuses == {dka.OK, dka.ZERO_VELOCITY, dka.TOO_LITTLE_TIME, dka.BAD_INPUT}
+    feasible = np.setdiff1d(np.arange(1001), bad)[:7]
+    bad_factor = dka.DKAPlanner(7, k_v=1.5, backend=backend)(*state[:, feasible])
+    assert np.all(bad_factor.status == dka.BAD_FACTOR)
+    assert bad_factor.overall_status == dka.BAD_FACTOR
+
+
+def test_planner_rejects_unknown_backend():
+    with pytest.raises(ValueError, match="backend"):
+        dka.DKAPlanner(2, backend="cuda")
 
 
 def test_paper_experiment_c():

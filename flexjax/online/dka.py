@@ -48,6 +48,7 @@ References:
 
 from __future__ import annotations
 
+import importlib.util
 from fractions import Fraction
 from typing import NamedTuple
 
@@ -491,13 +492,20 @@ def _packed_plan(inputs, factors, min_time, min_speed):
 class DKAPlanner:
     """Low-latency numpy-in / numpy-out DKA planning for a fixed number of joints.
 
-    The factors are fixed at construction; the plan is compiled ahead of time
-    (``jax.jit(...).lower(...).compile()``) for one packed (6, n) input and one packed (31, n)
-    output, so a call is one transfer each way, with no tracing and no cache lookup.
+    The factors are fixed at construction and the plan is compiled once, for one packed (6, n)
+    input and one packed (31, n) output, so a call is one copy in and one compiled call. Two
+    compiled forms of the same closed form (:func:`dka_plan`) are available:
 
-    For a 1 kHz loop, start JAX with ``jax.config.update("jax_cpu_enable_async_dispatch",
-    False)`` (before the first computation): otherwise XLA:CPU runs any program it estimates
-    above 1000 flops (7 joints are) on a worker thread, and the round trip dominates the call.
+    * ``backend="numba"`` (the default, ``"auto"``, when Numba is installed): the plan compiled by
+      Numba (``flexjax.online._dka_host``). A call costs about 2 us, so it is the one to put in a
+      1 kHz control loop.
+    * ``backend="xla"``: :func:`dka_plan` AOT-compiled by JAX
+      (``jax.jit(...).lower(...).compile()``); about 10 us per call, nearly all of it JAX's
+      dispatch. For it, start JAX with ``jax.config.update("jax_cpu_enable_async_dispatch",
+      False)`` (before the first computation): otherwise XLA:CPU runs any program it estimates
+      above 1000 flops (7 joints are) on a worker thread, and the round trip dominates the call.
+
+    Both give the same plan to rounding (checked in ``tests/test_dka.py``).
 
     Example::
 
@@ -509,6 +517,7 @@ class DKAPlanner:
         n_joints: number of joints n.
         k_v, k_t1, k_t2, min_time, min_speed: as in :func:`dka_plan`.
         dtype: float dtype; float64 needs ``jax_enable_x64`` (else float32 is used).
+        backend: ``"auto"``, ``"numba"`` or ``"xla"``.
     """
 
     def __init__(
@@ -521,18 +530,37 @@ class DKAPlanner:
         min_time: float = 0.05,
         min_speed: float = 1e-9,
         dtype=np.float64,
+        backend: str = "auto",
     ):
         self.n_joints = int(n_joints)
         self.factors = (float(k_v), float(k_t1), float(k_t2))
         self.min_time, self.min_speed = float(min_time), float(min_speed)
         self.dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
-
-        def packed(inputs):
-            return _packed_plan(inputs, self.factors, self.min_time, self.min_speed)
-
-        spec = jax.ShapeDtypeStruct((6, self.n_joints), self.dtype)
-        self._compiled = jax.jit(packed).lower(spec).compile()
+        if backend not in ("auto", "numba", "xla"):
+            raise ValueError(f"backend must be 'auto', 'numba' or 'xla', not {backend!r}")
+        if backend == "auto":
+            backend = "numba" if importlib.util.find_spec("numba") is not None else "xla"
+        self.backend = backend
         self._inputs = np.empty((6, self.n_joints), dtype=self.dtype)
+
+        if backend == "numba":
+            from flexjax.online._dka_host import host_kernel
+
+            kernel = host_kernel(
+                tuple(map(tuple, _DEC_GAIN.tolist())), tuple(_DEC_POWERS.tolist()), _TAU2, _TAU3
+            )
+            args = (*self.factors, self.min_time, self.min_speed)
+            self._compiled = lambda inputs: kernel(inputs, *args)
+        else:
+
+            def packed(inputs):
+                return _packed_plan(inputs, self.factors, self.min_time, self.min_speed)
+
+            spec = jax.ShapeDtypeStruct((6, self.n_joints), self.dtype)
+            self._compiled = jax.jit(packed).lower(spec).compile()
+        # Compile (Numba) and touch every code path once, so the first real call is warm.
+        self._inputs[:] = 1.0
+        self._compiled(self._inputs)
 
     def replan(self, t_sd0, T, pos0, vel0, acc0, target) -> "PackedPlan":
         """The low-latency call: numpy inputs (times scalar or (n,), states (n,)) to the packed

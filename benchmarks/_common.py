@@ -170,20 +170,22 @@ class FlexjaxBatch:
     """``jax.jit(jax.vmap(simulate))`` of experiment A at one (dt, Newton, dtype) setting.
 
     The problem (basis matrices, equilibria) is an argument, not a closure constant, so the
-    compiled program does not embed the (S, 2, N+2) basis arrays.
+    compiled program does not embed the (S, s, N+2) basis arrays.
 
     Args:
       dt: requested step [s] (flexjax uses T / round(T / dt)).
       settle: window after T [s]; 0 for the simulation alone (what the peers compute).
+      integrator: ``gl2`` or ``gl3`` (``rollout.make_problem``).
     """
 
     def __init__(self, robot, waypoints, duration: float, dt: float, newton: int, dtype: str,
-                 settle: float = 0.0):
+                 settle: float = 0.0, integrator: str = "gl2"):
         self.dtype_name = dtype
         self.dtype = DTYPES[dtype]
+        self.integrator = integrator
         self.problem = rollout.make_problem(
             robot, waypoints, duration, dt=dt, settle=settle, newton_iterations=newton,
-            dtype=self.dtype,
+            dtype=self.dtype, integrator=integrator,
         )
         self.newton = newton
         self._fn = jax.jit(

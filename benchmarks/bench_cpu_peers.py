@@ -2,14 +2,14 @@
 
 One process, one run, on experiment A's move (lbr4, T = 20 s, 10 interior waypoints); a batch is
 the initial trajectory (lane 0) plus CP-PSO-like random increments in ±4° (lane 1 onwards). The
-accuracy target: V_d and E_vib of lanes 0 and 1 within 0.5 % of SciPy Radau at rtol 1e-11
-(cached by exact key). Every figure below is measured in this run unless labelled extrapolated.
+accuracy target: V_d and E_vib of each of lanes 0-7 (``peers.ACCURACY_LANES``) within 0.5 % of
+SciPy Radau at rtol 1e-11 (cached by exact key). Every figure below is measured in this run unless labelled extrapolated.
 
 1. MuJoCo C (``export_mjcf``: position actuators kp = K, ctrl = θ at each step's midpoint, RK4):
-   accuracy at steps 0.5, 1, 2, 3, 4 ms (serial ``mj_step``, lanes 0 and 1); the largest step
+   accuracy at steps 0.5, 1, 2, 3, 4 ms (serial ``mj_step``, lanes 0-7); the largest step
    meeting the target is the peer.
-2. flexjax at several (dt, Newton iterations, dtype) settings, batch ``--batch``: accuracy of
-   lanes 0 and 1, simulations per second (median of repeats, AOT-compiled first); the fastest
+2. flexjax at several (integrator, dt, Newton iterations, dtype) settings, batch ``--batch``:
+   accuracy of lanes 0-7, simulations per second (median of repeats, AOT-compiled first); the fastest
    setting meeting the target is reported (it informs the library's default).
 3. Headline, interleaved repeats in one block: flexjax at its fastest accurate setting and at the
    shipped default against ``mujoco.rollout`` with a thread pool of 2 (both cores), the same batch,
@@ -59,36 +59,53 @@ def _aligned(dt: float) -> float:
 
 
 def settings(quick: bool):
-    """(label, dt [s], Newton, dtype) to try; the first is the shipped default."""
+    """(label, dt [s], Newton, dtype, integrator) to try; the first is the shipped default."""
     d = load_config("paper_a").simulation
-    out = [("default", d.dt, d.newton_iterations, d.dtype)]
+    default = (d.dt, d.newton_iterations, d.dtype, d.integrator)
+    out = [("default", *default)]
     grid = [
-        (0.002, 1, "float64"),
-        (0.003, 1, "float64"),
-        (0.004, 1, "float64"),
-        (0.004, 2, "float64"),
-        (_aligned(0.004), 1, "float64"),
-        (0.005, 1, "float64"),
-        (_aligned(0.005), 1, "float64"),
-        (0.002, 1, "float32"),
-        (0.004, 1, "float32"),
+        (0.002, 1, "float64", "gl2"),
+        (0.003, 1, "float64", "gl2"),
+        (0.004, 1, "float64", "gl2"),
+        (0.004, 2, "float64", "gl2"),
+        (_aligned(0.004), 1, "float64", "gl2"),
+        (0.005, 1, "float64", "gl2"),
+        (0.006, 1, "float64", "gl3"),
+        (0.008, 1, "float64", "gl3"),
+        (0.010, 1, "float64", "gl3"),
+        (0.0125, 1, "float64", "gl3"),  # gl3 steps end on the spline's knots by construction
+        (0.004, 1, "float32", "gl2"),
+        (0.0125, 1, "float32", "gl3"),
     ]
     if quick:
-        grid = [(0.004, 1, "float64"), (0.004, 1, "float32")]
-    for dt, k, dtype in grid:
-        if (dt, k, dtype) != (d.dt, d.newton_iterations, d.dtype):
-            out.append(("", dt, k, dtype))
+        grid = [(0.004, 1, "float64", "gl2"), (0.0125, 1, "float64", "gl3"),
+                (0.004, 1, "float32", "gl2")]
+    for setting in grid:
+        if setting != default:
+            out.append(("", *setting))
     return out
 
 
-def _label(dt, k, dtype, step=None) -> str:
+def _label(dt, k, dtype, integrator, step=None) -> str:
     h = step if step is not None else dt
     aligned = abs(round(_T / h) % _INTERVALS) == 0
-    return f"h {h * 1e3:.4g} ms{' (knots)' if aligned else ''}, {k} Newton, {dtype}"
+    return f"{integrator} h {h * 1e3:.4g} ms{' (knots)' if aligned else ''}, {k} Newton, {dtype}"
 
 
 def lane_errors(values, refs) -> list[float]:
     return [peers.relative_error(v, r["energies"]) for v, r in zip(values, refs)]
+
+
+def worst(errs) -> str:
+    """'max (lane i)' of per-lane relative errors."""
+    i = int(np.argmax(errs))
+    return f"{errs[i]:.1e} (lane {i})"
+
+
+def accuracy(errs) -> dict:
+    """The accuracy field of a record: worst lane, lane count, per-lane errors, target."""
+    return {"max_rel_err": float(max(errs)), "lanes": len(errs),
+            "per_lane": [float(e) for e in errs], "target": peers.ACCURACY}
 
 
 def main(argv=None) -> int:
@@ -117,7 +134,7 @@ def main(argv=None) -> int:
           f"load average {loads[0]}", flush=True)
 
     refs = [peers.tight_reference(robot, lanes_w[i], _T, use_cache=not args.fresh_reference)
-            for i in (0, 1)]
+            for i in range(peers.ACCURACY_LANES)]
     for i, r in enumerate(refs):
         e = r["energies"]
         print(f"  reference lane {i}: V_d {e.residual_elastic_energy:.10e} J, E_vib "
@@ -130,7 +147,7 @@ def main(argv=None) -> int:
     for h_ms in MUJOCO_STEPS_MS:
         mp = peers.MujocoPeer(robot, _T, h_ms * 1e-3, energetics)
         vals, walls = [], []
-        for lane in (0, 1):
+        for lane in range(peers.ACCURACY_LANES):
             x, wall = mp.run_serial(lanes_w[lane][0], mp.controls(lanes_w[lane : lane + 1])[0])
             vals.append(mp.energies(lanes_w[lane][-1], x))
             walls.append(wall)
@@ -139,9 +156,9 @@ def main(argv=None) -> int:
         if ok:
             mj_step = h_ms * 1e-3
         mj_sweep.append({"h_ms": h_ms, "errors": errs, "serial_s": walls, "meets": ok})
-        mj_rows.append([f"{h_ms:g}", f"{errs[0]:.1e}", f"{errs[1]:.1e}", "yes" if ok else "no",
+        mj_rows.append([f"{h_ms:g}", worst(errs), "yes" if ok else "no",
                         f"{common.median(walls):.3g}"])
-        print(f"  h {h_ms:g} ms: rel err lane 0 {errs[0]:.1e}, lane 1 {errs[1]:.1e} "
+        print(f"  h {h_ms:g} ms: rel err {worst(errs)} "
               f"{'meets' if ok else 'misses'}; serial {common.median(walls):.3f} s/sim", flush=True)
     out["mujoco_sweep"] = mj_sweep
     if mj_step is None:
@@ -151,22 +168,25 @@ def main(argv=None) -> int:
     # 2. flexjax settings: compile and check each, then time them all in interleaved rounds.
     print(f"\n[2] flexjax settings at batch {B}", flush=True)
     sims, fx_rows, fx_sweep = {}, [], []
-    for label, dt, k, dtype in settings(args.quick):
-        sim = common.FlexjaxBatch(robot, waypoints, _T, dt, k, dtype)
-        name = _label(dt, k, dtype, sim.step) + (" [default]" if label == "default" else "")
+    for label, dt, k, dtype, integrator in settings(args.quick):
+        sim = common.FlexjaxBatch(robot, waypoints, _T, dt, k, dtype, integrator=integrator)
+        name = (_label(dt, k, dtype, integrator, sim.step)
+                + (" [default]" if label == "default" else ""))
         inc = sim.increments(increments[:B])
         sim.compile(inc)
         m = jax.block_until_ready(sim(inc))  # warm-up and accuracy
         vals = [peers.Energies(float(m.residual_elastic_energy[i]),
-                               float(m.residual_vibration_energy[i])) for i in (0, 1)]
+                               float(m.residual_vibration_energy[i]))
+                for i in range(peers.ACCURACY_LANES)]
         errs = lane_errors(vals, refs)
         ok = max(errs) <= peers.ACCURACY and bool(np.all(m.ok))
         sims[name] = (sim, inc)
         fx_sweep.append({"setting": name, "step_s": sim.step, "newton": k, "dtype": dtype,
+                         "integrator": integrator,
                          "errors": errs, "meets": ok, "compile_s": sim.compile_s,
                          "newton_residual_Nm": float(np.max(m.newton_residual)),
                          "default": label == "default"})
-        print(f"  {name}: rel err {errs[0]:.1e} / {errs[1]:.1e} {'meets' if ok else 'misses'}; "
+        print(f"  {name}: rel err {worst(errs)} {'meets' if ok else 'misses'}; "
               f"compile {sim.compile_s:.1f} s", flush=True)
     sweep_times = common.interleaved(
         {e["setting"]: (lambda s=sims[e["setting"]]: s[0](s[1])) for e in fx_sweep}, repeats,
@@ -174,7 +194,7 @@ def main(argv=None) -> int:
     for e in fx_sweep:
         e["run_s"] = sweep_times[e["setting"]]
         e["sims_per_s"] = B / common.median(e["run_s"])
-        fx_rows.append([e["setting"], f"{e['errors'][0]:.1e}", f"{e['errors'][1]:.1e}",
+        fx_rows.append([e["setting"], worst(e["errors"]),
                         "yes" if e["meets"] else "no", f"{e['compile_s']:.1f}",
                         f"{e['sims_per_s']:.3g}"])
         print(f"  {e['setting']}: {common.spread(e['run_s'])} → {e['sims_per_s']:.3g} sims/s",
@@ -197,7 +217,7 @@ def main(argv=None) -> int:
     with peers.MujocoBatch(mp, nthread=2) as mb:
         prepared = mb.prepare(lanes_w[:B])
         final = mb.run(prepared)
-        mj_vals = [mp.energies(lanes_w[i][-1], final[i]) for i in (0, 1)]
+        mj_vals = [mp.energies(lanes_w[i][-1], final[i]) for i in range(peers.ACCURACY_LANES)]
         mj_batch_errs = lane_errors(mj_vals, refs)
         fns = {"flexjax best": lambda: best_sim(best_inc),
                "mujoco.rollout": lambda: mb.run(prepared)}
@@ -212,8 +232,7 @@ def main(argv=None) -> int:
     for k, v in head.items():
         print(f"  {k:16s} {common.spread(v)} per batch → {B / common.median(v):.3g} sims/s; "
               f"CPU time / wall {cores[k]:.2f}", flush=True)
-    print(f"  mujoco.rollout batch accuracy: lane 0 {mj_batch_errs[0]:.1e}, lane 1 "
-          f"{mj_batch_errs[1]:.1e}", flush=True)
+    print(f"  mujoco.rollout batch accuracy: {worst(mj_batch_errs)}", flush=True)
     out["headline"] = {"times_s": head, "sims_per_s": head_rate, "mujoco_step_s": mp.timestep,
                        "mujoco_batch_errors": mj_batch_errs, "speedup": speedup_mj,
                        "cpu_time_per_wall": cores,
@@ -241,7 +260,7 @@ def main(argv=None) -> int:
             runs.append(lambda: bench_pso.flexjax_experiment_a(
                 iterations=2, chunk=2, full=False,
                 simulation={"dt": best["step_s"], "newton_iterations": best["newton"],
-                            "dtype": best["dtype"]}))
+                            "dtype": best["dtype"], "integrator": best["integrator"]}))
         # Radau evaluations before, between and after the flexjax runs.
         results, ps = bench_pso.expa_interleaved(1 if args.quick else 3, runs)
         flex = results[0]
@@ -267,28 +286,28 @@ def main(argv=None) -> int:
                 "load_average": loads, "wall_s": time.perf_counter() - t_start})
 
     # Tables.
-    mj_header = ["MuJoCo RK4 h [ms]", "err lane 0", "err lane 1", "meets 0.5%", "serial s/sim"]
-    fx_header = ["flexjax setting", "err lane 0", "err lane 1", "meets 0.5%", "compile [s]",
-                 "sims/s"]
-    peer_header = ["implementation", "setting", "accuracy (max rel err, lanes 0/1)", "sims/s",
+    lanes = f"max rel err, {peers.ACCURACY_LANES} lanes (worst)"
+    mj_header = ["MuJoCo RK4 h [ms]", lanes, "meets 0.5%", "serial s/sim"]
+    fx_header = ["flexjax setting", lanes, "meets 0.5%", "compile [s]", "sims/s"]
+    peer_header = ["implementation", "setting", f"accuracy ({lanes})", "sims/s",
                    "fastest flexjax ÷ this", "CPU time / wall"]
     mj_acc = next(e for e in mj_sweep if abs(e["h_ms"] - mj_step * 1e3) < 1e-9)["errors"]
     peer_rows = [
         ["flexjax (fastest accurate)", best["setting"],
-         f"{best['errors'][0]:.1e} / {best['errors'][1]:.1e}", f"{head_rate['flexjax best']:.3g}",
+         worst(best["errors"]), f"{head_rate['flexjax best']:.3g}",
          "1×", f"{cores['flexjax best']:.2f}"],
         ["flexjax (shipped default)", default["setting"],
-         f"{default['errors'][0]:.1e} / {default['errors'][1]:.1e}",
+         worst(default["errors"]),
          f"{head_rate['flexjax default']:.3g}",
          f"{head_rate['flexjax best'] / head_rate['flexjax default']:.3g}×",
          f"{cores.get('flexjax default', cores['flexjax best']):.2f}"],
         ["MuJoCo C mujoco.rollout, 2 threads", f"RK4 h {mp.timestep * 1e3:g} ms",
-         f"{mj_acc[0]:.1e} / {mj_acc[1]:.1e}", f"{head_rate['mujoco.rollout']:.3g}",
+         worst(mj_acc), f"{head_rate['mujoco.rollout']:.3g}",
          f"{speedup_mj:.3g}×", f"{cores['mujoco.rollout']:.2f}"],
     ]
     if dfx and "error" not in dfx:
         peer_rows.append([f"diffrax Kvaerno5, vmap {Bd}", f"rtol {dfx['rtol']:g}",
-                          f"{dfx['errors'][0]:.1e} / {dfx['errors'][1]:.1e}",
+                          worst(dfx["errors"]),
                           f"{dfx['sims_per_s']:.3g}", f"{dfx['speedup']:.3g}×", "–"])
     if expa:
         ps, fl = expa["pyswarms"], expa["flexjax"]
@@ -325,21 +344,18 @@ def main(argv=None) -> int:
 
     extra = {"load_average": loads, "versions": common.versions(), "quick": args.quick,
              "batch": B}
-    acc_best = {"max_rel_err_lane0": best["errors"][0], "max_rel_err_lane1": best["errors"][1],
-                "target": peers.ACCURACY, "reference": "scipy Radau rtol 1e-11"}
+    acc_best = dict(accuracy(best["errors"]), reference="scipy Radau rtol 1e-11")
     records = [
         common.record("cpu_speedup_vs_mujoco", head_rate["flexjax best"], "simulations/s",
                       peer=f"MuJoCo C RK4 h {mp.timestep * 1e3:g} ms, mujoco.rollout 2 threads",
                       peer_value=head_rate["mujoco.rollout"], ratio=speedup_mj,
-                      accuracy=dict(acc_best, peer_lane0=mj_acc[0], peer_lane1=mj_acc[1]),
+                      accuracy=dict(acc_best, peer=accuracy(mj_acc)),
                       flexjax_setting=best["setting"], **extra),
         common.record("cpu_speedup_vs_mujoco_default_setting", head_rate["flexjax default"],
                       "simulations/s",
                       peer=f"MuJoCo C RK4 h {mp.timestep * 1e3:g} ms, mujoco.rollout 2 threads",
                       peer_value=head_rate["mujoco.rollout"], ratio=speedup_mj_default,
-                      accuracy={"max_rel_err_lane0": default["errors"][0],
-                                "max_rel_err_lane1": default["errors"][1],
-                                "target": peers.ACCURACY},
+                      accuracy=accuracy(default["errors"]),
                       flexjax_setting=default["setting"], **extra),
         common.record("cpu_fastest_accurate_setting", best["sims_per_s"], "simulations/s",
                       accuracy=acc_best, flexjax_setting=best["setting"],
@@ -352,7 +368,7 @@ def main(argv=None) -> int:
             "expA_cpu_speedup_vs_diffrax", dfx["flexjax_sims_per_s"], "simulations/s",
             peer=f"diffrax Kvaerno5 rtol {dfx['rtol']:g}, jit + vmap batch {Bd}",
             peer_value=dfx["sims_per_s"], ratio=dfx["speedup"],
-            accuracy=dict(acc_best, peer_lane0=dfx["errors"][0], peer_lane1=dfx["errors"][1]),
+            accuracy=dict(acc_best, peer=accuracy(dfx["errors"])),
             flexjax_setting=best["setting"], diffrax_compile_s=dfx["compile_s"],
             **dict(extra, batch=Bd)))
     if expa:
@@ -378,7 +394,8 @@ def main(argv=None) -> int:
           "",
           f"Experiment A's move, lbr4, T = {_T:g} s; batch {B} = the initial trajectory (lane 0) "
           "and random increments in ±4° (lanes 1…). Accuracy = max relative error of V_d and "
-          "E_vib against SciPy Radau at rtol 1e-11, on lanes 0 and 1; target 0.5 %.",
+          f"E_vib against SciPy Radau at rtol 1e-11, worst of lanes 0–{peers.ACCURACY_LANES - 1} "
+          "(diffrax: of its batch); target 0.5 %.",
           "",
           "### Same accuracy, simulations per second (interleaved repeats)",
           "",
@@ -418,7 +435,7 @@ def _diffrax(robot, lanes_w, refs, energetics, flex_sim, increments, repeats: in
         t0 = time.perf_counter()
         y, steps, result = jax.block_until_ready(solve(*prepared))
         first_s = time.perf_counter() - t0
-        vals = [peer.energies(lanes_w[i][-1], y[i]) for i in (0, 1)]
+        vals = [peer.energies(lanes_w[i][-1], y[i]) for i in range(min(Bd, len(refs)))]
         errs = lane_errors(vals, refs)
         codes = np.asarray(result)
         ok = max(errs) <= peers.ACCURACY and bool(np.all(codes == 0))
@@ -426,7 +443,7 @@ def _diffrax(robot, lanes_w, refs, energetics, flex_sim, increments, repeats: in
                       "result_codes": codes.tolist(), "compile_s": compile_s,
                       "first_run_s": first_s, "meets": ok})
         print(f"  rtol {rtol:g}: compile {compile_s:.0f} s, first run {first_s:.1f} s, rel err "
-              f"{errs[0]:.1e} / {errs[1]:.1e} {'meets' if ok else 'misses'}; steps "
+              f"{worst(errs)} {'meets' if ok else 'misses'}; steps "
               f"{np.asarray(steps).tolist()}", flush=True)
         if ok:
             break

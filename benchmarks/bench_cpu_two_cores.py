@@ -5,9 +5,11 @@ XLA runs one simulation program on one thread (``bench_cpu_peers.py`` measures C
 XLA CPU devices (``--xla_force_host_platform_device_count=2``, set before JAX starts) and the
 batch is sharded over them (``NamedSharding`` on the lane axis), so each core simulates half of
 it. Same arm, trajectory and accuracy target as ``bench_cpu_peers.py`` (experiment A, T = 20 s,
-lanes from ``peers.swarm_increments``; V_d and E_vib of lanes 0 and 1 within 0.5 % of SciPy
-Radau at rtol 1e-11), flexjax at dt 4 ms, 1 Newton iteration, float64; MuJoCo RK4 at 3 ms (its
-largest step meeting the target); interleaved repeats, medians.
+lanes from ``peers.swarm_increments``; V_d and E_vib of each of lanes 0-7 within 0.5 % of SciPy
+Radau at rtol 1e-11), flexjax at ``--integrator``/``--dt`` (default: the fastest setting meeting
+the target in ``bench_cpu_peers.py``), 1 Newton iteration, float64; MuJoCo RK4 at ``--mujoco-ms``
+(default: its largest step meeting the target there); interleaved repeats, medians. Both
+accuracies are measured and printed here too.
 
 Usage::
 
@@ -46,18 +48,22 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--no-record", action="store_true")
     p.add_argument("--json", metavar="PATH", help="also write the measurements here")
+    p.add_argument("--integrator", default="gl3", choices=("gl2", "gl3"))
+    p.add_argument("--dt", type=float, default=0.0125, help="flexjax step [s]")
+    p.add_argument("--mujoco-ms", type=float, default=2.0, help="MuJoCo RK4 step [ms]")
     args = p.parse_args(argv)
     B = args.batch
     robot, w0 = peers.experiment_a()
     inc = peers.swarm_increments(B)
     lanes_w = np.stack([peers.with_increments(w0, i) for i in inc])
     refs = [peers.tight_reference(robot, lanes_w[i], peers.PAPER_DURATION)["energies"]
-            for i in (0, 1)]
+            for i in range(peers.ACCURACY_LANES)]
     devices = jax.devices()
     print(f"{common.device()}; XLA devices {len(devices)}; batch {B}", flush=True)
 
-    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=0.004, settle=0.0,
-                              newton_iterations=1, dtype=jnp.float64)
+    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=args.dt, settle=0.0,
+                              newton_iterations=1, dtype=jnp.float64, integrator=args.integrator)
+    setting = f"{args.integrator} h {problem.step * 1e3:.4g} ms, 1 Newton, float64"
     sim = jax.vmap(lambda x: fj.simulate(problem, x, tip=False))
     x = jnp.asarray(inc)
     mesh = Mesh(np.array(devices[:2]), ("lanes",))
@@ -69,18 +75,20 @@ def main(argv=None) -> int:
     errs = []
     for m in (m1, m2):
         e = [peers.Energies(float(m.residual_elastic_energy[i]),
-                            float(m.residual_vibration_energy[i])) for i in (0, 1)]
+                            float(m.residual_vibration_energy[i]))
+             for i in range(peers.ACCURACY_LANES)]
         errs.append(max(peers.relative_error(v, r) for v, r in zip(e, refs)))
     same = float(np.max(np.abs(np.asarray(m2.residual_vibration_energy)
                                / np.asarray(m1.residual_vibration_energy) - 1)))
     print(f"accuracy: one device {errs[0]:.1e}, two devices {errs[1]:.1e} (target "
           f"{peers.ACCURACY:g}); E_vib two vs one device max rel diff {same:.1e}", flush=True)
 
-    mp = peers.MujocoPeer(robot, peers.PAPER_DURATION, 0.003)
+    mp = peers.MujocoPeer(robot, peers.PAPER_DURATION, args.mujoco_ms * 1e-3)
+    mj_name = f"mujoco.rollout, 2 threads, RK4 {args.mujoco_ms:g} ms"
     with peers.MujocoBatch(mp, nthread=2) as mb:
         prepared = mb.prepare(lanes_w)
         final = mb.run(prepared)
-        mj = [mp.energies(lanes_w[i][-1], final[i]) for i in (0, 1)]
+        mj = [mp.energies(lanes_w[i][-1], final[i]) for i in range(peers.ACCURACY_LANES)]
         mj_err = max(peers.relative_error(v, r) for v, r in zip(mj, refs))
         fns = {"flexjax, 2 devices": lambda: jax.block_until_ready(two(x2)),
                "flexjax, 1 device": lambda: jax.block_until_ready(one(x)),
@@ -103,21 +111,22 @@ def main(argv=None) -> int:
     if not args.no_record:
         rec = common.record(
             "cpu_speedup_vs_mujoco_two_cores", rate["flexjax, 2 devices"], "sims/s",
-            "mujoco.rollout, 2 threads, RK4 3 ms", rate["mujoco.rollout, 2 threads"],
+            mj_name, rate["mujoco.rollout, 2 threads"],
             ratio=ratio, accuracy={"flexjax": errs[1], "mujoco": mj_err}, batch=B,
-            setting="dt 4 ms, 1 Newton, float64, settle 0, batch sharded over 2 XLA CPU devices",
+            setting=f"{setting}, settle 0, batch sharded over 2 XLA CPU devices",
             one_device_sims_per_s=rate["flexjax, 1 device"], load_average=common.load_average())
         common.update_results_json([rec])
         text = (f"## CPU: flexjax on both cores vs `mujoco.rollout` (`bench_cpu_two_cores.py`)\n\n"
                 f"{common.device()}, {common.now()[:10]}, batch {B}, experiment A (20 s); "
-                f"interleaved, median of {args.repeats}.\n\n"
+                f"interleaved, median of {args.repeats}. Accuracy: worst relative error of V_d "
+                f"and E_vib over lanes 0-{peers.ACCURACY_LANES - 1} (target 0.5 %).\n\n"
                 "| | sims/s | CPU time / wall | accuracy |\n|---|---|---|---|\n"
-                f"| flexjax, batch sharded over 2 XLA CPU devices (dt 4 ms, float64) | "
+                f"| flexjax, batch sharded over 2 XLA CPU devices ({setting}) | "
                 f"{rate['flexjax, 2 devices']:.1f} | {cores['flexjax, 2 devices']:.2f} | "
                 f"{errs[1]:.1e} |\n"
                 f"| flexjax, 1 device | {rate['flexjax, 1 device']:.1f} | "
                 f"{cores['flexjax, 1 device']:.2f} | {errs[0]:.1e} |\n"
-                f"| mujoco.rollout, 2 threads, RK4 3 ms | "
+                f"| {mj_name} | "
                 f"{rate['mujoco.rollout, 2 threads']:.1f} | "
                 f"{cores['mujoco.rollout, 2 threads']:.2f} | {mj_err:.1e} |\n\n"
                 f"Ratio **{ratio:.2f}×** (target 2×: {'met' if ratio >= 2 else 'missed'}). "

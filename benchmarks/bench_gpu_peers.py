@@ -2,14 +2,15 @@
 
 One process, one card. Experiment A's simulation (lbr4, T = 20 s, 10 interior waypoints); a
 batch is the initial trajectory (lane 0) plus CP-PSO-like random increments in ±4° (lanes 1 on,
-``peers.swarm_increments``). Accuracy target: V_d and E_vib of lanes 0 and 1 within 0.5 % of SciPy
+``peers.swarm_increments``). Accuracy target: V_d and E_vib of lanes 0-7 within 0.5 % of SciPy
 Radau at rtol 1e-11 in float64; the reference values come from ``benchmarks/gpu_reference.json``
 (made on the CPU machine by ``--make-reference``, from the same cache ``bench_cpu_peers.py`` uses),
 so the GPU machine need not run Radau.
 
-1. flexjax (``rollout.simulate`` vmapped, jitted) at (dt, Newton iterations, dtype) settings:
-   accuracy of lanes 0 and 1, then simulations/s against batch size for the fastest setting that
-   meets the target (and float32, which does not, for comparison).
+1. flexjax (``rollout.simulate`` vmapped, jitted) at (dt, Newton iterations, dtype, integrator)
+   settings: accuracy of lanes 0-7, then simulations/s against batch size for the cheapest
+   setting that meets the target (least steps × stages × Newton iterations), and float32 at
+   the same step for comparison.
 2. MJX: the exported model (position actuators kp = K, ``ctrl`` = θ at each step's midpoint, as
    the MuJoCo C peer), ``mjx.step`` RK4 under ``lax.scan``, vmapped, float64; accuracy at steps
    1, 2, 3 ms, throughput at the largest step that meets the target.
@@ -48,7 +49,7 @@ import flexjax as fj  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REFERENCE_FILE = os.path.join(HERE, "gpu_reference.json")
-LANES = 2
+LANES = peers.ACCURACY_LANES  # accuracy is checked on lanes 0 .. LANES-1
 
 
 def make_reference() -> None:
@@ -93,28 +94,31 @@ def flexjax_section(robot, w0, refs, settings, batches, log):
     inc_all = peers.swarm_increments(max(batches))
     out = {"settings": [], "throughput": {}}
     best = None
-    for dt, newton, dtype_name in settings:
+    for dt, newton, dtype_name, integrator in settings:
         dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
         # settle = 0: the PSO fitness needs only the energies at T
         problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=dt, settle=0.0,
-                                  newton_iterations=newton, dtype=dtype)
+                                  newton_iterations=newton, dtype=dtype, integrator=integrator)
         fn = jax.jit(jax.vmap(lambda x, p=problem: fj.simulate(p, x, tip=False)))
         x = jnp.asarray(inc_all[:LANES], dtype)
         m = jax.device_get(fn(x))
         e = [peers.Energies(float(m.residual_elastic_energy[i]),
                             float(m.residual_vibration_energy[i])) for i in range(LANES)]
         acc = _accuracy(e, refs)
-        row = {"dt": dt, "newton": newton, "dtype": dtype_name, "accuracy": acc,
-               "meets": acc <= peers.ACCURACY}
-        log(f"flexjax dt {dt * 1e3:g} ms, {newton} Newton, {dtype_name}: accuracy {acc:.2e}")
+        cost = problem.n_steps * problem.stages * newton
+        row = {"dt": dt, "newton": newton, "dtype": dtype_name, "integrator": integrator,
+               "accuracy": acc, "meets": acc <= peers.ACCURACY, "cost": cost}
+        log(f"flexjax {integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype_name}: accuracy "
+            f"{acc:.2e}")
         out["settings"].append(row)
-        if row["meets"] and (best is None or dt > best[0] or (dt == best[0] and newton < best[1])):
-            best = (dt, newton, dtype_name, problem)
-    out["fastest_accurate"] = None if best is None else list(best[:3])
-    timed = {} if best is None else {"accurate": best[3]}
+        if row["meets"] and dtype_name == "float64" and (best is None or cost < best[-1]):
+            best = (dt, newton, dtype_name, integrator, problem, cost)
+    out["fastest_accurate"] = None if best is None else list(best[:4])
+    timed = {} if best is None else {"accurate": best[4]}
     timed["float32"] = fj.make_problem(robot, w0, peers.PAPER_DURATION,
                                        dt=best[0] if best else 0.004, settle=0.0,
-                                       newton_iterations=1, dtype=jnp.float32)
+                                       newton_iterations=1, dtype=jnp.float32,
+                                       integrator=best[3] if best else "gl2")
     for label, problem in timed.items():
         dtype = problem.basis_pos.dtype
         fn = jax.jit(jax.vmap(lambda x, p=problem: fj.simulate(p, x, tip=False)))
@@ -259,9 +263,10 @@ def main(argv=None) -> int:
     batches = ints(args.batches, "1,4" if q else "1,64,1024,4096,16384,65536")
     mjx_batches = ints(args.mjx_batches, "2" if q else "64,1024,4096")
     diffrax_batches = ints(args.diffrax_batches, "2" if q else "64,256")
-    settings = ([(0.004, 1, "float64")] if q else
-                [(0.002, 1, "float64"), (0.004, 1, "float64"), (0.005, 1, "float64"),
-                 (0.004, 1, "float32")])
+    settings = ([(0.004, 1, "float64", "gl2"), (0.0125, 1, "float64", "gl3")] if q else
+                [(0.003, 1, "float64", "gl2"), (0.004, 1, "float64", "gl2"),
+                 (0.008, 1, "float64", "gl3"), (0.01, 1, "float64", "gl3"),
+                 (0.0125, 1, "float64", "gl3"), (0.0125, 1, "float32", "gl3")])
     dev = jax.devices()[0]
     t_start = time.perf_counter()
 

@@ -92,7 +92,8 @@ def flexjax_experiment_a(iterations: int, chunk: int, full: bool,
         "paper_scale_s": run["run_time_s"] + init_eval if full else total,
         "evaluations": run["evaluations"],
         "best_fitness": float(np.min(np.asarray(run["state"].global_best_fitness))),
-        "setting": (f"dt {cfg.simulation.dt * 1e3:g} ms, {cfg.simulation.newton_iterations} "
+        "setting": (f"{cfg.simulation.integrator} dt {cfg.simulation.dt * 1e3:g} ms, "
+                    f"{cfg.simulation.newton_iterations} "
                     f"Newton, {cfg.simulation.dtype}, settle {cfg.simulation.settle_s:g} s"),
         "opt": opt,
     }

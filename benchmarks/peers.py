@@ -65,6 +65,9 @@ MAX_INCREMENT_DEG = 2.0  # paper's joint-increment bound [deg]
 PENALTY = 100.0  # K_penalty
 
 ACCURACY = 5e-3  # relative, V_d and E_vib against the tight reference
+#: Lanes on which accuracy is checked: the initial trajectory and 7 random swarm lanes. (Two were
+#: not enough: GL2 at 4 ms is within 0.41% on lanes 0-1 but 0.64% off on lane 3.)
+ACCURACY_LANES = 8
 REFERENCE_RTOL = 1e-11
 REFERENCE_ATOL = 1e-14  # [rad], [rad/s]; deflections are ~1e-3 rad
 PEER_RTOL = 1e-8  # SciPy peers (issue 5)
@@ -104,7 +107,8 @@ def with_increments(waypoints, increments) -> np.ndarray:
 
 def swarm_increments(batch: int, seed: int = 0, search_deg: float = SEARCH_DEG) -> np.ndarray:
     """(batch, N, 4) increments [rad] drawn like a CP-PSO initial swarm (uniform in the search
-    box); row 0 is zero (the initial trajectory itself), so accuracy is checked on lanes 0 and 1."""
+    box); row 0 is zero (the initial trajectory itself). Accuracy is checked on the first
+    ``ACCURACY_LANES`` rows; a row does not depend on ``batch`` (the draws fill rows in order)."""
     rng = np.random.default_rng(seed)
     half = np.deg2rad(search_deg)
     inc = rng.uniform(-half, half, size=(batch, N_WAYPOINTS, len(START_DEG)))

@@ -124,5 +124,5 @@ def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
         out[name] = rollout.make_problem(
             robot, waypoints, length, dt=simulation.dt, settle=simulation.settle_s, kind=kind,
             newton_iterations=simulation.newton_iterations, dtype=problem.basis_pos.dtype,
-            stiffness=problem.stiffness, shaper=shaper)
+            stiffness=problem.stiffness, shaper=shaper, integrator=simulation.integrator)
     return ShapedBaselines(out, f, z, delay)

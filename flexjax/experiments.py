@@ -95,6 +95,7 @@ def make_problem(setup: Setup, kind: str = "spline", stiffness=None) -> rollout.
         newton_iterations=s.newton_iterations,
         dtype=setup.dtype,
         stiffness=stiffness,
+        integrator=s.integrator,
     )
 
 

@@ -62,32 +62,75 @@ GAUSS_LEGENDRE_2 = ButcherTableau(
 )
 
 
+_R15 = np.sqrt(15.0)
+#: The 3-stage Gauss–Legendre tableau (order 6, A-stable, symplectic); Hairer & Wanner II,
+#: Table IV.5.2. Each step costs 1.5× a 2-stage one, so it pays where it allows steps over 1.5×
+#: longer at the same accuracy.
+GAUSS_LEGENDRE_3 = ButcherTableau(
+    a=np.array(
+        [
+            [5 / 36, 2 / 9 - _R15 / 15, 5 / 36 - _R15 / 30],
+            [5 / 36 + _R15 / 24, 2 / 9, 5 / 36 - _R15 / 24],
+            [5 / 36 + _R15 / 30, 2 / 9 + _R15 / 15, 5 / 36],
+        ]
+    ),
+    b=np.array([5 / 18, 4 / 9, 5 / 18]),
+    c=np.array([0.5 - _R15 / 10, 0.5, 0.5 + _R15 / 10]),
+    order=6,
+)
+
+#: Integrators by name (``make_problem(integrator=...)``, config ``simulation.integrator``).
+TABLEAUS = {"gl2": GAUSS_LEGENDRE_2, "gl3": GAUSS_LEGENDRE_3}
+
+
+def tableau_for_stages(stages: int) -> ButcherTableau:
+    """The Gauss–Legendre tableau with ``stages`` stages (2 or 3)."""
+    for tab in TABLEAUS.values():
+        if tab.b.size == stages:
+            return tab
+    raise ValueError(f"no Gauss–Legendre tableau with {stages} stages")
+
+
+def _extrapolation_matrix(c: np.ndarray) -> np.ndarray:
+    """(s, s) P with P @ f(c) = p(1 + c), p the interpolating polynomial of degree s − 1 through
+    (c_i, f_i): the predictor of the next step's stage values from this step's."""
+    s = c.size
+    out = np.empty((s, s))
+    for j in range(s):
+        for i in range(s):
+            others = [k for k in range(s) if k != i]
+            out[j, i] = np.prod([(1.0 + c[j] - c[k]) / (c[i] - c[k]) for k in others])
+    return out
+
+
 class DeflectionState(NamedTuple):
     """Integrator carry."""
 
     deflection: jax.Array  # (n,) δ [rad]
     deflection_rate: jax.Array  # (n,) δ̇ [rad/s]
-    stage_accel: jax.Array  # (2, n) last step's stage accelerations: the Newton predictor [rad/s²]
+    stage_accel: jax.Array  # (s, n) last step's stage accelerations: the Newton predictor [rad/s²]
     frozen_mass: jax.Array  # (n, n) M̄ for the Newton matrix [kg m²]
 
 
 class StageDrive(NamedTuple):
-    """Motor angle θ and its derivatives at the two stage times of one step, (2, n) each."""
+    """Motor angle θ and its derivatives at the s stage times of one step, (s, n) each."""
 
     pos: jax.Array  # [rad]
     vel: jax.Array  # [rad/s]
     acc: jax.Array  # [rad/s²]
 
 
-def initial_state(dyn: Dynamics, deflection: jax.Array, motor_pos: jax.Array) -> DeflectionState:
-    """Carry for an arm at rest: δ̇ = 0, M̄ = M(θ − δ)."""
+def initial_state(
+    dyn: Dynamics, deflection: jax.Array, motor_pos: jax.Array, stages: int = 2
+) -> DeflectionState:
+    """Carry for an arm at rest: δ̇ = 0, M̄ = M(θ − δ), for an integrator of ``stages`` stages."""
     q = motor_pos - deflection
     mass, _ = dyn.terms(q, jnp.zeros_like(q))
     n = deflection.shape[0]
     return DeflectionState(
         deflection=deflection,
         deflection_rate=jnp.zeros_like(deflection),
-        stage_accel=jnp.zeros((2, n), deflection.dtype),
+        stage_accel=jnp.zeros((stages, n), deflection.dtype),
         frozen_mass=mass,
     )
 
@@ -101,17 +144,34 @@ def gl2_step(
     drive: StageDrive,
     newton_iterations: int,
 ) -> tuple[DeflectionState, jax.Array]:
-    """One Gauss–Legendre step of size h [s].
+    """One 2-stage Gauss–Legendre step of size h [s] (the paper's integrator, eqs. 9–10).
 
     Args:
       stiffness, damping: (n,) K [Nm/rad] and D [Nm s/rad].
-      drive: θ, θ̇, θ̈ at t_n + c_i h.
+      drive: θ, θ̇, θ̈ at t_n + c_i h, (2, n) each.
       newton_iterations: fixed count (static).
 
     Returns:
       (new state, residual) where residual is max |r_i| [Nm] of the last Newton iteration.
     """
-    tab = GAUSS_LEGENDRE_2
+    return gauss_step(dyn, stiffness, damping, h, state, drive, newton_iterations)
+
+
+def gauss_step(
+    dyn: Dynamics,
+    stiffness: jax.Array,
+    damping: jax.Array,
+    h: float,
+    state: DeflectionState,
+    drive: StageDrive,
+    newton_iterations: int,
+) -> tuple[DeflectionState, jax.Array]:
+    """One Gauss–Legendre step of size h [s]; the stage count s (2 or 3) is that of ``drive``.
+
+    Args and returns as :func:`gl2_step`, with (s, n) stage arrays.
+    """
+    stages = drive.pos.shape[0]
+    tab = tableau_for_stages(stages)
     dtype = state.deflection.dtype
     a = jnp.asarray(tab.a, dtype)
     a2 = jnp.asarray(tab.a @ tab.a, dtype)
@@ -121,10 +181,10 @@ def gl2_step(
     n = stiffness.shape[0]
     d0, v0 = state.deflection, state.deflection_rate
 
-    # Frozen Newton matrix (2n, 2n) = I⊗M̄ + h² A²⊗K + h A⊗D.
-    eye2 = jnp.eye(2, dtype=dtype)
+    # Frozen Newton matrix (sn, sn) = I⊗M̄ + h² A²⊗K + h A⊗D.
+    eye = jnp.eye(stages, dtype=dtype)
     newton_matrix = (
-        jnp.kron(eye2, state.frozen_mass)
+        jnp.kron(eye, state.frozen_mass)
         + h * h * jnp.kron(a2, jnp.diag(stiffness))
         + h * jnp.kron(a, jnp.diag(damping))
     )
@@ -142,22 +202,28 @@ def gl2_step(
 
     def newton(acc, _):
         r, mass = stage_residual(acc)
-        acc = acc + lu_solve(lu, r.reshape(2 * n)).reshape(2, n)
+        acc = acc + lu_solve(lu, r.reshape(stages * n)).reshape(stages, n)
         return acc, (jnp.max(jnp.abs(r)), mass)
 
-    # Predictor: the linear interpolant of the last step's stage accelerations, extrapolated to
-    # this step's stage times (second-order accurate, so one Newton iteration often suffices).
+    # Predictor: the polynomial through the last step's stage accelerations, extrapolated to this
+    # step's stage times (order s, so one Newton iteration often suffices).
     prev = state.stage_accel
-    slope = (prev[1] - prev[0]) / (c[1] - c[0])
-    guess = prev[0][None, :] + (1.0 + c - c[0])[:, None] * slope[None, :]
+    if stages == 2:  # the linear interpolant, written out (the paper's integrator, bit for bit)
+        slope = (prev[1] - prev[0]) / (c[1] - c[0])
+        guess = prev[0][None, :] + (1.0 + c - c[0])[:, None] * slope[None, :]
+    else:
+        guess = jnp.asarray(_extrapolation_matrix(tab.c), dtype) @ prev
     acc, (residuals, masses) = jax.lax.scan(newton, guess, None, length=newton_iterations)
     new_d = d0 + h * v0 + h * h * (ba @ acc)
     new_v = v0 + h * (b @ acc)
-    new_state = DeflectionState(new_d, new_v, acc, masses[-1, 1])
+    # M̄ for the next step: the mass matrix at the stage nearest the step's end.
+    new_state = DeflectionState(new_d, new_v, acc, masses[-1, stages - 1])
     return new_state, residuals[-1]
 
 
-def stage_times(t0: float, h: float, n_steps: int) -> np.ndarray:
-    """(n_steps, 2) times t_n + c_i h [s], numpy float64."""
+def stage_times(
+    t0: float, h: float, n_steps: int, tableau: ButcherTableau = GAUSS_LEGENDRE_2
+) -> np.ndarray:
+    """(n_steps, s) times t_n + c_i h [s], numpy float64."""
     t = t0 + h * np.arange(n_steps)[:, None]
-    return t + h * GAUSS_LEGENDRE_2.c[None, :]
+    return t + h * tableau.c[None, :]

@@ -19,7 +19,7 @@ import numpy as np
 from flexjax import trajectory as traj
 from flexjax.dynamics import Dynamics, make_dynamics
 from flexjax.energy import elastic_energy, static_deflection, vibration_energy
-from flexjax.integrate import StageDrive, gl2_step, initial_state, stage_times
+from flexjax.integrate import TABLEAUS, StageDrive, gauss_step, initial_state, stage_times
 from flexjax.robot import Robot
 
 TRAJECTORY_KINDS = ("spline", "quintic", "cycloid")
@@ -36,9 +36,9 @@ class Problem:
     dynamics: Dynamics
     stiffness: jax.Array  # (n,) K [Nm/rad]
     damping: jax.Array  # (n,) D [Nm s/rad]
-    basis_pos: jax.Array  # (S + S_settle, 2, N+2) θ at stage times = basis_pos @ W
-    basis_vel: jax.Array  # (S + S_settle, 2, N+2)
-    basis_acc: jax.Array  # (S + S_settle, 2, N+2)
+    basis_pos: jax.Array  # (S + S_settle, s, N+2) θ at the s stage times = basis_pos @ W
+    basis_vel: jax.Array  # (S + S_settle, s, N+2)
+    basis_acc: jax.Array  # (S + S_settle, s, N+2)
     base_waypoints: jax.Array  # (N+2, n) [rad]; rows start, interior, target
     start_deflection: jax.Array  # (n,) static δ at the start [rad]
     target_deflection: jax.Array  # (n,) static δ* at the target [rad]
@@ -47,6 +47,11 @@ class Problem:
     n_settle: int = dataclasses.field(metadata=dict(static=True))  # steps after T
     newton_iterations: int = dataclasses.field(metadata=dict(static=True))
     duration: float = dataclasses.field(metadata=dict(static=True))  # T [s]
+
+    @property
+    def stages(self) -> int:
+        """s, the integrator's stage count (2: GL2, order 4; 3: GL3, order 6)."""
+        return self.basis_pos.shape[1]
 
     @property
     def n_joints(self) -> int:
@@ -73,6 +78,7 @@ def make_problem(
     backend: str = "chain",
     stiffness=None,
     shaper=None,
+    integrator: str = "gl2",
 ) -> Problem:
     """Sets up the simulation of one commanded trajectory.
 
@@ -89,9 +95,16 @@ def make_problem(
         amplitudes summing to 1, the same for every joint: the command becomes
         θ_s(t) = Σ_i A_i θ(t − t_i), which arrives at T + times[-1]; the simulation then runs to
         that arrival (``duration`` of the Problem) and the energies are taken there.
+      integrator: ``gl2`` (2-stage Gauss–Legendre, order 4: the paper's) or ``gl3`` (3 stages,
+        order 6: 1.5× the work per step, for longer steps at the same accuracy). With ``gl3``
+        an unshaped spline's step count is rounded to a multiple of its N+1 intervals, so that
+        every step ends on a knot.
     """
     if kind not in TRAJECTORY_KINDS:
         raise ValueError(f"trajectory kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
+    if integrator not in TABLEAUS:
+        raise ValueError(f"integrator must be one of {tuple(TABLEAUS)}, got {integrator!r}")
+    tableau = TABLEAUS[integrator]
     dtype = dtype or jnp.zeros(()).dtype
     w = np.asarray(waypoints, dtype=np.float64)
     if shaper is None:
@@ -103,13 +116,19 @@ def make_problem(
             raise ValueError("shaper: times must start at 0 and increase, amplitudes sum to 1")
     arrival = float(duration) + float(delays[-1])
     n_steps = max(1, int(round(arrival / dt)))
+    knots = w.shape[0] - 1  # spline intervals
+    if integrator == "gl3" and kind == "spline" and shaper is None:
+        # Steps end on the spline's knots: its third derivative jumps there, and a jump inside a
+        # step caps the global order at 2. Measured on paper_a (8 swarm lanes, against Radau
+        # rtol 1e-11): GL3 at 4 ms is within 5.2e-4 unaligned and 2.7e-5 aligned.
+        n_steps = knots * max(1, int(round(arrival / (knots * dt))))
     h = arrival / n_steps
     n_settle = int(round(settle / h))
-    times = stage_times(0.0, h, n_steps + n_settle).reshape(-1)
+    times = stage_times(0.0, h, n_steps + n_settle, tableau).reshape(-1)
     parts = [_basis(kind, times - d, duration, w.shape[0] - 2) for d in delays]
     basis = traj.Basis(*(sum(a * getattr(b, f) for a, b in zip(weights, parts))
                          for f in ("pos", "vel", "acc")))
-    shape = (n_steps + n_settle, 2, w.shape[0])
+    shape = (n_steps + n_settle, tableau.b.size, w.shape[0])
     dyn = make_dynamics(robot, backend, dtype)
     k = jnp.asarray(robot.stiffness if stiffness is None else stiffness, dtype)
     as_ = lambda x: jnp.asarray(x, dtype)  # noqa: E731
@@ -213,7 +232,7 @@ def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool, remat: bool =
     Carries the state at T (for the energies) and the running peaks over the settle window.
     """
     dyn = problem.dynamics
-    state0 = initial_state(dyn, problem.start_deflection, w[0])
+    state0 = initial_state(dyn, problem.start_deflection, w[0], problem.stages)
     target = w[-1]
     static = problem.target_deflection
     tip_star = dyn.tip_position(target - static)
@@ -230,7 +249,7 @@ def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool, remat: bool =
         state, at_T, torque_max, tip_max, res_max = carry
         index, bp, bv, ba = rows
         drive = StageDrive(bp @ w, bv @ w, ba @ w)
-        state, res = gl2_step(
+        state, res = gauss_step(
             dyn, problem.stiffness, problem.damping, problem.step, state, drive,
             problem.newton_iterations,
         )

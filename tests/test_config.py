@@ -114,7 +114,12 @@ def test_paper_a_values():
 def test_fast_a_is_paper_a_in_two_seconds():
     paper, fast = C.load_config("paper_a"), C.load_config("fast_a")
     assert fast.task.duration_s == 2.0
-    assert dataclasses.replace(fast, task=dataclasses.replace(fast.task, duration_s=20.0)) == paper
+    assert fast.simulation.dt == 0.004 and paper.simulation.dt == 0.006  # the 20-s move's modes
+    #   are excited less, so a longer step meets the same accuracy
+    stretched = dataclasses.replace(
+        fast, task=dataclasses.replace(fast.task, duration_s=20.0),
+        simulation=dataclasses.replace(fast.simulation, dt=0.006))
+    assert stretched == paper
 
 
 def test_quick_a_is_small():
@@ -427,6 +432,7 @@ def test_gradient_method_needs_smooth_penalty_under_constraints():
         ({"newton_iterations": 0}, "simulation.newton_iterations"),
         ({"newton_iterations": 11}, "simulation.newton_iterations"),
         ({"dtype": "float16"}, "simulation.dtype"),
+        ({"integrator": "rk4"}, "simulation.integrator"),
     ],
 )
 def test_bad_simulation(simulation, field):

@@ -33,7 +33,7 @@ from flexjax import rollout
 from flexjax import trajectory as traj
 from flexjax.dynamics import make_dynamics
 from flexjax.energy import vibration_energy
-from flexjax.integrate import StageDrive, gl2_step, initial_state, stage_times
+from flexjax.integrate import TABLEAUS, StageDrive, gauss_step, initial_state, stage_times
 from flexjax.robot import Robot, export_mjcf, load_robot
 
 # The paper's experiment A (DESIGN §5): lbr4, 10 interior waypoints, zero increments.
@@ -43,7 +43,7 @@ N_WAYPOINTS = 10
 FAST_DURATION = 2.0  # [s] fast_a; paper_a is the same move in 20 s
 
 _DYNAMICS_TOLERANCE = 1e-9  # relative, M and bias vs MuJoCo C, float64
-_ORDER = 4.0  # 2-stage Gauss–Legendre
+_ORDER = {"gl2": 4.0, "gl3": 6.0}  # 2- and 3-stage Gauss–Legendre
 _ORDER_TOLERANCE = 0.3
 _RADAU_TOLERANCE = 5e-3  # relative, V_d and E_vib vs Radau
 _REPLAY_TOLERANCE = 1e-2  # relative, V_d and E_vib vs MuJoCo C RK4
@@ -366,13 +366,16 @@ def test_terms_match_mujoco(name, backend):
 # ---------------------------------------------------------------------------------------------
 
 _ORDER_DURATION = 0.5  # [s] the fast_a move in 0.5 s (E_vib ≈ 0.04 J)
-_ORDER_MULTIPLES = (16, 32, 64, 128)  # steps per knot interval: h = T/176 … T/1408
+# Steps per knot interval: h = T/176 … T/1408 (gl2); gl3 is coarser, so that its errors stay far
+# above rounding (1e-13 of the state) at the finest h.
+_ORDER_MULTIPLES = {"gl2": (16, 32, 64, 128), "gl3": (4, 8, 16, 32)}
 _ORDER_REFERENCE_MULTIPLE = 512
 _ORDER_NEWTON = 4
 
 
-def _gl2_final_state(robot: Robot, waypoints, duration: float, newton_iterations: int):
-    """Jitted map (n_steps, stage drive) → (δ(T), δ̇(T)) with ``gl2_step``, one compilation.
+def _gl_final_state(robot: Robot, waypoints, duration: float, newton_iterations: int,
+                    integrator: str = "gl2"):
+    """Jitted map (n_steps, stage drive) → (δ(T), δ̇(T)) with ``gauss_step``, one compilation.
 
     The step h = T / n_steps and the step count are traced, so every step size runs through the
     same executable (rollout.simulate would compile once per step size).
@@ -389,28 +392,33 @@ def _gl2_final_state(robot: Robot, waypoints, duration: float, newton_iterations
 
         def body(i, state):
             drive = StageDrive(pos[i], vel[i], acc[i])
-            return gl2_step(dyn, k, damping, h, state, drive, newton_iterations)[0]
+            return gauss_step(dyn, k, damping, h, state, drive, newton_iterations)[0]
 
-        state = jax.lax.fori_loop(0, n_steps, body, initial_state(dyn, delta0, start))
+        state0 = initial_state(dyn, delta0, start, stages)
+        state = jax.lax.fori_loop(0, n_steps, body, state0)
         return state.deflection, state.deflection_rate
 
     max_steps = (N_WAYPOINTS + 1) * _ORDER_REFERENCE_MULTIPLE
+    tableau = TABLEAUS[integrator]
+    stages = tableau.b.size
 
     def final_state(n_steps: int):
-        times = stage_times(0.0, duration / n_steps, n_steps).reshape(-1)
+        times = stage_times(0.0, duration / n_steps, n_steps, tableau).reshape(-1)
         b = traj.spline_basis(times, duration, waypoints.shape[0] - 2)
         padded = []
         for m in (b.pos, b.vel, b.acc):
-            x = np.zeros((max_steps, 2, waypoints.shape[1]))
-            x[:n_steps] = (m @ waypoints).reshape(n_steps, 2, -1)
+            x = np.zeros((max_steps, stages, waypoints.shape[1]))
+            x[:n_steps] = (m @ waypoints).reshape(n_steps, stages, -1)
             padded.append(jnp.asarray(x))
         return run(n_steps, *padded)
 
     return final_state
 
 
-def test_gauss_legendre_order(lbr4):
-    """The slope of log error against log h is 4 ± 0.3 on a brisk lbr4 move (T = 0.5 s).
+@pytest.mark.parametrize("integrator", ["gl2", "gl3"])
+def test_gauss_legendre_order(lbr4, integrator):
+    """The slope of log error against log h is 4 ± 0.3 (gl2) or 6 ± 0.3 (gl3) on a brisk lbr4
+    move (T = 0.5 s).
 
     Error: energy norm √(ΔδᵀKΔδ + Δδ̇ᵀM(B)Δδ̇) of the state at T against the same integrator at
     h = T/5632 (256× more accurate than the finest h tested). 4 Newton iterations, so that the
@@ -420,18 +428,18 @@ def test_gauss_legendre_order(lbr4):
     global order to 2 (measured local slopes 3.7, 1.7, 2.8 with the same step counts off-knot).
     """
     w = fast_a_waypoints()
-    final_state = _gl2_final_state(lbr4, w, _ORDER_DURATION, _ORDER_NEWTON)
+    final_state = _gl_final_state(lbr4, w, _ORDER_DURATION, _ORDER_NEWTON, integrator)
     ref_d, ref_v = final_state((N_WAYPOINTS + 1) * _ORDER_REFERENCE_MULTIPLE)
     mass_b, _ = MujocoArm(lbr4.mj_model, lbr4.stiffness).terms(w[-1], np.zeros(4))
     steps, errors = [], []
-    for m in _ORDER_MULTIPLES:
+    for m in _ORDER_MULTIPLES[integrator]:
         n_steps = (N_WAYPOINTS + 1) * m
         d, v = final_state(n_steps)
         dd, dv = np.asarray(d - ref_d), np.asarray(v - ref_v)
         errors.append(np.sqrt(np.sum(lbr4.stiffness * dd * dd) + dv @ mass_b @ dv))
         steps.append(_ORDER_DURATION / n_steps)
     slope = np.polyfit(np.log(steps), np.log(errors), 1)[0]
-    assert abs(slope - _ORDER) < _ORDER_TOLERANCE, (slope, errors)
+    assert abs(slope - _ORDER[integrator]) < _ORDER_TOLERANCE, (slope, errors)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -460,6 +468,22 @@ def test_radau_energy_noise(radau_fast):
 def test_fast_a_matches_radau(fast_run, radau_fast):
     """V_d and E_vib of fast_a (dt 2 ms, 2 Newton iterations) within 0.5% of Radau rtol 1e-11."""
     _, metrics, _ = fast_run
+    assert bool(metrics.ok)
+    assert _rel(metrics.residual_elastic_energy, radau_fast.residual_elastic_energy) < (
+        _RADAU_TOLERANCE
+    )
+    assert _rel(metrics.residual_vibration_energy, radau_fast.residual_vibration_energy) < (
+        _RADAU_TOLERANCE
+    )
+
+
+def test_fast_a_gl3_at_longer_step_matches_radau(lbr4, radau_fast):
+    """The 3-stage integrator (order 6) at 2.5× the step (5 ms, 1 Newton iteration) still puts V_d
+    and E_vib of fast_a within 0.5% of Radau rtol 1e-11."""
+    problem = rollout.make_problem(lbr4, fast_a_waypoints(), FAST_DURATION, dt=0.005, settle=0.0,
+                                   newton_iterations=1, integrator="gl3")  # fmt: skip
+    assert problem.stages == 3
+    metrics = jax.jit(rollout.simulate)(problem, jnp.zeros((N_WAYPOINTS, 4)))
     assert bool(metrics.ok)
     assert _rel(metrics.residual_elastic_energy, radau_fast.residual_elastic_energy) < (
         _RADAU_TOLERANCE

@@ -73,6 +73,7 @@ _METHODS = ("cp-pso", "gradient", "hybrid")
 _PENALTY_KINDS = ("sign", "smooth")
 _OBJECTIVES = ("residual_vibration_energy", "residual_elastic_energy")
 _ROBUST_MODES = ("mean", "worst")
+_INTEGRATORS = ("gl2", "gl3")
 _DTYPES = ("float32", "float64")
 _MONITOR_MODES = ("any", "norm")
 
@@ -129,12 +130,13 @@ class TaskConfig:
 
 @dataclasses.dataclass(frozen=True)
 class SimulationConfig:
-    """Time grid and integrator settings (2-stage Gauss–Legendre with fixed Newton iterations)."""
+    """Time grid and integrator settings (Gauss–Legendre with fixed Newton iterations)."""
 
     dt: float = 0.002  # step h > 0, at most one waypoint interval T/(N+1)
     settle_s: float = 1.0  # window after T for peak residual torque / tip amplitude, >= 0
     newton_iterations: int = 1  # simplified-Newton iterations per step, 1..10
     dtype: str = "float64"  # "float32" | "float64"
+    integrator: str = "gl2"  # "gl2" (2 stages, order 4: the paper's) | "gl3" (3 stages, order 6)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -648,6 +650,7 @@ def _parse_simulation(t: dict[str, Any]) -> SimulationConfig:
         settle_s=_number(t, p, "settle_s", d.settle_s, ge=0.0),
         newton_iterations=_integer(t, p, "newton_iterations", d.newton_iterations, ge=1, le=10),
         dtype=_choice(t, p, "dtype", d.dtype, _DTYPES),
+        integrator=_choice(t, p, "integrator", d.integrator, _INTEGRATORS),
     )
 
 

@@ -51,7 +51,7 @@ import optax
 from flexjax import objective as obj
 from flexjax import rollout
 from flexjax.energy import elastic_energy, vibration_energy
-from flexjax.integrate import StageDrive, gl2_step, initial_state
+from flexjax.integrate import StageDrive, gauss_step, initial_state
 from flexjax.optim import pso
 
 #: Simulation-equivalents charged per gradient evaluation (forward + backward through the
@@ -127,7 +127,7 @@ def _checkpointed_scan(step, carry, index, levels: int):
 
     The scan runs over step indices, and ``step`` reads its inputs (the basis rows) by index:
     the saved inputs of a checkpointed segment are then its few int32 indices, not a copy of
-    its slice of the (S, 2, N+2) basis arrays."""
+    its slice of the (S, s, N+2) basis arrays."""
     n = index.shape[0]
     if levels == 1 or n <= 1:
         inner = jax.checkpoint(step, prevent_cse=False)
@@ -155,7 +155,7 @@ def arrival_energies(
 ) -> ArrivalEnergies:
     """Simulates the motion only (no settle window) and returns the energies at T.
 
-    The same steps as ``rollout.simulate`` (``gl2_step`` from rest at the start), so the values
+    The same steps as ``rollout.simulate`` (``gauss_step`` from rest at the start), so the values
     equal its ``residual_elastic_energy`` / ``residual_vibration_energy`` and its ``ok`` (Newton
     divergence detector included); only the bookkeeping of the settle window is dropped.
 
@@ -172,14 +172,14 @@ def arrival_energies(
     dyn = problem.dynamics
     w = rollout.waypoints(problem, increments)
     target = w[-1]
-    state0 = initial_state(dyn, problem.start_deflection, w[0])
+    state0 = initial_state(dyn, problem.start_deflection, w[0], problem.stages)
     carry0 = (state0, jnp.zeros((), target.dtype))
 
     def step(carry, i):
         state, res_max = carry
         drive = StageDrive(problem.basis_pos[i] @ w, problem.basis_vel[i] @ w,
                            problem.basis_acc[i] @ w)
-        state, res = gl2_step(
+        state, res = gauss_step(
             dyn, problem.stiffness, problem.damping, problem.step, state, drive,
             problem.newton_iterations,
         )

@@ -212,7 +212,7 @@ def mjx_section(robot, w0, refs, steps_ms, batches, log):
 # diffrax
 
 
-def diffrax_section(robot, w0, refs, batches, rtol, log):
+def diffrax_section(robot, w0, refs, batches, rtol, log, repeats=2):
     inc_all = peers.swarm_increments(max(batches))
     ws = np.stack([peers.with_increments(w0, i) for i in inc_all])
     peer = peers.DiffraxPeer(robot, peers.PAPER_DURATION, rtol=rtol, atol=rtol * 1e-4)
@@ -229,7 +229,7 @@ def diffrax_section(robot, w0, refs, batches, rtol, log):
         t0 = time.perf_counter()
         c = peer.compile(prepared)
         compile_s = time.perf_counter() - t0
-        t, ts = _median_time(c, *prepared, repeats=2)
+        t, ts = _median_time(c, *prepared, repeats=repeats)
         out["throughput"].append({"batch": b, "sims_per_s": b / t, "median_s": t, "times_s": ts,
                                   "compile_s": compile_s})
         log(f"diffrax batch {b:5d}: {b / t:10.3f} sims/s ({t:.3f} s, compile {compile_s:.1f} s)")
@@ -250,6 +250,7 @@ def main(argv=None) -> int:
     p.add_argument("--diffrax-batches", help="diffrax batches")
     p.add_argument("--mjx-steps-ms", default="1,2,3")
     p.add_argument("--diffrax-rtol", type=float, default=1e-8)
+    p.add_argument("--diffrax-repeats", type=int, default=2, help="timed runs after the warm-up")
     p.add_argument("--skip", default="", help="comma-separated: flexjax, mjx, diffrax")
     args = p.parse_args(argv)
     if args.make_reference:
@@ -298,7 +299,7 @@ def main(argv=None) -> int:
         save()
     if "diffrax" not in skip:
         out["diffrax"] = diffrax_section(robot, w0, refs, diffrax_batches, args.diffrax_rtol,
-                                         log)
+                                         log, args.diffrax_repeats)
         save()
     fx = out.get("flexjax", {}).get("throughput", {}).get("accurate", [])
     summary = {}

@@ -262,6 +262,7 @@ def main(argv=None) -> int:
     p.add_argument("--dt", type=float, help="override paper_a's simulation.dt [s]")
     p.add_argument("--newton", type=int, help="override simulation.newton_iterations")
     p.add_argument("--dtype", choices=common.DTYPES, help="override simulation.dtype")
+    p.add_argument("--integrator", choices=("gl2", "gl3"), help="override simulation.integrator")
     p.add_argument("--no-record", action="store_true", help="do not touch results.json / .md")
     args = p.parse_args(argv)
     iterations = args.iterations or (2 if args.quick else 4)
@@ -272,7 +273,8 @@ def main(argv=None) -> int:
           flush=True)
 
     overrides = {k: v for k, v in (("dt", args.dt), ("newton_iterations", args.newton),
-                                   ("dtype", args.dtype)) if v is not None}
+                                   ("dtype", args.dtype), ("integrator", args.integrator))
+                 if v is not None}
     ps_before = pyswarms_experiment_a(1) if radau_evals > 1 else None
     flex = flexjax_experiment_a(iterations, args.chunk, args.full, overrides or None)
     label = "measured" if not flex["extrapolated"] else (

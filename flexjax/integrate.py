@@ -135,28 +135,6 @@ def initial_state(
     )
 
 
-def gl2_step(
-    dyn: Dynamics,
-    stiffness: jax.Array,
-    damping: jax.Array,
-    h: float,
-    state: DeflectionState,
-    drive: StageDrive,
-    newton_iterations: int,
-) -> tuple[DeflectionState, jax.Array]:
-    """One 2-stage Gauss–Legendre step of size h [s] (the paper's integrator, eqs. 9–10).
-
-    Args:
-      stiffness, damping: (n,) K [Nm/rad] and D [Nm s/rad].
-      drive: θ, θ̇, θ̈ at t_n + c_i h, (2, n) each.
-      newton_iterations: fixed count (static).
-
-    Returns:
-      (new state, residual) where residual is max |r_i| [Nm] of the last Newton iteration.
-    """
-    return gauss_step(dyn, stiffness, damping, h, state, drive, newton_iterations)
-
-
 def gauss_step(
     dyn: Dynamics,
     stiffness: jax.Array,
@@ -168,7 +146,15 @@ def gauss_step(
 ) -> tuple[DeflectionState, jax.Array]:
     """One Gauss–Legendre step of size h [s]; the stage count s (2 or 3) is that of ``drive``.
 
-    Args and returns as :func:`gl2_step`, with (s, n) stage arrays.
+    With s = 2 it is the paper's integrator (eqs. 9–10), also available as :func:`gl2_step`.
+
+    Args:
+      stiffness, damping: (n,) K [Nm/rad] and D [Nm s/rad].
+      drive: θ, θ̇, θ̈ at t_n + c_i h, (s, n) each.
+      newton_iterations: fixed count (static).
+
+    Returns:
+      (new state, residual) where residual is max |r_i| [Nm] of the last Newton iteration.
     """
     stages = drive.pos.shape[0]
     tab = tableau_for_stages(stages)
@@ -219,6 +205,10 @@ def gauss_step(
     # M̄ for the next step: the mass matrix at the stage nearest the step's end.
     new_state = DeflectionState(new_d, new_v, acc, masses[-1, stages - 1])
     return new_state, residuals[-1]
+
+
+#: The paper's 2-stage step: ``gauss_step`` with a (2, n) drive.
+gl2_step = gauss_step
 
 
 def stage_times(

@@ -24,6 +24,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
+from bench_gpu_peers import _best  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -33,15 +34,11 @@ def _load(folder, name):
         return json.load(f)
 
 
-def _best(rows):
-    return max(rows, key=lambda r: r["sims_per_s"])
-
-
 def _table(rows):
-    lines = ["| batch | sims/s | s per batch | compile [s] |", "|---|---|---|---|"]
-    lines += [f"| {r['batch']} | {r['sims_per_s']:.1f} | {r['median_s']:.3f} | "
-              f"{r['compile_s']:.1f} |" for r in rows]
-    return "\n".join(lines)
+    return common.md_table(
+        ["batch", "sims/s", "s per batch", "compile [s]"],
+        [[r["batch"], f"{r['sims_per_s']:.1f}", f"{r['median_s']:.3f}", f"{r['compile_s']:.1f}"]
+         for r in rows])
 
 
 def main(argv=None) -> int:

@@ -21,22 +21,36 @@ import numpy as np
 
 
 @functools.lru_cache(maxsize=None)
-def host_kernel(gain: tuple, powers: tuple, tau2: float, tau3: float):
-    """Builds the jitted kernel ``(inputs (6, n), k_v, k_t1, k_t2, min_time, min_speed) -> (31, n)``.
+def host_kernel():
+    """The jitted kernel ``(inputs (6, n), k_v, k_t1, k_t2, min_time, min_speed) -> (31, n)``.
 
-    ``gain`` (6 x 14, nested tuples) and ``powers`` (14,) are baked in as constants. Numba is
-    imported here, so ``import flexjax`` does not pay for it.
+    The gains, powers and output rows are ``dka``'s own constants (``_DEC_GAIN``,
+    ``_DEC_POWERS``, ``_PACKED_FIELDS``), baked in at the first call. Numba is imported here, so
+    ``import flexjax`` does not pay for it.
     """
     import numba
 
-    gain_arr = np.asarray(gain, dtype=np.float64)
-    powers_arr = np.asarray(powers, dtype=np.int64)
-    position_rows = (0, 5, 9)  # coefficients solved as offsets from theta_sd0
+    from flexjax.online import dka
+
+    gain_arr = np.asarray(dka._DEC_GAIN, dtype=np.float64)  # (6, 14)
+    powers_arr = np.asarray(dka._DEC_POWERS, dtype=np.int64)  # (14,)
+    tau2, tau3 = dka._TAU2, dka._TAU3
+    n_rows = dka._PACKED_ROWS
+    row, start = {}, 0  # first output row of each field
+    for name, width in dka._PACKED_FIELDS:
+        row[name] = start
+        start += width
+    r_sd0, r_sd2, r_sd3, r_lvk0, r_a0, r_end = (
+        row[k] for k in ("t_sd0", "t_sd2", "t_sd3", "t_lvk0", "t_a0", "t_end"))
+    r_dec, r_pos_lvk0, r_vel_low, r_acc = (
+        row[k] for k in ("dec_coef", "pos_lvk0", "vel_low", "acc_coef"))
+    r_target, r_status, r_overall = row["target"], row["status"], row["overall_status"]
+    position_rows = dka._DEC_POSITION_ROWS  # solved as offsets from theta_sd0
 
     @numba.njit(cache=False, nogil=True, fastmath=False)
     def kernel(inputs, k_v, k_t1, k_t2, min_time, min_speed):
         n = inputs.shape[1]
-        out = np.empty((31, n), dtype=inputs.dtype)
+        out = np.empty((n_rows, n), dtype=inputs.dtype)
         factors_ok = (
             (k_v > 0) and (k_v < 1) and (k_t1 > 0) and (k_t1 < 1) and (k_t2 > 0) and (k_t2 < 1)
             and (k_t1 + k_t2 < 1)
@@ -90,31 +104,31 @@ def host_kernel(gain: tuple, powers: tuple, tau2: float, tau3: float):
                     c *= inv_dec**p
                 if i == position_rows[0] or i == position_rows[1] or i == position_rows[2]:
                     c += p_s
-                out[6 + i, j] = c
+                out[r_dec + i, j] = c
             # Accelerating quintic, eqs. (23)-(24), closed form (see dka_plan).
             off_a0 = off_lvk0 + vel_sdd * low
             h = (g_s - p_s) - off_a0
             v = acc_dur * vel_sdd
             inv_acc = 1.0 / acc_dur
-            out[0, j] = t_sd0
-            out[1, j] = t_s + dec * tau2
-            out[2, j] = t_s + dec * tau3
-            out[3, j] = t_s + dec
-            out[4, j] = t_s + dec + low
-            out[5, j] = t_end
-            out[20, j] = p_s + off_lvk0
-            out[21, j] = vel_sdd
-            out[22, j] = p_s + off_a0
-            out[23, j] = vel_sdd
-            out[24, j] = 0.0
-            out[25, j] = (10.0 * h - 6.0 * v) * inv_acc**3
-            out[26, j] = (-15.0 * h + 8.0 * v) * inv_acc**4
-            out[27, j] = (6.0 * h - 3.0 * v) * inv_acc**5
-            out[28, j] = target
-            out[29, j] = status
+            out[r_sd0, j] = t_sd0
+            out[r_sd2, j] = t_s + dec * tau2
+            out[r_sd3, j] = t_s + dec * tau3
+            out[r_lvk0, j] = t_s + dec
+            out[r_a0, j] = t_s + dec + low
+            out[r_end, j] = t_end
+            out[r_pos_lvk0, j] = p_s + off_lvk0
+            out[r_vel_low, j] = vel_sdd
+            out[r_acc, j] = p_s + off_a0
+            out[r_acc + 1, j] = vel_sdd
+            out[r_acc + 2, j] = 0.0
+            out[r_acc + 3, j] = (10.0 * h - 6.0 * v) * inv_acc**3
+            out[r_acc + 4, j] = (-15.0 * h + 8.0 * v) * inv_acc**4
+            out[r_acc + 5, j] = (6.0 * h - 3.0 * v) * inv_acc**5
+            out[r_target, j] = target
+            out[r_status, j] = status
             overall = max(overall, status)
         for j in range(n):
-            out[30, j] = overall
+            out[r_overall, j] = overall
         return out
 
     return kernel

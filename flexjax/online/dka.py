@@ -87,6 +87,8 @@ STATUS_NAMES = ("OK", "ZERO_VELOCITY", "TOO_LITTLE_TIME", "BAD_FACTOR", "BAD_INP
 _TAU2, _TAU3 = 1.0 / 3.0, 2.0 / 3.0
 # Power of D that divides each normalised coefficient to give the paper's lambda (eq. 19).
 _DEC_POWERS = np.array([0, 1, 2, 3, 5, 0, 1, 2, 3, 0, 1, 2, 3, 5])
+# The constant terms (a10, a20, a30): solved as offsets from theta_sd0, which is added back.
+_DEC_POSITION_ROWS = (0, 5, 9)
 
 
 def _section1_rows(tau: float) -> np.ndarray:
@@ -320,7 +322,7 @@ def dka_plan(
     for i in range(14):
         normalised = sum(float(_DEC_GAIN[k, i]) * data[k] for k in range(6) if _DEC_GAIN[k, i])
         coef = normalised * inv_pow[int(_DEC_POWERS[i])] if _DEC_POWERS[i] else normalised
-        coefs.append(coef + pos0_s if i in (0, 5, 9) else coef)  # solve was in offsets
+        coefs.append(coef + pos0_s if i in _DEC_POSITION_ROWS else coef)  # offsets
     dec_coef = jnp.stack(coefs, axis=-1)
 
     # Accelerating quintic (eqs. 23-24) in sigma = (t - t_a0) / acc_dur, closed form for
@@ -546,9 +548,7 @@ class DKAPlanner:
         if backend == "numba":
             from flexjax.online._dka_host import host_kernel
 
-            kernel = host_kernel(
-                tuple(map(tuple, _DEC_GAIN.tolist())), tuple(_DEC_POWERS.tolist()), _TAU2, _TAU3
-            )
+            kernel = host_kernel()
             args = (*self.factors, self.min_time, self.min_speed)
             self._compiled = lambda inputs: kernel(inputs, *args)
         else:

@@ -137,6 +137,49 @@ def flexjax_section(robot, w0, refs, settings, batches, log):
     return out
 
 
+def pallas_section(robot, w0, refs, setting, batches, blocks, log):
+    """The lane-major Pallas kernel (``lanes.simulate_batch_pallas``) at the fastest accurate
+    setting: accuracy of lanes 0-7 (and agreement with the vmapped scan), then simulations/s
+    against batch for each block size (lanes per program)."""
+    from flexjax import lanes
+
+    dt, newton, dtype_name, integrator = setting
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=dt, settle=0.0,
+                              newton_iterations=newton, dtype=dtype, integrator=integrator)
+    inc_all = peers.swarm_increments(max(max(batches), LANES))
+    out = {"setting": list(setting), "throughput": {}}
+    x = jnp.asarray(inc_all[:LANES], dtype)
+    ref = jax.device_get(jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))(x))
+    for block in blocks:
+        fn = jax.jit(lambda v, b=block: lanes.simulate_batch_pallas(problem, v, tip=False,
+                                                                     block=b))
+        t0 = time.perf_counter()
+        m = jax.device_get(fn(x))
+        first_s = time.perf_counter() - t0
+        e = [peers.Energies(float(m.residual_elastic_energy[i]),
+                            float(m.residual_vibration_energy[i])) for i in range(LANES)]
+        acc = _accuracy(e, refs)
+        agree = float(np.max(np.abs(m.residual_vibration_energy - ref.residual_vibration_energy)
+                             / np.abs(ref.residual_vibration_energy)))
+        log(f"pallas block {block} {dtype_name}: accuracy {acc:.2e}, vs vmap {agree:.1e}, "
+            f"ok {bool(np.all(m.ok))}, first call {first_s:.1f} s")
+        rows = []
+        for b in batches:
+            xb = jnp.asarray(inc_all[:b], dtype)
+            t0 = time.perf_counter()
+            c = fn.lower(xb).compile()
+            compile_s = time.perf_counter() - t0
+            t, ts = _median_time(c, xb, repeats=3 if b <= 16384 else 2)
+            rows.append({"batch": b, "sims_per_s": b / t, "median_s": t, "times_s": ts,
+                         "compile_s": compile_s, "peak_bytes": _peak_bytes()})
+            log(f"pallas block {block} batch {b:6d}: {b / t:10.1f} sims/s ({t:.3f} s, compile "
+                f"{compile_s:.1f} s)")
+        out["throughput"][str(block)] = {"accuracy": acc, "agreement_vs_vmap": agree,
+                                         "first_call_s": first_s, "rows": rows}
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 # MJX
 
@@ -251,7 +294,12 @@ def main(argv=None) -> int:
     p.add_argument("--mjx-steps-ms", default="1,2,3")
     p.add_argument("--diffrax-rtol", type=float, default=1e-8)
     p.add_argument("--diffrax-repeats", type=int, default=2, help="timed runs after the warm-up")
-    p.add_argument("--skip", default="", help="comma-separated: flexjax, mjx, diffrax")
+    p.add_argument("--skip", default="", help="comma-separated: flexjax, pallas, mjx, diffrax")
+    p.add_argument("--pallas-batches", help="batches for the Pallas kernel")
+    p.add_argument("--pallas-blocks", default="32,64,128", help="lanes per program")
+    p.add_argument("--pallas-dtypes", default="float64,float32")
+    p.add_argument("--pallas-setting", default="0.0125,1,gl3",
+                   help="dt,Newton,integrator of the Pallas runs")
     args = p.parse_args(argv)
     if args.make_reference:
         make_reference()
@@ -294,6 +342,15 @@ def main(argv=None) -> int:
     if "flexjax" not in skip:
         out["flexjax"] = flexjax_section(robot, w0, refs, settings, batches, log)
         save()
+    if "pallas" not in skip:
+        dt, newton, integ = args.pallas_setting.split(",")
+        out["pallas"] = {}
+        for dtype_name in args.pallas_dtypes.split(","):
+            out["pallas"][dtype_name] = pallas_section(
+                robot, w0, refs, (float(dt), int(newton), dtype_name, integ),
+                ints(args.pallas_batches, "1,4" if q else "1024,16384,65536"),
+                ints(args.pallas_blocks, "4" if q else "32,64,128"), log)
+            save()
     if "mjx" not in skip:
         out["mjx"] = mjx_section(robot, w0, refs, steps_ms, mjx_batches, log)
         save()

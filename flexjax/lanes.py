@@ -1,0 +1,626 @@
+"""Lane-major batch simulation: one step of a whole batch as elementwise arithmetic on lanes.
+
+``simulate_batch(problem, increments)`` returns what ``jax.vmap(simulate)`` returns (the same
+Gauss–Legendre step, frozen Newton matrix, predictor and metrics; equal to round-off), computed
+differently. Under ``vmap`` every step's small matrix products, reductions and the batched LU of
+the Newton matrix become separate kernels (dozens per step on a GPU), each reading and writing
+the batch's intermediates from memory. Here every scalar of one lane (a joint angle, one entry of
+M(q), one entry of the LU factors) is an array over the lanes, so the whole step is one
+elementwise program without reductions, which XLA fuses into a few loops; model constants (zero
+axis components, identity rotations, the tableau, h) are folded while tracing, so only the
+arithmetic that depends on the lane is left.
+
+Values here are *lane scalars*: a Python ``float`` (a constant, folded) or an array of the batch
+shape (e.g. (B,)). Vectors are 3-tuples, matrices 3-tuples of rows, n-vectors Python lists.
+
+References: Cao et al. 2019, eqs. (7), (9)–(10); flexjax DESIGN §2–3; Hairer & Wanner, Solving
+ODEs II, §IV.8 (simplified Newton).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flexjax import rollout
+from flexjax.dynamics import ChainModel, _ancestor_mask, _joint_body
+from flexjax.energy import elastic_energy, vibration_energy
+from flexjax.integrate import _extrapolation_matrix, tableau_for_stages
+
+# --------------------------------------------------------------------------- lane-scalar algebra
+
+
+def _const(x) -> bool:
+    return isinstance(x, float)
+
+
+def add(a, b):
+    if _const(a) and a == 0.0:
+        return b
+    if _const(b) and b == 0.0:
+        return a
+    return a + b
+
+
+def neg(a):
+    return -a
+
+
+def sub(a, b):
+    if _const(b) and b == 0.0:
+        return a
+    if _const(a) and a == 0.0:
+        return -b
+    return a - b
+
+
+def mul(a, b):
+    if _const(a):
+        if a == 0.0:
+            return 0.0
+        if a == 1.0:
+            return b
+        if a == -1.0:
+            return -b
+    if _const(b):
+        if b == 0.0:
+            return 0.0
+        if b == 1.0:
+            return a
+        if b == -1.0:
+            return -a
+    return a * b
+
+
+def total(terms):
+    """Σ terms, constants folded (0.0 for an empty sum)."""
+    out = 0.0
+    for t in terms:
+        out = add(out, t)
+    return out
+
+
+def vadd(a, b):
+    return tuple(add(x, y) for x, y in zip(a, b))
+
+
+def vsub(a, b):
+    return tuple(sub(x, y) for x, y in zip(a, b))
+
+
+def vscale(s, v):
+    return tuple(mul(s, x) for x in v)
+
+
+def dot(a, b):
+    return total(mul(x, y) for x, y in zip(a, b))
+
+
+def cross(a, b):
+    return (
+        sub(mul(a[1], b[2]), mul(a[2], b[1])),
+        sub(mul(a[2], b[0]), mul(a[0], b[2])),
+        sub(mul(a[0], b[1]), mul(a[1], b[0])),
+    )
+
+
+def matvec(m, v):
+    return tuple(dot(row, v) for row in m)
+
+
+def transpose(m):
+    return tuple(tuple(m[r][c] for r in range(3)) for c in range(3))
+
+
+def matmul(a, b):
+    bt = transpose(b)
+    return tuple(tuple(dot(row, col) for col in bt) for row in a)
+
+
+ZERO3 = (0.0, 0.0, 0.0)
+EYE3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def _leaf(x):
+    """A model array as nested Python floats when concrete (folded), else kept as a traced array
+    and indexed per entry."""
+    if isinstance(x, jax.core.Tracer):
+        return _TracedLeaf(x)
+    return np.asarray(x, dtype=np.float64)
+
+
+class _TracedLeaf:
+    """Indexing gives 0-d traced scalars (a model batched over problems, e.g. robust variants)."""
+
+    def __init__(self, x):
+        self.x = x
+
+    def __getitem__(self, idx):
+        return self.x[idx]
+
+
+def _scalar(x):
+    return float(x) if isinstance(x, (np.floating, float)) else x
+
+
+def _vec(leaf, i):
+    return tuple(_scalar(leaf[i][k]) if not isinstance(leaf, _TracedLeaf) else leaf[i, k]
+                 for k in range(3))
+
+
+def _mat(leaf, i):
+    if isinstance(leaf, _TracedLeaf):
+        return tuple(tuple(leaf[i, r, c] for c in range(3)) for r in range(3))
+    return tuple(tuple(float(leaf[i][r][c]) for c in range(3)) for r in range(3))
+
+
+def _axis_angle(axis, c, s):
+    """Rodrigues' rotation about the unit axis (3-tuple) with cos c and sin s of the angle."""
+    x, y, z = axis
+    C = sub(1.0, c)
+    return (
+        (add(c, mul(mul(x, x), C)), sub(mul(mul(x, y), C), mul(z, s)),
+         add(mul(mul(x, z), C), mul(y, s))),
+        (add(mul(mul(y, x), C), mul(z, s)), add(c, mul(mul(y, y), C)),
+         sub(mul(mul(y, z), C), mul(x, s))),
+        (sub(mul(mul(z, x), C), mul(y, s)), add(mul(mul(z, y), C), mul(x, s)),
+         add(c, mul(mul(z, z), C))),
+    )
+
+
+# --------------------------------------------------------------------------- rigid-body terms
+
+
+class LaneChain:
+    """A ``ChainModel`` read once for lane-scalar evaluation (constants folded where concrete)."""
+
+    def __init__(self, cm: ChainModel):
+        self.cm = cm
+        self.nb = len(cm.parent)
+        self.n = cm.n_joints
+        leaves = {f: _leaf(getattr(cm, f)) for f in (
+            "body_pos", "body_rot", "com", "inertia", "mass", "axis", "anchor", "armature",
+            "gravity", "tip_pos")}
+        self.body_pos = [_vec(leaves["body_pos"], b) for b in range(self.nb)]
+        self.body_rot = [_mat(leaves["body_rot"], b) for b in range(self.nb)]
+        self.com = [_vec(leaves["com"], b) for b in range(self.nb)]
+        self.inertia = [_mat(leaves["inertia"], b) for b in range(self.nb)]
+        self.axis = [_vec(leaves["axis"], b) for b in range(self.nb)]
+        self.anchor = [_vec(leaves["anchor"], b) for b in range(self.nb)]
+        self.mass = [_scalar(leaves["mass"][b]) for b in range(self.nb)]
+        self.armature = [_scalar(leaves["armature"][j]) for j in range(self.n)]
+        g = leaves["gravity"]
+        self.gravity = tuple(_scalar(g[k]) for k in range(3))
+        tp = leaves["tip_pos"]
+        self.tip_pos = tuple(_scalar(tp[k]) for k in range(3))
+        self.mask = _ancestor_mask(cm)
+        self.joint_body = _joint_body(cm)
+
+    def kinematics(self, q):
+        """World pose of every body and joint axes/anchors, from joint angles q (list of n)."""
+        cm = self.cm
+        pos, rot, axw, anw = [None] * self.nb, [None] * self.nb, [None] * self.nb, [None] * self.nb
+        for b in range(self.nb):
+            p = cm.parent[b]
+            ppos, prot = (ZERO3, EYE3) if p < 0 else (pos[p], rot[p])
+            x = vadd(ppos, matvec(prot, self.body_pos[b]))
+            r = matmul(prot, self.body_rot[b])
+            j = cm.dof[b]
+            if j >= 0:
+                a_w = matvec(r, self.axis[b])
+                o_w = vadd(x, matvec(r, self.anchor[b]))
+                r = matmul(r, _axis_angle(self.axis[b], jnp.cos(q[j]), jnp.sin(q[j])))
+                x = vsub(o_w, matvec(r, self.anchor[b]))
+            else:
+                a_w, o_w = ZERO3, x
+            pos[b], rot[b], axw[b], anw[b] = x, r, a_w, o_w
+        return pos, rot, axw, anw
+
+    def tip_position(self, q):
+        pos, rot, _, _ = self.kinematics(q)
+        tb = self.cm.tip_body
+        return vadd(pos[tb], matvec(rot[tb], self.tip_pos))
+
+    def terms(self, q, qd):
+        """M(q) (n × n nested lists) and bias C(q, q̇) q̇ + g(q) (list of n) [Nm]; the same
+        Jacobian and Newton–Euler formulas as ``dynamics.chain_terms``, per lane."""
+        cm, nb, n = self.cm, self.nb, self.n
+        pos, rot, axw, anw = self.kinematics(q)
+        jb = self.joint_body
+        com_w = [vadd(pos[b], matvec(rot[b], self.com[b])) for b in range(nb)]
+        inertia_w = [matmul(matmul(rot[b], self.inertia[b]), transpose(rot[b])) for b in range(nb)]
+        a_j = [axw[jb[j]] for j in range(n)]
+        o_j = [anw[jb[j]] for j in range(n)]
+        jv = [[cross(a_j[j], vsub(com_w[b], o_j[j])) if self.mask[b, j] else ZERO3
+               for j in range(n)] for b in range(nb)]
+        jw = [[a_j[j] if self.mask[b, j] else ZERO3 for j in range(n)] for b in range(nb)]
+        mass = [[0.0] * n for _ in range(n)]
+        for j in range(n):
+            for k in range(j, n):
+                terms = []
+                for b in range(nb):
+                    if not (self.mask[b, j] and self.mask[b, k]):
+                        continue
+                    terms.append(mul(self.mass[b], dot(jv[b][j], jv[b][k])))
+                    terms.append(dot(jw[b][j], matvec(inertia_w[b], jw[b][k])))
+                m_jk = total(terms)
+                if j == k:
+                    m_jk = add(m_jk, self.armature[j])
+                mass[j][k] = mass[k][j] = m_jk
+
+        omega, alpha, acc = [None] * nb, [None] * nb, [None] * nb
+        for b in range(nb):
+            p = cm.parent[b]
+            if p < 0:
+                w_p, al_p, a_p, x_p = ZERO3, ZERO3, tuple(neg(g) for g in self.gravity), ZERO3
+            else:
+                w_p, al_p, a_p, x_p = omega[p], alpha[p], acc[p], pos[p]
+            r_o = vsub(anw[b], x_p)
+            a_o = vadd(vadd(a_p, cross(al_p, r_o)), cross(w_p, cross(w_p, r_o)))
+            j = cm.dof[b]
+            if j >= 0:
+                z = vscale(qd[j], axw[b])
+                w = vadd(w_p, z)
+                al = vadd(al_p, cross(w_p, z))
+            else:
+                w, al = w_p, al_p
+            r_x = vsub(pos[b], anw[b])
+            omega[b], alpha[b] = w, al
+            acc[b] = vadd(vadd(a_o, cross(al, r_x)), cross(w, cross(w, r_x)))
+        bias = [0.0] * n
+        for b in range(nb):
+            r_c = vsub(com_w[b], pos[b])
+            acc_c = vadd(vadd(acc[b], cross(alpha[b], r_c)), cross(omega[b], cross(omega[b], r_c)))
+            force = vscale(self.mass[b], acc_c)
+            iw = matvec(inertia_w[b], omega[b])
+            torque = vadd(matvec(inertia_w[b], alpha[b]), cross(omega[b], iw))
+            for j in range(n):
+                if self.mask[b, j]:
+                    bias[j] = add(bias[j], add(dot(jv[b][j], force), dot(jw[b][j], torque)))
+        return mass, bias
+
+
+# --------------------------------------------------------------------------- linear algebra
+
+
+def lu_factor(a):
+    """Doolittle LU without pivoting of a (m × m nested lists) → (L below the diagonal, U on and
+    above it, 1/U_pp). The Newton matrix I⊗M̄ + h²A²⊗K + hA⊗D is dominated by its SPD block
+    diagonal I⊗M̄ at the steps flexjax takes, so elimination in natural order is stable there
+    (tests/test_lanes.py checks it against the pivoted LU up to h²K/M = 20)."""
+    m = len(a)
+    u = [list(row) for row in a]
+    inv = [None] * m
+    for p in range(m):
+        inv[p] = 1.0 / u[p][p]
+        for r in range(p + 1, m):
+            if _const(u[r][p]) and u[r][p] == 0.0:
+                continue
+            f = mul(u[r][p], inv[p])
+            u[r][p] = f
+            for c in range(p + 1, m):
+                u[r][c] = sub(u[r][c], mul(f, u[p][c]))
+    return u, inv
+
+
+def lu_solve(factors, rhs):
+    u, inv = factors
+    m = len(rhs)
+    y = list(rhs)
+    for r in range(m):
+        y[r] = sub(y[r], total(mul(u[r][c], y[c]) for c in range(r)))
+    x = [None] * m
+    for r in range(m - 1, -1, -1):
+        x[r] = mul(sub(y[r], total(mul(u[r][c], x[c]) for c in range(r + 1, m))), inv[r])
+    return x
+
+
+# --------------------------------------------------------------------------- the step
+
+
+def _per_joint(x, n):
+    """An (n,) model array as n lane scalars (floats when concrete)."""
+    leaf = _leaf(x)
+    return [_scalar(leaf[j]) for j in range(n)]
+
+
+def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state, drive, iterations):
+    """``integrate.gauss_step`` on lane scalars.
+
+    Args:
+      stiffness, damping: lists of n lane scalars, K [Nm/rad] and D [Nm s/rad].
+      state: (δ list n, δ̇ list n, stage accelerations s × n, M̄ n × n).
+      drive: (θ, θ̇, θ̈), each s × n lane scalars, at the stage times.
+
+    Returns:
+      (new state, max |r| of the last iteration's residual [Nm], M at the stages).
+    """
+    n, s = chain.n, tab.b.size
+    a, a2 = tab.a, tab.a @ tab.a
+    ba, b, c = tab.b @ tab.a, tab.b, tab.c
+    d0, v0, prev, mbar = state
+    pos, vel, acc_cmd = drive
+
+    newton = [[0.0] * (s * n) for _ in range(s * n)]
+    for i in range(s):
+        for k in range(s):
+            for j in range(n):
+                for l in range(n):
+                    e = mbar[j][l] if i == k else 0.0
+                    if j == l:
+                        e = add(e, add(mul(float(h * h * a2[i, k]), stiffness[j]),
+                                       mul(float(h * a[i, k]), damping[j])))
+                    newton[i * n + j][k * n + l] = e
+    factors = lu_factor(newton)
+
+    extrap = _extrapolation_matrix(tab.c)
+    acc = [[total(mul(float(extrap[i, k]), prev[k][j]) for k in range(s)) for j in range(n)]
+           for i in range(s)]
+    residual = masses = None
+    for _ in range(iterations):
+        r, masses = [], []
+        for i in range(s):
+            delta = [add(add(d0[j], mul(float(h * c[i]), v0[j])),
+                         total(mul(float(h * h * a2[i, k]), acc[k][j]) for k in range(s)))
+                     for j in range(n)]
+            rate = [add(v0[j], total(mul(float(h * a[i, k]), acc[k][j]) for k in range(s)))
+                    for j in range(n)]
+            q = [sub(pos[i][j], delta[j]) for j in range(n)]
+            qd = [sub(vel[i][j], rate[j]) for j in range(n)]
+            m_i, bias = chain.terms(q, qd)
+            masses.append(m_i)
+            for j in range(n):
+                inertial = total(mul(m_i[j][l], sub(acc_cmd[i][l], acc[i][l])) for l in range(n))
+                spring = add(mul(stiffness[j], delta[j]), mul(damping[j], rate[j]))
+                r.append(sub(inertial, sub(spring, bias[j])))
+        res = jnp.abs(r[0])
+        for x in r[1:]:
+            res = jnp.maximum(res, jnp.abs(x))
+        residual = res
+        corr = lu_solve(factors, r)
+        acc = [[add(acc[i][j], corr[i * n + j]) for j in range(n)] for i in range(s)]
+    new_d = [add(add(d0[j], mul(h, v0[j])),
+                 total(mul(float(h * h * ba[i]), acc[i][j]) for i in range(s))) for j in range(n)]
+    new_v = [add(v0[j], total(mul(float(h * b[i]), acc[i][j]) for i in range(s)))
+             for j in range(n)]
+    return (new_d, new_v, acc, masses[s - 1]), residual
+
+
+# --------------------------------------------------------------------------- the batch simulation
+
+
+class _Setup:
+    """What one lane-major simulation needs besides the lanes themselves."""
+
+    def __init__(self, problem: rollout.Problem, tip: bool):
+        if problem.dynamics.backend != "chain":
+            raise ValueError("the lane-major simulation needs the 'chain' dynamics backend")
+        self.chain = LaneChain(problem.dynamics.chain)
+        self.n = problem.n_joints
+        self.P = problem.n_waypoints + 2
+        self.s = problem.stages
+        self.tab = tableau_for_stages(self.s)
+        self.h = problem.step
+        self.n_motion = problem.n_steps
+        self.n_total = problem.basis_pos.shape[0]
+        self.iterations = problem.newton_iterations
+        self.tip = tip
+
+
+def _initial_carry(st: _Setup, wl, start, full):
+    """Carry at rest: δ = δ*(start), δ̇ = 0, zero stage accelerations, M̄ = M(θ₀ − δ);
+    ``full(x)`` makes a lane array of the batch shape from a lane scalar."""
+    n, s = st.n, st.s
+    d0 = [full(start[j]) for j in range(n)]
+    m0, _ = st.chain.terms([sub(wl[0][j], d0[j]) for j in range(n)], [0.0] * n)
+    zero = full(0.0)
+    state = (d0, [zero] * n, [[zero] * n for _ in range(s)],
+             [[full(m0[j][k]) for k in range(n)] for j in range(n)])
+    return (state, (d0, [zero] * n), zero, zero, zero)
+
+
+def _step(st: _Setup, k, damping, static, wl, tip_star, index, basis, carry, full):
+    """One step of the scan: ``basis(which, i, k)`` is the lane scalar of the θ (which = 0),
+    θ̇ (1) or θ̈ (2) basis at stage i for waypoint row k, at this step."""
+    n, s, P = st.n, st.s, st.P
+    state, at_t, torque_max, tip_max, res_max = carry
+    drive = tuple([[total(mul(basis(which, i, r), wl[r][j]) for r in range(P)) for j in range(n)]
+                   for i in range(s)] for which in range(3))
+    state, res = gauss_step_lanes(st.chain, k, damping, st.h, st.tab, state, drive,
+                                  st.iterations)
+    new_d, new_v = state[0], state[1]
+    arrived = index + 1 == st.n_motion
+    at_t = tuple([jnp.where(arrived, x, y) for x, y in zip(new, old)]
+                 for new, old in zip((new_d, new_v), at_t))
+    torque = jnp.abs(mul(k[0], sub(new_d[0], static[0])))
+    for j in range(1, n):
+        torque = jnp.maximum(torque, jnp.abs(mul(k[j], sub(new_d[j], static[j]))))
+    settling = index + 1 >= st.n_motion
+    torque_max = jnp.where(settling, jnp.maximum(torque_max, torque), torque_max)
+    if st.tip:
+        target = wl[P - 1]
+        p = st.chain.tip_position([sub(target[j], new_d[j]) for j in range(n)])
+        e = vsub(p, tip_star)
+        tip_max = jnp.where(settling, jnp.maximum(tip_max, jnp.sqrt(dot(e, e))), tip_max)
+    state = (new_d, new_v, [[full(x) for x in row] for row in state[2]],
+             [[full(x) for x in row] for row in state[3]])
+    return (state, at_t, torque_max, tip_max, jnp.maximum(res_max, res))
+
+
+def _tip_star(st: _Setup, wl, static):
+    if not st.tip:
+        return None
+    target = wl[st.P - 1]
+    return st.chain.tip_position([sub(target[j], static[j]) for j in range(st.n)])
+
+
+def _metrics(problem, w, d_t, v_t, torque_max, tip_max, newton_residual):
+    """Metrics from the lanes' state at T (B, n) and the running maxima (B,)."""
+    k = problem.stiffness
+    depth = d_t.ndim - 1
+    v_d = _over_batch(lambda d: elastic_energy(k, d), depth)(d_t)
+    e_vib = _over_batch(lambda tg, d, v: vibration_energy(
+        problem.dynamics, k, tg, d, v, problem.target_deflection), depth)(w[..., -1, :], d_t, v_t)
+    values = (v_d, e_vib, torque_max, tip_max, newton_residual)
+    finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]), axis=0)
+    ok = finite & (newton_residual <= rollout.newton_tolerance(problem))
+    return rollout.Metrics(v_d, e_vib, torque_max, tip_max, newton_residual, ok)
+
+
+def _over_batch(fn, depth: int):
+    """``fn`` of one lane, vmapped over ``depth`` leading batch axes (once per lane, after the
+    scan: its cost does not matter)."""
+    for _ in range(depth):
+        fn = jax.vmap(fn)
+    return fn
+
+
+def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = True):
+    """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)``, lane-major, as an XLA
+    scan (the reference for :func:`simulate_batch_pallas`; on XLA itself it is slower than
+    ``vmap``: XLA splits the step into many large fusions that each recompute shared values).
+
+    Args:
+      problem: a ``Problem`` with the ``chain`` dynamics backend.
+      increments: (B, N, n) waypoint increments [rad].
+      tip: compute the tip amplitude over the settle window (static).
+
+    Returns:
+      ``Metrics`` with (B,) fields.
+    """
+    st = _Setup(problem, tip)
+    dtype = problem.stiffness.dtype
+    w = rollout.waypoints(problem, jnp.asarray(increments, dtype))  # (B, P, n)
+    batch = w.shape[:-2]
+    n = st.n
+    wl = [[w[..., r, j] for j in range(n)] for r in range(st.P)]
+    k = _per_joint(problem.stiffness, n)
+    damping = _per_joint(problem.damping, n)
+    static = [problem.target_deflection[j] for j in range(n)]
+    start = [problem.start_deflection[j] for j in range(n)]
+
+    def full(x):
+        return jnp.broadcast_to(jnp.asarray(x, dtype), batch)
+
+    tip_star = _tip_star(st, wl, static)
+
+    def body(carry, rows):
+        index, bp, bv, ba = rows
+        tables = (bp, bv, ba)
+        return _step(st, k, damping, static, wl, tip_star, index,
+                     lambda which, i, r: tables[which][i, r], carry, full), None
+
+    rows = (jnp.arange(st.n_total), problem.basis_pos, problem.basis_vel, problem.basis_acc)
+    carry, _ = jax.lax.scan(body, _initial_carry(st, wl, start, full), rows)
+    _, at_t, torque_max, tip_max, res_max = carry
+    return _metrics(problem, w, jnp.stack(at_t[0], axis=-1), jnp.stack(at_t[1], axis=-1),
+                    torque_max, tip_max, res_max)
+
+
+def _pow2(x: int) -> int:
+    return 1 << max(0, int(x - 1).bit_length())
+
+
+def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
+                          block: int = 128, num_warps: int | None = None,
+                          interpret: bool | None = None):
+    """``simulate_batch`` as one Pallas kernel: each program keeps ``block`` lanes' state in
+    registers for the whole horizon (a ``fori_loop`` over the steps inside the kernel), so a
+    step costs its arithmetic and no memory traffic but the basis row, which every program
+    reads from cache. On a GPU it compiles through Triton; elsewhere (``interpret``, default:
+    when the default backend is not a GPU) Pallas runs the same kernel body as ordinary JAX.
+
+    Args:
+      problem: a ``Problem`` with the ``chain`` backend whose model arrays are concrete (the
+        model's zero and unit entries are folded into the kernel). K, D and the static
+        deflections are kernel inputs, so the problem may otherwise be traced.
+      increments: (B, N, n) waypoint increments [rad]; B is padded to a multiple of ``block``
+        with copies of the first lane.
+      block: lanes per program (a power of two).
+      num_warps: Triton warps per program (default block // 32, one lane per thread).
+
+    Returns:
+      ``Metrics`` with (B,) fields.
+    """
+    from jax.experimental import pallas as pl
+
+    if block & (block - 1):
+        raise ValueError(f"block must be a power of two, got {block}")
+    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(
+            problem.dynamics.chain)):
+        raise ValueError("simulate_batch_pallas needs a concrete robot model")
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    st = _Setup(problem, tip)
+    n, P, s = st.n, st.P, st.s
+    dtype = problem.stiffness.dtype
+    increments = jnp.asarray(increments, dtype)
+    if increments.ndim != 3:
+        raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
+    w = rollout.waypoints(problem, increments)  # (B, P, n)
+    batch = w.shape[0]
+    padded = -(-batch // block) * block
+    if padded != batch:
+        w_in = jnp.concatenate([w, jnp.broadcast_to(w[:1], (padded - batch,) + w.shape[1:])])
+    else:
+        w_in = w
+    rows_w = _pow2(P * n)
+    lanes_in = jnp.zeros((rows_w, padded), dtype).at[: P * n].set(
+        w_in.reshape(padded, P * n).T)
+    basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
+    basis = basis.reshape(-1)  # index ((step·3 + which)·s + i)·P + r
+    basis = jnp.zeros((_pow2(basis.size),), dtype).at[: basis.size].set(basis)
+    params = jnp.concatenate([problem.stiffness, problem.damping, problem.target_deflection,
+                              problem.start_deflection]).astype(dtype)
+    params = jnp.zeros((_pow2(params.size),), dtype).at[: params.size].set(params)
+    rows_out = _pow2(2 * n + 3)
+
+    def kernel(w_ref, basis_ref, params_ref, out_ref):
+        wl = [[w_ref[r * n + j, :] for j in range(n)] for r in range(P)]
+        k = [params_ref[j] for j in range(n)]
+        damping = [params_ref[n + j] for j in range(n)]
+        static = [params_ref[2 * n + j] for j in range(n)]
+        start = [params_ref[3 * n + j] for j in range(n)]
+
+        def full(x):
+            return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
+
+        tip_star = _tip_star(st, wl, static)
+
+        def body(index, carry):
+            base = index * (3 * s * P)
+            return _step(st, k, damping, static, wl, tip_star, index,
+                         lambda which, i, r: basis_ref[base + (which * s + i) * P + r],
+                         carry, full)
+
+        carry = jax.lax.fori_loop(0, st.n_total, body, _initial_carry(st, wl, start, full))
+        _, at_t, torque_max, tip_max, res_max = carry
+        for j in range(n):
+            out_ref[j, :] = at_t[0][j]
+            out_ref[n + j, :] = at_t[1][j]
+        out_ref[2 * n, :] = torque_max
+        out_ref[2 * n + 1, :] = tip_max
+        out_ref[2 * n + 2, :] = res_max
+
+    extra = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plt
+
+        extra["compiler_params"] = plt.CompilerParams(num_warps=num_warps or max(1, block // 32))
+    out = pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((rows_out, padded), dtype),
+        grid=(padded // block,),
+        in_specs=[
+            pl.BlockSpec((rows_w, block), lambda i: (0, i)),
+            pl.BlockSpec(basis.shape, lambda i: (0,)),
+            pl.BlockSpec(params.shape, lambda i: (0,)),
+        ],
+        out_specs=pl.BlockSpec((rows_out, block), lambda i: (0, i)),
+        interpret=interpret,
+        **extra,
+    )(lanes_in, basis, params)
+    out = out[:, :batch]
+    return _metrics(problem, w, out[:n].T, out[n: 2 * n].T, out[2 * n], out[2 * n + 1],
+                    out[2 * n + 2])

@@ -1,0 +1,146 @@
+"""The lane-major simulator (``flexjax.lanes``) against the vmapped reference path.
+
+The reference ``rollout.simulate`` is itself tested against SciPy Radau and MuJoCo C
+(tests/test_reference.py); here the lane-scalar rewrite of the same arithmetic must give the same
+numbers to round-off, and its Pallas kernel (run by Pallas's interpreter on this CPU) the same
+again. Small arms and short horizons: the interpreter compiles the kernel body as XLA.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import flexjax as fj
+from flexjax import lanes
+from flexjax.dynamics import chain_terms
+from flexjax.integrate import GAUSS_LEGENDRE_2, GAUSS_LEGENDRE_3
+
+ROUNDOFF = 1e-11  # relative; float64 sums of a few thousand terms in a different order
+FIELDS = ("residual_elastic_energy", "residual_vibration_energy", "peak_residual_torque",
+          "tip_amplitude")
+
+
+@pytest.mark.parametrize("model, joints", [("lbr4", None), ("iiwa7dof", None), ("single", None),
+                                           ("lbr4", ("joint1", "joint3"))])
+def test_lane_terms_equal_chain_terms(model, joints):
+    """M(q) and the bias per lane equal ``chain_terms`` (which is tested against MuJoCo C)."""
+    robot = fj.load_robot(model, joints=joints)
+    cm = fj.make_dynamics(robot).chain
+    n = cm.n_joints
+    rng = np.random.default_rng(1)
+    q = jnp.asarray(rng.uniform(-2, 2, (16, n)))
+    qd = jnp.asarray(rng.uniform(-3, 3, (16, n)))
+    mass_ref, bias_ref = jax.vmap(lambda a, b: chain_terms(cm, a, b))(q, qd)
+    mass, bias = lanes.LaneChain(cm).terms([q[:, j] for j in range(n)],
+                                           [qd[:, j] for j in range(n)])
+    mass = np.stack([np.stack([np.broadcast_to(mass[j][k], (16,)) for k in range(n)], -1)
+                     for j in range(n)], -2)
+    np.testing.assert_allclose(mass, mass_ref, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(np.stack([np.broadcast_to(b, (16,)) for b in bias], -1), bias_ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("tab", [GAUSS_LEGENDRE_2, GAUSS_LEGENDRE_3])
+@pytest.mark.parametrize("stiff", [0.01, 1.0, 20.0])
+def test_unpivoted_lu_solves_the_newton_matrix(tab, stiff):
+    """I⊗M̄ + h²A²⊗K + hA⊗D solved without pivoting equals the pivoted solve, from a mass-
+    dominated matrix to one where h²K/M = 20 (far beyond the steps flexjax takes, ~2)."""
+    rng = np.random.default_rng(2)
+    n, s = 4, tab.b.size
+    g = rng.normal(size=(n, n))
+    mbar = g @ g.T + n * np.eye(n)
+    k = stiff * np.diag(mbar) * rng.uniform(0.5, 2.0, n)  # h² folded into K here
+    d = 0.1 * np.sqrt(k) * rng.uniform(0, 1, n)
+    big = (np.kron(np.eye(s), mbar) + np.kron(tab.a @ tab.a, np.diag(k))
+           + np.kron(tab.a, np.diag(d)))
+    rhs = rng.normal(size=s * n)
+    nested = [[float(x) for x in row] for row in big]
+    x = lanes.lu_solve(lanes.lu_factor(nested), [float(v) for v in rhs])
+    np.testing.assert_allclose(x, np.linalg.solve(big, rhs), rtol=1e-10, atol=1e-12)
+
+
+def _problem(integrator, joints=("joint1", "joint2"), dtype=jnp.float64, dt=0.01,
+             move_deg=(10.0, 20.0), duration=0.5, newton=2):
+    robot = fj.load_robot("lbr4", joints=joints)
+    n = robot.n_joints
+    w = fj.initial_waypoints(np.zeros(n), np.radians(np.linspace(*move_deg, n)), 3)
+    return fj.make_problem(robot, w, duration, dt=dt, settle=0.05, newton_iterations=newton,
+                           integrator=integrator, dtype=dtype)
+
+
+def _increments(problem, batch, scale=0.03):
+    rng = np.random.default_rng(0)
+    return jnp.asarray(rng.uniform(-scale, scale, (batch, problem.n_waypoints,
+                                                   problem.n_joints)),
+                       problem.stiffness.dtype)
+
+
+def _assert_same(ref, out, rtol=ROUNDOFF):
+    for f in FIELDS:
+        np.testing.assert_allclose(getattr(out, f), getattr(ref, f), rtol=rtol, err_msg=f)
+    # the Newton residual is itself round-off sized after two iterations: compare absolutely
+    np.testing.assert_allclose(out.newton_residual, ref.newton_residual, rtol=1e-6, atol=1e-9)
+    np.testing.assert_array_equal(out.ok, ref.ok)
+
+
+@pytest.mark.parametrize("integrator", ["gl2", "gl3"])
+def test_lane_scan_and_pallas_kernel_equal_vmapped_simulate(integrator):
+    p = _problem(integrator)
+    x = _increments(p, 5)  # not a multiple of the block: padded lanes must not leak
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
+    scan = jax.jit(lambda v: lanes.simulate_batch(p, v))(x)
+    kernel = jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, block=4))(x)
+    _assert_same(ref, scan)
+    _assert_same(ref, kernel)
+    assert np.all(ref.ok) and np.all(np.asarray(ref.tip_amplitude) > 0)
+
+
+def test_pallas_kernel_without_tip_and_refusing_a_traced_model():
+    """Without the tip; and a problem passed as a jit argument (its robot model traced, so
+    nothing to fold into the kernel) is refused with a clear error."""
+    p = _problem("gl3")
+    x = _increments(p, 4)
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v, tip=False)))(x)
+    out = jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, tip=False, block=4))(x)
+    _assert_same(ref, out)
+    assert np.all(np.asarray(out.tip_amplitude) == 0)
+    with pytest.raises(ValueError, match="concrete robot model"):
+        jax.jit(lambda q, v: lanes.simulate_batch_pallas(q, v, block=4))(p, x)
+
+
+def test_pallas_kernel_in_float32():
+    p32 = _problem("gl3", dtype=jnp.float32)
+    p64 = _problem("gl3")
+    x = _increments(p64, 4)
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(p64, v)))(x)
+    out = jax.jit(lambda v: lanes.simulate_batch_pallas(p32, v, block=4))(x.astype(jnp.float32))
+    assert out.residual_vibration_energy.dtype == jnp.float32
+    np.testing.assert_allclose(out.residual_elastic_energy, ref.residual_elastic_energy,
+                               rtol=1e-3)
+    assert np.all(out.ok)
+
+
+def test_pallas_kernel_reports_divergence_as_not_ok():
+    """A step far too large for a fast move: the Newton residual exceeds the tolerance and the
+    lanes are not ok, as in simulate; a NaN increment spoils its own lane only."""
+    fast = _problem("gl2", dt=0.05, move_deg=(60.0, 60.0), duration=0.3, newton=1)
+    x = _increments(fast, 4)
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(fast, v)))(x)
+    out = jax.jit(lambda v: lanes.simulate_batch_pallas(fast, v, block=4))(x)
+    assert not np.any(ref.ok)
+    np.testing.assert_array_equal(out.ok, ref.ok)
+    np.testing.assert_allclose(out.newton_residual, ref.newton_residual, rtol=1e-9)
+    p = _problem("gl2")
+    x = _increments(p, 4)
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
+    x = x.at[1, 0, 0].set(jnp.nan)
+    out = jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, block=4))(x)
+    assert not bool(out.ok[1]) and bool(out.ok[0]) == bool(ref.ok[0])
+
+
+def test_bad_block_is_refused():
+    p = _problem("gl2")
+    with pytest.raises(ValueError, match="power of two"):
+        lanes.simulate_batch_pallas(p, _increments(p, 4), block=6)

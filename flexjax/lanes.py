@@ -518,6 +518,26 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
                     torque_max, tip_max, res_max)
 
 
+def model_is_concrete(problem: rollout.Problem) -> bool:
+    """Whether the Pallas kernel can be built for ``problem``: the chain backend with a robot
+    model known at trace time (not batched over problems, not a jit argument)."""
+    return problem.dynamics.backend == "chain" and not any(
+        isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(problem.dynamics.chain))
+
+
+def swarm_metrics(problem: rollout.Problem, increments: jax.Array, kernel: str = "auto",
+                  tip: bool = False):
+    """Metrics of a swarm (B, N, n) → (B,) fields, by the chosen kernel: ``"vmap"`` (the scan
+    of ``rollout.simulate`` vmapped), ``"pallas"`` (:func:`simulate_batch_pallas`) or ``"auto"``
+    (Pallas on a GPU where the model allows it, else vmap)."""
+    if kernel not in ("auto", "vmap", "pallas"):
+        raise ValueError(f"kernel must be 'auto', 'vmap' or 'pallas', got {kernel!r}")
+    use = kernel == "pallas" or (kernel == "auto" and jax.default_backend() == "gpu")
+    if use and model_is_concrete(problem) and increments.ndim == 3:
+        return simulate_batch_pallas(problem, increments, tip=tip)
+    return jax.vmap(lambda x: rollout.simulate(problem, x, tip=tip))(increments)
+
+
 def _pow2(x: int) -> int:
     return 1 << max(0, int(x - 1).bit_length())
 
@@ -547,9 +567,9 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
 
     if block & (block - 1):
         raise ValueError(f"block must be a power of two, got {block}")
-    if any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(
-            problem.dynamics.chain)):
-        raise ValueError("simulate_batch_pallas needs a concrete robot model")
+    if not model_is_concrete(problem):
+        raise ValueError("simulate_batch_pallas needs the chain backend and a concrete robot "
+                         "model (not a jit argument nor batched over problems)")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     st = _Setup(problem, tip)

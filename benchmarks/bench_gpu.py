@@ -95,6 +95,13 @@ def main():
     p.add_argument("--skip-pso", action="store_true")
     p.add_argument("--batches", default="1,64,1024,4096,16384,65536")
     p.add_argument("--swarms", default="1,64,1024,4096")
+    p.add_argument("--skip-throughput", action="store_true")
+    p.add_argument("--expa-iterations", type=int, default=20,
+                   help="CP-PSO iterations of the paper-scale experiment A runs")
+    p.add_argument("--expa-dts", default="",
+                   help="comma-separated dt overrides (gl3) for extra experiment A runs, e.g. "
+                        "0.0125, the fastest setting meeting the accuracy target")
+    p.add_argument("--kernel", default="auto", help="simulation.kernel of the PSO runs")
     args = p.parse_args()
     dtype = jnp.float32 if args.dtype == "float32" else jnp.float64
     dev = jax.devices()[0]
@@ -111,16 +118,27 @@ def main():
         out["throughput_paper_a"] = rows
         save()
 
-    out["throughput_paper_a"] = throughput(dtype, batches, sink=sink)
+    if not args.skip_throughput:
+        out["throughput_paper_a"] = throughput(dtype, batches, sink=sink)
     if not args.skip_pso:
-        out["expA_paper_scale"] = experiment_a("paper_a", iterations=20, extra={
-            "simulation.newton_iterations": 1})
+        kern = {"simulation.kernel": args.kernel}
+        out["kernel"] = args.kernel
+        out["expA_paper_scale"] = experiment_a("paper_a", iterations=args.expa_iterations,
+                                               extra={"simulation.newton_iterations": 1, **kern})
         print("exp A paper scale:", out["expA_paper_scale"], flush=True)
         save()
+        for dt in [float(x) for x in args.expa_dts.split(",") if x]:
+            r = experiment_a("paper_a", iterations=args.expa_iterations, extra={
+                "simulation.newton_iterations": 1, "simulation.dt": dt,
+                "simulation.integrator": "gl3", **kern})
+            r["dt"] = dt
+            out.setdefault("expA_paper_scale_dt", []).append(r)
+            print(f"exp A paper scale, gl3 dt {dt}:", r, flush=True)
+            save()
         flat = []
         for s in [int(x) for x in args.swarms.split(",")]:
             r = experiment_a("fast_a", iterations=10, swarm=s,
-                             extra={"simulation.newton_iterations": 1})
+                             extra={"simulation.newton_iterations": 1, **kern})
             flat.append({"swarm": s, "s_per_iteration": r["run_s"] / 10})
             print("swarm", s, flat[-1], flush=True)
             out["per_iteration_vs_swarm_fast_a"] = flat

@@ -155,7 +155,13 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
         fn = jax.jit(lambda v, b=block: lanes.simulate_batch_pallas(problem, v, tip=False,
                                                                      block=b))
         t0 = time.perf_counter()
-        m = jax.device_get(fn(x))
+        try:
+            m = jax.device_get(fn(x))
+        except Exception as exc:  # a kernel that does not compile: recorded, not fatal
+            log(f"pallas block {block} {dtype_name}: failed: {type(exc).__name__}: "
+                f"{str(exc)[:2000]}")
+            out["throughput"][str(block)] = {"error": f"{type(exc).__name__}: {str(exc)[:2000]}"}
+            continue
         first_s = time.perf_counter() - t0
         e = [peers.Energies(float(m.residual_elastic_energy[i]),
                             float(m.residual_vibration_energy[i])) for i in range(LANES)]

@@ -6,12 +6,15 @@ backend reports it (GPU), else XLA's buffer assignment of the compiled program.
 Arms: ``single`` (1 joint), ``lbr4`` (4), ``iiwa7dof`` (7); each moves from its built-in home to
 a target 10–30° away per joint (lbr4: the paper's A → B) over the horizon; increments are random
 in ±1° (CP-PSO-like particles). Every point is AOT-compiled first, blocked until ready, the median
-of 3 repeats. Float64, dt 4 ms, 1 Newton iteration (the fastest setting meeting 0.5 % on
-experiment A, benchmarks/RESULTS.md), settle 0 (energies at T only).
+of 3 repeats. Float64, 1 Newton iteration, settle 0 (energies at T only); by default the
+3-stage integrator at 12.5 ms (steps on the knots), the fastest setting meeting 0.5 % on
+experiment A (benchmarks/RESULTS.md). ``--kernel pallas`` times the lane-major Pallas kernel
+(``flexjax.lanes``) instead of the vmapped scan (on a GPU; interpreted, so slow, elsewhere).
 
 Usage::
 
     python benchmarks/bench_scaling.py [--json PATH] [--png PATH] [--batch 64] [--quick]
+        [--integrator gl3] [--dt 0.0125] [--kernel vmap|pallas]
 """
 
 from __future__ import annotations
@@ -42,12 +45,20 @@ MOVES = {  # start, target [deg]
 }
 
 
-def _point(robot_name, waypoints, duration, batch, dt=0.004, repeats=3):
+SETTING = {"dt": 0.0125, "integrator": "gl3", "kernel": "vmap"}
+
+
+def _point(robot_name, waypoints, duration, batch, repeats=3):
+    from flexjax import lanes
+
     robot = fj.load_robot(robot_name)
     a, b = (np.deg2rad(x) for x in MOVES[robot_name])
+    dt = min(SETTING["dt"], duration / (waypoints + 1))  # at most one step per knot interval
     problem = fj.make_problem(robot, fj.initial_waypoints(a, b, waypoints), duration, dt=dt,
-                              settle=0.0, newton_iterations=1, dtype=jnp.float64)
-    fn = jax.jit(jax.vmap(lambda x: fj.simulate(problem, x, tip=False).residual_vibration_energy))
+                              settle=0.0, newton_iterations=1, dtype=jnp.float64,
+                              integrator=SETTING["integrator"])
+    fn = jax.jit(lambda x: lanes.swarm_metrics(problem, x, SETTING["kernel"])
+                 .residual_vibration_energy)
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.uniform(-1, 1, (batch, waypoints, robot.n_joints)) * np.deg2rad(1.0))
     t0 = time.perf_counter()
@@ -98,7 +109,9 @@ def _plot(out, path):
         ax2.plot(x, [r["compile_s"] for r in rows], "s--", color="tab:red", label="compile [s]")
         ax2.set_ylabel("compile [s]", color="tab:red")
     axes[0].set_ylabel("simulations / s")
-    fig.suptitle(f"flexjax batched simulation, {out['device']} (float64, dt 4 ms)")
+    st = out["setting"]
+    fig.suptitle(f"flexjax batched simulation, {out['device']} (float64, {st['integrator']} "
+                 f"dt {st['dt'] * 1e3:g} ms, {st['kernel']})")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -111,11 +124,15 @@ def main(argv=None) -> int:
     p.add_argument("--batch", type=int, default=64, help="batch of the non-batch curves")
     p.add_argument("--max-batch", type=int, default=1024)
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--dt", type=float, default=SETTING["dt"])
+    p.add_argument("--integrator", default=SETTING["integrator"], choices=("gl2", "gl3"))
+    p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas"))
     args = p.parse_args(argv)
+    SETTING.update(dt=args.dt, integrator=args.integrator, kernel=args.kernel)
     dev = jax.devices()[0]
     device = common.device() if dev.platform == "cpu" else f"{dev.platform}:{dev.device_kind}"
     out = {"device": device, "versions": common.versions(), "date": common.now(),
-           "load_average": common.load_average()}
+           "load_average": common.load_average(), "setting": dict(SETTING)}
     B = 4 if args.quick else args.batch
     horizon = 2.0
     batches = [1, 4] if args.quick else [b for b in (1, 8, 64, 256, 1024, 4096, 16384, 65536)
@@ -126,6 +143,8 @@ def main(argv=None) -> int:
     out["joints"] = [_point(r, 10, horizon, B) for r in ("single", "lbr4", "iiwa7dof")]
     out["horizon"] = [_point("lbr4", 10, t, B) for t in (2.0, 20.0)]
     tag = "cpu" if dev.platform == "cpu" else dev.device_kind.split()[1].lower()
+    if args.kernel != "vmap":
+        tag += f"_{args.kernel}"
     png = args.png or os.path.join(HERE, f"scaling_{tag}.png")
     _plot(out, png)
     print(f"figure: {png}")

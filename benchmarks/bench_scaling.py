@@ -127,6 +127,7 @@ def main(argv=None) -> int:
     p.add_argument("--dt", type=float, default=SETTING["dt"])
     p.add_argument("--integrator", default=SETTING["integrator"], choices=("gl2", "gl3"))
     p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas"))
+    p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
     args = p.parse_args(argv)
     SETTING.update(dt=args.dt, integrator=args.integrator, kernel=args.kernel)
     dev = jax.devices()[0]
@@ -151,7 +152,45 @@ def main(argv=None) -> int:
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)
+    if args.record:
+        common.update_results_md(f"bench_scaling_{tag}", _section(out, png, args.json))
     return 0
+
+
+def _section(out, png, json_path) -> str:
+    """The RESULTS.md block of one run, from its numbers."""
+    st = out["setting"]
+
+    def table(rows, key, label):
+        return common.md_table([label, "steps", "sims/s", "compile [s]"], [
+            [r[key], r["steps"], f"{r['sims_per_s']:.1f}", f"{r['compile_s']:.1f}"]
+            for r in rows])
+
+    rel = lambda p: os.path.relpath(p, os.path.join(HERE, os.pardir)) if p else "-"  # noqa: E731
+    return f"""## {out['device'].split(':')[0].upper()}: scaling curves (`bench_scaling.py`)
+
+{out['device']}, {out['date']}, load average {out['load_average']}; float64, {st['integrator']}
+dt {st['dt'] * 1e3:g} ms (steps on the knots, at most one per knot interval), 1 Newton iteration,
+settle 0, kernel `{st['kernel']}`; AOT-compiled, median of 3. Figure `{rel(png)}`, raw
+`{rel(json_path)}`. Single runs on a shared machine: neighbouring points differ by noise (lbr4,
+10 waypoints, 2 s, batch {out['joints'][1]['batch']} appears more than once below).
+
+Batch (lbr4, 10 waypoints, 20 s):
+
+{table(out['batch'], 'batch', 'batch')}
+
+Waypoints per joint (lbr4, 2 s):
+
+{table(out['waypoints'], 'waypoints', 'waypoints')}
+
+Joints (single / lbr4 / iiwa7dof, 2 s):
+
+{table(out['joints'], 'joints', 'joints')}
+
+Horizon (lbr4):
+
+{table(out['horizon'], 'horizon_s', 'horizon [s]')}
+"""
 
 
 if __name__ == "__main__":

@@ -183,6 +183,17 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
                 f"{compile_s:.1f} s)")
         out["throughput"][str(block)] = {"accuracy": acc, "agreement_vs_vmap": agree,
                                          "first_call_s": first_s, "rows": rows}
+    # The named baseline in the same run: the vmapped scan at the largest batch.
+    b = max(batches)
+    xb = jnp.asarray(inc_all[:b], dtype)
+    fn = jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))
+    t0 = time.perf_counter()
+    c = fn.lower(xb).compile()
+    compile_s = time.perf_counter() - t0
+    t, ts = _median_time(c, xb, repeats=2)
+    out["vmap_baseline"] = {"batch": b, "sims_per_s": b / t, "median_s": t, "times_s": ts,
+                            "compile_s": compile_s}
+    log(f"vmap baseline batch {b:6d}: {b / t:10.1f} sims/s ({t:.3f} s, compile {compile_s:.1f} s)")
     return out
 
 

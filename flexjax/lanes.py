@@ -543,7 +543,7 @@ def _pow2(x: int) -> int:
 
 
 def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
-                          block: int = 128, num_warps: int | None = None,
+                          block: int = 32, num_warps: int | None = None,
                           interpret: bool | None = None):
     """``simulate_batch`` as one Pallas kernel: each program keeps ``block`` lanes' state in
     registers for the whole horizon (a ``fori_loop`` over the steps inside the kernel), so a

@@ -1,0 +1,167 @@
+"""Records one ``gpu_pallas_run.sh`` call (raw JSON in ``--dir``) into results.json and RESULTS.md.
+
+The device machine cannot write to this checkout; its files come back and this script turns them
+into records and the "gpu_pallas" section (nothing typed by hand):
+
+* ``gpu_pallas.json``: the Pallas kernel's accuracy (lanes 0-7 against Radau) and throughput,
+  with the vmapped scan at the largest batch as the baseline, in the same process;
+* ``pso_pallas.json``: experiment A at paper scale (200 iterations × 64 particles) as shipped
+  and at the fastest accurate step, and per-iteration time against swarm size;
+* ``gpu_mjx.json``: MJX at its accurate step, same card, same call.
+
+Usage::
+
+    python benchmarks/record_gpu_pallas.py --dir DIR
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as common  # noqa: E402
+from bench_gpu_peers import _best  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _load(folder, name):
+    path = os.path.join(folder, name)
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        return json.load(f)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--dir", required=True)
+    args = p.parse_args(argv)
+    run = _load(args.dir, "gpu_pallas.json")
+    pso = _load(args.dir, "pso_pallas.json")
+    mjx_run = _load(args.dir, "gpu_mjx.json")
+    with open(os.path.join(args.dir, "gpu.txt")) as f:
+        card = f.readline().split(",")[0].strip()
+    device = f"gpu: {card} (jax {run['jax']})"
+    date = run["date"]
+    rel = os.path.relpath(args.dir, os.path.join(HERE, os.pardir))
+    sec = run["pallas"]["float64"]
+    dt, newton, dtype, integrator = sec["setting"]
+    setting = f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype}, 20 s, settle 0"
+    blocks = {b: v for b, v in sec["throughput"].items() if "rows" in v}
+    failed = {b: v["error"] for b, v in sec["throughput"].items() if "error" in v}
+    best_block, best = None, None
+    for b, v in blocks.items():
+        row = _best(v["rows"])
+        if best is None or row["sims_per_s"] > best["sims_per_s"]:
+            best_block, best = b, row
+    base = sec["vmap_baseline"]
+    acc = blocks[best_block]["accuracy"]
+    records = [
+        common.record("gpu_sims_per_s_lbr4", best["sims_per_s"], "sims/s",
+                      "target 1e5 (issue 5)", 1e5, best["sims_per_s"] / 1e5, accuracy=acc,
+                      date=date, device=device, batch=best["batch"], setting=setting,
+                      kernel=f"pallas, {best_block} lanes per program"),
+        common.record("gpu_pallas_speedup_vs_vmap", best["sims_per_s"], "sims/s",
+                      f"flexjax vmapped scan, same setting, batch {base['batch']}, same process",
+                      base["sims_per_s"], best["sims_per_s"] / base["sims_per_s"], accuracy=acc,
+                      date=date, device=device, setting=setting),
+    ]
+    lines = []
+    for b, v in blocks.items():
+        lines.append(f"Block {b} lanes per program: accuracy {v['accuracy']:.1e} (worst of lanes "
+                     f"0-7), agreement with the vmapped scan {v['agreement_vs_vmap']:.1e}, first "
+                     f"call (compile + run at 8 lanes) {v['first_call_s']:.1f} s.\n\n"
+                     + common.md_table(["batch", "sims/s", "s per batch", "compile [s]"], [
+                         [r["batch"], f"{r['sims_per_s']:.1f}", f"{r['median_s']:.3f}",
+                          f"{r['compile_s']:.1f}"] for r in v["rows"]]))
+    for b, e in failed.items():
+        lines.append(f"Block {b}: did not compile: `{e[:300]}`")
+    mjx_text = "MJX: not measured in this call."
+    if mjx_run and mjx_run.get("mjx", {}).get("throughput"):
+        mjx = mjx_run["mjx"]
+        mb = _best(mjx["throughput"])
+        macc = {s["timestep_ms"]: s["accuracy"] for s in mjx["steps"]}
+        records.append(common.record(
+            "gpu_speedup_vs_mjx", best["sims_per_s"], "sims/s",
+            f"MJX RK4 {mjx['timestep_ms']:g} ms float64 vmapped, batch {mb['batch']}",
+            mb["sims_per_s"], best["sims_per_s"] / mb["sims_per_s"], accuracy=acc, date=date,
+            device=device, peer_accuracy=macc.get(mjx["timestep_ms"]), setting=setting,
+            kernel="pallas"))
+        mjx_text = (f"MJX (`mjx.step` RK4 {mjx['timestep_ms']:g} ms, float64, accuracy "
+                    f"{macc.get(mjx['timestep_ms']):.1e}), same call: {mb['sims_per_s']:.0f} "
+                    f"sims/s at {mb['batch']:,}. **Pallas kernel / MJX: "
+                    f"{best['sims_per_s'] / mb['sims_per_s']:.0f}×** (target 10×).")
+    pso_text = "Experiment A: not measured in this call."
+    if pso and "expA_paper_scale" in pso:
+        ship = pso["expA_paper_scale"]
+        runs = [("paper_a as shipped (gl3 6 ms)", ship)] + [
+            (f"paper_a at gl3 {r['dt'] * 1e3:g} ms (the fastest accurate step)", r)
+            for r in pso.get("expA_paper_scale_dt", [])]
+        rows = []
+        for label, r in runs:
+            wall = r["run_s"] * 200 / r["iterations"]
+            how = "measured" if r["iterations"] == 200 else f"from {r['iterations']} iterations"
+            rows.append([label, r["iterations"], f"{r['run_s']:.2f}", f"{wall:.2f} ({how})",
+                         f"{r['compile_s']:.1f}"])
+        fastest = runs[-1][1]
+        wall = fastest["run_s"] * 200 / fastest["iterations"]
+        records.append(common.record(
+            "expA_gpu_wall_s", wall, "s", "target 1 s (issue 5)", 1.0, wall, date=date,
+            device=device, compile_s=fastest["compile_s"], setting=runs[-1][0],
+            kernel="pallas (simulation.kernel = auto)",
+            note=f"{fastest['iterations']} iterations x {fastest['swarm']} particles"))
+        records.append(common.record(
+            "expA_gpu_wall_s_paper_a_shipped", ship["run_s"] * 200 / ship["iterations"], "s",
+            "target 1 s (issue 5)", 1.0, ship["run_s"] * 200 / ship["iterations"], date=date,
+            device=device, compile_s=ship["compile_s"], kernel="pallas"))
+        records.append(common.record(
+            "gpu_pso_compile_s", fastest["compile_s"], "s", "target 10 s", 10.0,
+            fastest["compile_s"] / 10.0, date=date, device=device,
+            note="the whole CP-PSO program (fitness through the Pallas kernel), first run"))
+        pso_text = common.md_table(
+            ["run (200 iterations × 64 particles)", "iterations run", "run [s]",
+             "200 iterations [s]", "compile [s]"], rows)
+        flat = pso.get("per_iteration_vs_swarm_fast_a")
+        if flat:
+            ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
+            records.append(common.record(
+                "gpu_per_iteration_flatness", ratio, "x", "target 2x", 2.0, ratio / 2.0,
+                date=date, device=device, rows=flat, kernel="pallas",
+                note="fast_a, s per iteration at the largest swarm over swarm 1"))
+            pso_text += "\n\nPer-iteration time (`fast_a`, 10 iterations each):\n\n" + \
+                common.md_table(["swarm", "s / iteration"],
+                                [[r["swarm"], f"{r['s_per_iteration']:.4f}"] for r in flat]) + \
+                (f"\n\n{flat[-1]['swarm']:,} particles take {ratio:.2f}× the time of one "
+                 f"(target within 2×: {'met' if ratio <= 2 else 'missed'}).")
+    common.update_results_json(records)
+    text = f"""## GPU: the lane-major Pallas kernel (`gpu_pallas_run.sh`)
+
+{card}, jax {run['jax']}, {date}; raw JSON and logs in `{rel}/` (made by
+`python benchmarks/record_gpu_pallas.py --dir {rel}`). Experiment A's 20-s simulation at the
+fastest setting meeting the accuracy target ({setting}); accuracy = worst relative error of V_d
+and E_vib over lanes 0-7 against SciPy Radau rtol 1e-11, target 0.5%.
+
+""" + "\n\n".join(lines) + f"""
+
+Baseline in the same process: the vmapped scan at batch {base['batch']:,}, {base['sims_per_s']:.0f}
+sims/s (compile {base['compile_s']:.1f} s). **Pallas kernel: {best['sims_per_s']:.0f} sims/s at
+{best['batch']:,} ({best_block} lanes per program), {best['sims_per_s'] / base['sims_per_s']:.1f}×
+the scan; target 10⁵ sims/s {'met' if best['sims_per_s'] >= 1e5 else 'missed'}.**
+
+{mjx_text}
+
+### Experiment A at paper scale with `simulation.kernel = "auto"` (the Pallas kernel)
+
+{pso_text}
+"""
+    common.update_results_md("gpu_pallas", text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

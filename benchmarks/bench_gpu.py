@@ -101,7 +101,6 @@ def main():
     p.add_argument("--expa-dts", default="",
                    help="comma-separated dt overrides (gl3) for extra experiment A runs, e.g. "
                         "0.0125, the fastest setting meeting the accuracy target")
-    p.add_argument("--kernel", default="auto", help="simulation.kernel of the PSO runs")
     args = p.parse_args()
     dtype = jnp.float32 if args.dtype == "float32" else jnp.float64
     dev = jax.devices()[0]
@@ -121,8 +120,7 @@ def main():
     if not args.skip_throughput:
         out["throughput_paper_a"] = throughput(dtype, batches, sink=sink)
     if not args.skip_pso:
-        kern = {"simulation.kernel": args.kernel}
-        out["kernel"] = args.kernel
+        kern = {}
         out["expA_paper_scale"] = experiment_a("paper_a", iterations=args.expa_iterations,
                                                extra={"simulation.newton_iterations": 1, **kern})
         print("exp A paper scale:", out["expA_paper_scale"], flush=True)

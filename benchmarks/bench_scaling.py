@@ -57,8 +57,12 @@ def _point(robot_name, waypoints, duration, batch, repeats=3):
     problem = fj.make_problem(robot, fj.initial_waypoints(a, b, waypoints), duration, dt=dt,
                               settle=0.0, newton_iterations=1, dtype=jnp.float64,
                               integrator=SETTING["integrator"])
-    fn = jax.jit(lambda x: lanes.swarm_metrics(problem, x, SETTING["kernel"])
-                 .residual_vibration_energy)
+    if SETTING["kernel"] == "pallas":
+        fn = jax.jit(lambda x: lanes.simulate_batch_pallas(problem, x, tip=False)
+                     .residual_vibration_energy)
+    else:
+        fn = jax.jit(jax.vmap(lambda x: fj.simulate(problem, x, tip=False)
+                              .residual_vibration_energy))
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.uniform(-1, 1, (batch, waypoints, robot.n_joints)) * np.deg2rad(1.0))
     t0 = time.perf_counter()

@@ -44,10 +44,14 @@ def main(argv=None) -> int:
     pso = _load(args.dir, "pso_pallas.json")
     mjx_run = _load(args.dir, "gpu_mjx.json")
     with open(os.path.join(args.dir, "gpu.txt")) as f:
-        card = f.readline().split(",")[0].strip()
-    device = f"gpu: {card} (jax {run['jax']})"
-    date = run["date"]
+        lines_txt = f.read().splitlines()
+    card = lines_txt[0].split(",")[0].strip()
+    meta = run or pso or mjx_run
+    device = f"gpu: {card} (jax {meta['jax']})"
+    date = meta["date"]
     rel = os.path.relpath(args.dir, os.path.join(HERE, os.pardir))
+    if run is None:
+        return _without_kernel(args.dir, rel, card, device, date, lines_txt, pso, mjx_run)
     sec = run["pallas"]["float64"]
     dt, newton, dtype, integrator = sec["setting"]
     setting = f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype}, 20 s, settle 0"
@@ -159,6 +163,104 @@ the scan; target 10⁵ sims/s {'met' if best['sims_per_s'] >= 1e5 else 'missed'}
 {pso_text}
 """
     common.update_results_md("gpu_pallas", text)
+    print(text)
+    return 0
+
+
+def _stage_seconds(lines_txt):
+    """Wall seconds of each ``== stage HH:MM:SS`` block of gpu.txt."""
+    import datetime
+
+    marks = []
+    for line in lines_txt:
+        if line.startswith("== "):
+            name, clock = line[3:].rsplit(" ", 1)
+            marks.append((name, datetime.datetime.strptime(clock, "%H:%M:%S")))
+    return {a[0]: (b[1] - a[1]).total_seconds() for a, b in zip(marks, marks[1:])}
+
+
+def _without_kernel(folder, rel, card, device, date, lines_txt, pso, mjx_run) -> int:
+    """A call whose Pallas stage produced no result (killed at its timeout while compiling):
+    that fact, and the stages that did run (experiment A and MJX, with the vmapped scan)."""
+    stages = _stage_seconds(lines_txt)
+    kernel_s = stages.get("pallas throughput")
+    records, parts = [], []
+    log = os.path.join(folder, "gpu_pallas.log")
+    slow = os.path.exists(log) and "Very slow compile" in open(log).read()
+    parts.append(
+        f"**Pallas kernel: no result.** The stage (`bench_gpu_peers.py --skip flexjax,mjx,diffrax"
+        f" --pallas-blocks 32`, lbr4, gl3 12.5 ms, float64) was killed at its {kernel_s:.0f}-s "
+        "limit before its first call returned"
+        + (" (XLA's slow-compile alarm fired for module `jit__lambda`, the kernel's; the 8-lane "
+           "vmapped reference before it compiles in about 5 s)" if slow else "")
+        + ": compiling the kernel through Triton takes more than 2 minutes (its loop body is "
+        "about 6,500 scalar operations per lane, unrolled), so it misses the 10-s compile "
+        "target by itself and `flexjax optimize` does not use it. Experiment A below ran the "
+        "vmapped scan (the CP-PSO program jits the problem as an argument, which the kernel "
+        "cannot fold).")
+    if pso and "expA_paper_scale" in pso:
+        ship = pso["expA_paper_scale"]
+        fast = (pso.get("expA_paper_scale_dt") or [None])[-1]
+        rows = []
+        for label, r in (("paper_a as shipped (gl3 6 ms)", ship),
+                         (None if fast is None else
+                          f"paper_a at gl3 {fast['dt'] * 1e3:g} ms (fastest accurate step)", fast)):
+            if r is None:
+                continue
+            how = "measured" if r["iterations"] == 200 else f"from {r['iterations']} iterations"
+            rows.append([label, r["iterations"], f"{r['run_s']:.1f}",
+                         f"{r['run_s'] * 200 / r['iterations']:.1f} ({how})",
+                         f"{r['compile_s']:.1f}"])
+        best = fast or ship
+        wall = best["run_s"] * 200 / best["iterations"]
+        records += [
+            common.record("expA_gpu_wall_s", wall, "s", "target 1 s (issue 5)", 1.0, wall,
+                          date=date, device=device, compile_s=best["compile_s"],
+                          setting=rows[-1][0], kernel="vmapped scan",
+                          note=f"{best['iterations']} iterations x {best['swarm']} particles, "
+                               "run time after compilation"),
+            common.record("expA_gpu_wall_s_paper_a_shipped", ship["run_s"] * 200 / ship[
+                "iterations"], "s", "target 1 s (issue 5)", 1.0,
+                ship["run_s"] * 200 / ship["iterations"], date=date, device=device,
+                compile_s=ship["compile_s"], kernel="vmapped scan"),
+            common.record("gpu_pso_compile_s", best["compile_s"], "s", "target 10 s", 10.0,
+                          best["compile_s"] / 10.0, date=date, device=device,
+                          note="the whole CP-PSO program, " + rows[-1][0]),
+        ]
+        parts.append("### Experiment A at paper scale (200 iterations × 64 particles, "
+                     "`bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125`)"
+                     "\n\n" + common.md_table(
+                         ["run", "iterations run", "run [s]", "200 iterations [s]",
+                          "compile [s]"], rows))
+        flat = pso.get("per_iteration_vs_swarm_fast_a")
+        if flat:
+            ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
+            records.append(common.record(
+                f"gpu_per_iteration_flatness_to_{flat[-1]['swarm']}", ratio, "x",
+                "target 2x (to 4,096)", 2.0, ratio / 2.0, date=date, device=device, rows=flat,
+                note="fast_a, s per iteration at the largest swarm measured over swarm 1; "
+                     "the 4,096 point was cut by the stage's time limit"))
+            parts.append("Per-iteration time (`fast_a`, 10 iterations each):\n\n" +
+                         common.md_table(["swarm", "s / iteration"],
+                                         [[r["swarm"], f"{r['s_per_iteration']:.4f}"]
+                                          for r in flat]) +
+                         f"\n\n{flat[-1]['swarm']:,} particles take {ratio:.2f}× the time of "
+                         "one (target: within 2× up to 4,096; 4,096 not reached in this call).")
+    if mjx_run and mjx_run.get("mjx", {}).get("throughput"):
+        mjx = mjx_run["mjx"]
+        mb = _best(mjx["throughput"])
+        macc = {x["timestep_ms"]: x["accuracy"] for x in mjx["steps"]}
+        parts.append(f"MJX (`mjx.step` RK4 {mjx['timestep_ms']:g} ms, float64, accuracy "
+                     f"{macc.get(mjx['timestep_ms']):.1e}): {mb['sims_per_s']:.0f} sims/s at "
+                     f"batch {mb['batch']:,} (compile {mb['compile_s']:.1f} s), as in session 3 "
+                     "on the same kind of card (632).")
+    common.update_results_json(records)
+    text = (f"## GPU: session 4 (`gpu_pallas_run.sh`)\n\n{card}, jax "
+            f"{(pso or mjx_run)['jax']}, {date}; raw JSON and logs in `{rel}/`, this section "
+            f"made by `python benchmarks/record_gpu_pallas.py --dir {rel}`. The only call of "
+            "this session that got a machine (of 13 calls, 4 found no machine to start, 7 were "
+            "refused without a try after those, 1 lost its machine mid-call).\n\n" + "\n\n".join(parts) + "\n")
+    common.update_results_md("gpu_session4", text)
     print(text)
     return 0
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import baselines, lanes
+from flexjax import baselines
 from flexjax import objective as obj
 from flexjax import rollout
 from flexjax import trajectory as traj
@@ -276,7 +276,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
         inc = x.reshape(x.shape[0], N, n)
         if at_arrival:  # energies at T: the settle window after T is not needed
             prob = rollout.motion_only(prob)
-        m = lanes.swarm_metrics(prob, inc, cfg.simulation.kernel)
+        m = jax.vmap(lambda x: rollout.simulate(prob, x, tip=False))(inc)
         f = getattr(m, energy_field)
         total = f + penalty(margins(inc))
         return jnp.where(m.ok, total, jnp.inf)

@@ -525,19 +525,6 @@ def model_is_concrete(problem: rollout.Problem) -> bool:
         isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(problem.dynamics.chain))
 
 
-def swarm_metrics(problem: rollout.Problem, increments: jax.Array, kernel: str = "auto",
-                  tip: bool = False):
-    """Metrics of a swarm (B, N, n) → (B,) fields, by the chosen kernel: ``"vmap"`` (the scan
-    of ``rollout.simulate`` vmapped), ``"pallas"`` (:func:`simulate_batch_pallas`) or ``"auto"``
-    (Pallas on a GPU where the model allows it, else vmap)."""
-    if kernel not in ("auto", "vmap", "pallas"):
-        raise ValueError(f"kernel must be 'auto', 'vmap' or 'pallas', got {kernel!r}")
-    use = kernel == "pallas" or (kernel == "auto" and jax.default_backend() == "gpu")
-    if use and model_is_concrete(problem) and increments.ndim == 3:
-        return simulate_batch_pallas(problem, increments, tip=tip)
-    return jax.vmap(lambda x: rollout.simulate(problem, x, tip=tip))(increments)
-
-
 def _pow2(x: int) -> int:
     return 1 << max(0, int(x - 1).bit_length())
 

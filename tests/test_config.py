@@ -433,7 +433,6 @@ def test_gradient_method_needs_smooth_penalty_under_constraints():
         ({"newton_iterations": 11}, "simulation.newton_iterations"),
         ({"dtype": "float16"}, "simulation.dtype"),
         ({"integrator": "rk4"}, "simulation.integrator"),
-        ({"kernel": "cuda"}, "simulation.kernel"),
     ],
 )
 def test_bad_simulation(simulation, field):

@@ -153,29 +153,3 @@ def test_pallas_kernel_under_vmap_over_seeds():
     ref = jax.jit(jax.vmap(jax.vmap(lambda v: fj.simulate(p, v))))(x)
     out = jax.jit(jax.vmap(lambda v: lanes.simulate_batch_pallas(p, v, block=4)))(x)
     _assert_same(ref, out)
-
-
-def test_optimize_with_the_pallas_kernel_equals_vmap(tmp_path):
-    """``simulation.kernel = "pallas"`` changes how the swarm is simulated, not the result."""
-    from flexjax import experiments
-    from flexjax.io import config as cfgmod
-
-    def run(kernel):
-        cfg = cfgmod.parse_config({
-            "robot": {"model": "lbr4", "joints": ["joint1", "joint2"]},
-            "task": {"start_deg": [0.0, 0.0], "target_deg": [10.0, 20.0], "duration_s": 0.5,
-                     "waypoints": 3},
-            "simulation": {"dt": 0.01, "settle_s": 0.05, "integrator": "gl3",
-                           "kernel": kernel},
-            "optimizer": {"swarm": 4, "iterations": 3, "seed": 3},
-            "constraints": {"max_increment_deg": 2.0},
-        })
-        return experiments.run_optimize(cfg, str(tmp_path / kernel), progress=False,
-                                        figures=False)
-
-    a, b = run("vmap"), run("pallas")
-    np.testing.assert_allclose(b["waypoint_increments_deg"], a["waypoint_increments_deg"],
-                               rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(b["trajectories"]["optimized"]["residual_vibration_energy_J"],
-                               a["trajectories"]["optimized"]["residual_vibration_energy_J"],
-                               rtol=1e-9)

@@ -74,7 +74,6 @@ _PENALTY_KINDS = ("sign", "smooth")
 _OBJECTIVES = ("residual_vibration_energy", "residual_elastic_energy")
 _ROBUST_MODES = ("mean", "worst")
 _INTEGRATORS = ("gl2", "gl3")
-_KERNELS = ("auto", "vmap", "pallas")
 _DTYPES = ("float32", "float64")
 _MONITOR_MODES = ("any", "norm")
 
@@ -138,10 +137,6 @@ class SimulationConfig:
     newton_iterations: int = 1  # simplified-Newton iterations per step, 1..10
     dtype: str = "float64"  # "float32" | "float64"
     integrator: str = "gl2"  # "gl2" (2 stages, order 4: the paper's) | "gl3" (3 stages, order 6)
-    # How a swarm's fitness is simulated: "vmap" (the scan vmapped over particles), "pallas" (one
-    # lane-major Pallas kernel per evaluation, flexjax.lanes; interpreted off GPU, so slow there)
-    # or "auto" (pallas on a GPU, vmap elsewhere). The same numbers to round-off.
-    kernel: str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -656,7 +651,6 @@ def _parse_simulation(t: dict[str, Any]) -> SimulationConfig:
         newton_iterations=_integer(t, p, "newton_iterations", d.newton_iterations, ge=1, le=10),
         dtype=_choice(t, p, "dtype", d.dtype, _DTYPES),
         integrator=_choice(t, p, "integrator", d.integrator, _INTEGRATORS),
-        kernel=_choice(t, p, "kernel", d.kernel, _KERNELS),
     )
 
 

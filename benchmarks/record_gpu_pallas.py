@@ -259,7 +259,8 @@ def _without_kernel(folder, rel, card, device, date, lines_txt, pso, mjx_run) ->
             f"{(pso or mjx_run)['jax']}, {date}; raw JSON and logs in `{rel}/`, this section "
             f"made by `python benchmarks/record_gpu_pallas.py --dir {rel}`. The only call of "
             "this session that got a machine (of 13 calls, 4 found no machine to start, 7 were "
-            "refused without a try after those, 1 lost its machine mid-call).\n\n" + "\n\n".join(parts) + "\n")
+            "refused without a try after those, 1 lost its machine mid-call).\n\n"
+            + "\n\n".join(parts) + "\n")
     common.update_results_md("gpu_session4", text)
     print(text)
     return 0

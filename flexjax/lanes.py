@@ -1,14 +1,20 @@
-"""Lane-major batch simulation: one step of a whole batch as elementwise arithmetic on lanes.
+"""Lane-major batch simulation (experimental): one step of a batch as elementwise lane arithmetic.
 
-``simulate_batch(problem, increments)`` returns what ``jax.vmap(simulate)`` returns (the same
-Gauss–Legendre step, frozen Newton matrix, predictor and metrics; equal to round-off), computed
-differently. Under ``vmap`` every step's small matrix products, reductions and the batched LU of
-the Newton matrix become separate kernels (dozens per step on a GPU), each reading and writing
-the batch's intermediates from memory. Here every scalar of one lane (a joint angle, one entry of
-M(q), one entry of the LU factors) is an array over the lanes, so the whole step is one
-elementwise program without reductions, which XLA fuses into a few loops; model constants (zero
-axis components, identity rotations, the tableau, h) are folded while tracing, so only the
-arithmetic that depends on the lane is left.
+``simulate_batch`` and ``simulate_batch_pallas`` return what ``jax.vmap(simulate)`` returns (the
+same Gauss–Legendre step, frozen Newton matrix, predictor and metrics; equal to round-off,
+tests/test_lanes.py), computed differently. Under ``vmap`` every step's small matrix products,
+reductions and the batched LU of the Newton matrix become separate kernels (dozens per step on a
+GPU), each reading and writing the batch's intermediates from memory. Here every scalar of one
+lane (a joint angle, one entry of M(q), one entry of the LU factors) is an array over the lanes,
+so the step is one elementwise program without reductions; model constants (zero axis
+components, identity rotations, the tableau, h) are folded while tracing, so only the arithmetic
+that depends on the lane is left (about 6,500 operations per GL3 step for ``lbr4``).
+
+Measured (benchmarks/RESULTS.md): as an XLA scan the program is fast for one joint (11× the
+vmapped scan on the CPU) and pathological for four (XLA splits the step into a dozen fusions that
+each recompute the shared values: 500× slower); as one Pallas kernel, the time loop inside and
+the lanes' state in registers, its Triton compile on an H100 took more than 2 minutes, so no
+throughput has been measured yet. Nothing in the optimiser uses this module.
 
 Values here are *lane scalars*: a Python ``float`` (a constant, folded) or an array of the batch
 shape (e.g. (B,)). Vectors are 3-tuples, matrices 3-tuples of rows, n-vectors Python lists.
@@ -346,12 +352,12 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
     for i in range(s):
         for k in range(s):
             for j in range(n):
-                for l in range(n):
-                    e = mbar[j][l] if i == k else 0.0
-                    if j == l:
+                for m in range(n):
+                    e = mbar[j][m] if i == k else 0.0
+                    if j == m:
                         e = add(e, add(mul(float(h * h * a2[i, k]), stiffness[j]),
                                        mul(float(h * a[i, k]), damping[j])))
-                    newton[i * n + j][k * n + l] = e
+                    newton[i * n + j][k * n + m] = e
     factors = lu_factor(newton)
 
     extrap = _extrapolation_matrix(tab.c)
@@ -371,7 +377,7 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
             m_i, bias = chain.terms(q, qd)
             masses.append(m_i)
             for j in range(n):
-                inertial = total(mul(m_i[j][l], sub(acc_cmd[i][l], acc[i][l])) for l in range(n))
+                inertial = total(mul(m_i[j][m], sub(acc_cmd[i][m], acc[i][m])) for m in range(n))
                 spring = add(mul(stiffness[j], delta[j]), mul(damping[j], rate[j]))
                 r.append(sub(inertial, sub(spring, bias[j])))
         res = jnp.abs(r[0])
@@ -478,8 +484,8 @@ def _over_batch(fn, depth: int):
 
 def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = True):
     """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)``, lane-major, as an XLA
-    scan (the reference for :func:`simulate_batch_pallas`; on XLA itself it is slower than
-    ``vmap``: XLA splits the step into many large fusions that each recompute shared values).
+    scan: the kernel body of :func:`simulate_batch_pallas` run as ordinary JAX. Faster than
+    ``vmap`` for one or two joints on a CPU, far slower for four (see the module docstring).
 
     Args:
       problem: a ``Problem`` with the ``chain`` dynamics backend.

@@ -39,7 +39,8 @@ def test_lane_terms_equal_chain_terms(model, joints):
     mass = np.stack([np.stack([np.broadcast_to(mass[j][k], (16,)) for k in range(n)], -1)
                      for j in range(n)], -2)
     np.testing.assert_allclose(mass, mass_ref, rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose(np.stack([np.broadcast_to(b, (16,)) for b in bias], -1), bias_ref, rtol=1e-12, atol=1e-12)
+    bias = np.stack([np.broadcast_to(b, (16,)) for b in bias], -1)
+    np.testing.assert_allclose(bias, bias_ref, rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("tab", [GAUSS_LEGENDRE_2, GAUSS_LEGENDRE_3])

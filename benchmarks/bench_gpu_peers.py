@@ -90,8 +90,25 @@ def _accuracy(energies, refs) -> float:
 # flexjax
 
 
+def _time_batches(fn, inc_all, batches, dtype, label, log):
+    """Rows {batch, sims_per_s, median_s, times_s, compile_s, peak_bytes} of ``fn`` (a jitted
+    function of a (B, N, n) increment batch), AOT-compiled per batch, median of repeats."""
+    rows = []
+    for b in batches:
+        x = jnp.asarray(inc_all[:b], dtype)
+        t0 = time.perf_counter()
+        c = fn.lower(x).compile()
+        compile_s = time.perf_counter() - t0
+        t, ts = _median_time(c, x, repeats=3 if b <= 16384 else 2)
+        rows.append({"batch": b, "sims_per_s": b / t, "median_s": t, "times_s": ts,
+                     "compile_s": compile_s, "peak_bytes": _peak_bytes()})
+        log(f"{label} batch {b:6d}: {b / t:10.1f} sims/s ({t:.3f} s, compile "
+            f"{compile_s:.1f} s)")
+    return rows
+
+
 def flexjax_section(robot, w0, refs, settings, batches, log):
-    inc_all = peers.swarm_increments(max(batches))
+    inc_all = peers.swarm_increments(max(max(batches), LANES))
     out = {"settings": [], "throughput": {}}
     best = None
     for dt, newton, dtype_name, integrator in settings:
@@ -122,18 +139,8 @@ def flexjax_section(robot, w0, refs, settings, batches, log):
     for label, problem in timed.items():
         dtype = problem.basis_pos.dtype
         fn = jax.jit(jax.vmap(lambda x, p=problem: fj.simulate(p, x, tip=False)))
-        rows = []
-        for b in batches:
-            x = jnp.asarray(inc_all[:b], dtype)
-            t0 = time.perf_counter()
-            c = fn.lower(x).compile()
-            compile_s = time.perf_counter() - t0
-            t, ts = _median_time(c, x, repeats=3 if b <= 16384 else 2)
-            rows.append({"batch": b, "sims_per_s": b / t, "median_s": t, "times_s": ts,
-                         "compile_s": compile_s, "peak_bytes": _peak_bytes()})
-            log(f"flexjax {label} batch {b:6d}: {b / t:10.1f} sims/s ({t:.3f} s, compile "
-                f"{compile_s:.1f} s)")
-        out["throughput"][label] = rows
+        out["throughput"][label] = _time_batches(fn, inc_all, batches, dtype,
+                                                 f"flexjax {label}", log)
     return out
 
 
@@ -170,17 +177,7 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
                              / np.abs(ref.residual_vibration_energy)))
         log(f"pallas block {block} {dtype_name}: accuracy {acc:.2e}, vs vmap {agree:.1e}, "
             f"ok {bool(np.all(m.ok))}, first call {first_s:.1f} s")
-        rows = []
-        for b in batches:
-            xb = jnp.asarray(inc_all[:b], dtype)
-            t0 = time.perf_counter()
-            c = fn.lower(xb).compile()
-            compile_s = time.perf_counter() - t0
-            t, ts = _median_time(c, xb, repeats=3 if b <= 16384 else 2)
-            rows.append({"batch": b, "sims_per_s": b / t, "median_s": t, "times_s": ts,
-                         "compile_s": compile_s, "peak_bytes": _peak_bytes()})
-            log(f"pallas block {block} batch {b:6d}: {b / t:10.1f} sims/s ({t:.3f} s, compile "
-                f"{compile_s:.1f} s)")
+        rows = _time_batches(fn, inc_all, batches, dtype, f"pallas block {block}", log)
         out["throughput"][str(block)] = {"accuracy": acc, "agreement_vs_vmap": agree,
                                          "first_call_s": first_s, "rows": rows}
     # The named baseline in the same run: the vmapped scan at the largest batch.

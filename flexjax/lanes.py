@@ -31,7 +31,6 @@ import numpy as np
 
 from flexjax import rollout
 from flexjax.dynamics import ChainModel, _ancestor_mask, _joint_body
-from flexjax.energy import elastic_energy, vibration_energy
 from flexjax.integrate import _extrapolation_matrix, tableau_for_stages
 
 # --------------------------------------------------------------------------- lane-scalar algebra
@@ -47,10 +46,6 @@ def add(a, b):
     if _const(b) and b == 0.0:
         return a
     return a + b
-
-
-def neg(a):
-    return -a
 
 
 def sub(a, b):
@@ -128,37 +123,18 @@ ZERO3 = (0.0, 0.0, 0.0)
 EYE3 = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
 
-def _leaf(x):
-    """A model array as nested Python floats when concrete (folded), else kept as a traced array
-    and indexed per entry."""
-    if isinstance(x, jax.core.Tracer):
-        return _TracedLeaf(x)
-    return np.asarray(x, dtype=np.float64)
+def _entries(x, shape):
+    """An array as nested tuples of lane scalars of ``shape``: Python floats when the array is
+    concrete (so they fold), 0-d traced scalars when it is traced (e.g. batched over problems)."""
+    if not isinstance(x, jax.core.Tracer):
+        x = np.asarray(x, dtype=np.float64)
 
+    def at(idx):
+        if len(idx) == len(shape):
+            return x[idx] if isinstance(x, jax.core.Tracer) else float(x[idx])
+        return tuple(at(idx + (i,)) for i in range(shape[len(idx)]))
 
-class _TracedLeaf:
-    """Indexing gives 0-d traced scalars (a model batched over problems, e.g. robust variants)."""
-
-    def __init__(self, x):
-        self.x = x
-
-    def __getitem__(self, idx):
-        return self.x[idx]
-
-
-def _scalar(x):
-    return float(x) if isinstance(x, (np.floating, float)) else x
-
-
-def _vec(leaf, i):
-    return tuple(_scalar(leaf[i][k]) if not isinstance(leaf, _TracedLeaf) else leaf[i, k]
-                 for k in range(3))
-
-
-def _mat(leaf, i):
-    if isinstance(leaf, _TracedLeaf):
-        return tuple(tuple(leaf[i, r, c] for c in range(3)) for r in range(3))
-    return tuple(tuple(float(leaf[i][r][c]) for c in range(3)) for r in range(3))
+    return at(())
 
 
 def _axis_angle(axis, c, s):
@@ -185,21 +161,17 @@ class LaneChain:
         self.cm = cm
         self.nb = len(cm.parent)
         self.n = cm.n_joints
-        leaves = {f: _leaf(getattr(cm, f)) for f in (
-            "body_pos", "body_rot", "com", "inertia", "mass", "axis", "anchor", "armature",
-            "gravity", "tip_pos")}
-        self.body_pos = [_vec(leaves["body_pos"], b) for b in range(self.nb)]
-        self.body_rot = [_mat(leaves["body_rot"], b) for b in range(self.nb)]
-        self.com = [_vec(leaves["com"], b) for b in range(self.nb)]
-        self.inertia = [_mat(leaves["inertia"], b) for b in range(self.nb)]
-        self.axis = [_vec(leaves["axis"], b) for b in range(self.nb)]
-        self.anchor = [_vec(leaves["anchor"], b) for b in range(self.nb)]
-        self.mass = [_scalar(leaves["mass"][b]) for b in range(self.nb)]
-        self.armature = [_scalar(leaves["armature"][j]) for j in range(self.n)]
-        g = leaves["gravity"]
-        self.gravity = tuple(_scalar(g[k]) for k in range(3))
-        tp = leaves["tip_pos"]
-        self.tip_pos = tuple(_scalar(tp[k]) for k in range(3))
+        nb, n = self.nb, self.n
+        self.body_pos = _entries(cm.body_pos, (nb, 3))
+        self.body_rot = _entries(cm.body_rot, (nb, 3, 3))
+        self.com = _entries(cm.com, (nb, 3))
+        self.inertia = _entries(cm.inertia, (nb, 3, 3))
+        self.axis = _entries(cm.axis, (nb, 3))
+        self.anchor = _entries(cm.anchor, (nb, 3))
+        self.mass = _entries(cm.mass, (nb,))
+        self.armature = _entries(cm.armature, (n,))
+        self.gravity = _entries(cm.gravity, (3,))
+        self.tip_pos = _entries(cm.tip_pos, (3,))
         self.mask = _ancestor_mask(cm)
         self.joint_body = _joint_body(cm)
 
@@ -259,7 +231,7 @@ class LaneChain:
         for b in range(nb):
             p = cm.parent[b]
             if p < 0:
-                w_p, al_p, a_p, x_p = ZERO3, ZERO3, tuple(neg(g) for g in self.gravity), ZERO3
+                w_p, al_p, a_p, x_p = ZERO3, ZERO3, tuple(-g for g in self.gravity), ZERO3
             else:
                 w_p, al_p, a_p, x_p = omega[p], alpha[p], acc[p], pos[p]
             r_o = vsub(anw[b], x_p)
@@ -323,12 +295,6 @@ def lu_solve(factors, rhs):
 
 
 # --------------------------------------------------------------------------- the step
-
-
-def _per_joint(x, n):
-    """An (n,) model array as n lane scalars (floats when concrete)."""
-    leaf = _leaf(x)
-    return [_scalar(leaf[j]) for j in range(n)]
 
 
 def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state, drive, iterations):
@@ -462,24 +428,9 @@ def _tip_star(st: _Setup, wl, static):
 
 
 def _metrics(problem, w, d_t, v_t, torque_max, tip_max, newton_residual):
-    """Metrics from the lanes' state at T (B, n) and the running maxima (B,)."""
-    k = problem.stiffness
-    depth = d_t.ndim - 1
-    v_d = _over_batch(lambda d: elastic_energy(k, d), depth)(d_t)
-    e_vib = _over_batch(lambda tg, d, v: vibration_energy(
-        problem.dynamics, k, tg, d, v, problem.target_deflection), depth)(w[..., -1, :], d_t, v_t)
-    values = (v_d, e_vib, torque_max, tip_max, newton_residual)
-    finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]), axis=0)
-    ok = finite & (newton_residual <= rollout.newton_tolerance(problem))
-    return rollout.Metrics(v_d, e_vib, torque_max, tip_max, newton_residual, ok)
-
-
-def _over_batch(fn, depth: int):
-    """``fn`` of one lane, vmapped over ``depth`` leading batch axes (once per lane, after the
-    scan: its cost does not matter)."""
-    for _ in range(depth):
-        fn = jax.vmap(fn)
-    return fn
+    """``rollout.metrics_at_arrival`` of each lane: states at T (B, n), running maxima (B,)."""
+    return jax.vmap(lambda *a: rollout.metrics_at_arrival(problem, *a))(
+        w[:, -1, :], d_t, v_t, torque_max, tip_max, newton_residual)
 
 
 def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = True):
@@ -497,12 +448,15 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
     """
     st = _Setup(problem, tip)
     dtype = problem.stiffness.dtype
-    w = rollout.waypoints(problem, jnp.asarray(increments, dtype))  # (B, P, n)
-    batch = w.shape[:-2]
+    increments = jnp.asarray(increments, dtype)
+    if increments.ndim != 3:
+        raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
+    w = rollout.waypoints(problem, increments)  # (B, P, n)
+    batch = w.shape[:1]
     n = st.n
-    wl = [[w[..., r, j] for j in range(n)] for r in range(st.P)]
-    k = _per_joint(problem.stiffness, n)
-    damping = _per_joint(problem.damping, n)
+    wl = [[w[:, r, j] for j in range(n)] for r in range(st.P)]
+    k = list(_entries(problem.stiffness, (n,)))
+    damping = list(_entries(problem.damping, (n,)))
     static = [problem.target_deflection[j] for j in range(n)]
     start = [problem.start_deflection[j] for j in range(n)]
 
@@ -535,6 +489,11 @@ def _pow2(x: int) -> int:
     return 1 << max(0, int(x - 1).bit_length())
 
 
+def _pad_to_pow2(x):
+    """Zero-padded along its first axis to a power-of-two length (Triton's block sizes)."""
+    return jnp.pad(x, ((0, _pow2(x.shape[0]) - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
+
+
 def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
                           block: int = 32, num_warps: int | None = None,
                           interpret: bool | None = None):
@@ -546,10 +505,10 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
 
     Args:
       problem: a ``Problem`` with the ``chain`` backend whose model arrays are concrete (the
-        model's zero and unit entries are folded into the kernel). K, D and the static
-        deflections are kernel inputs, so the problem may otherwise be traced.
+        model's zero and unit entries are folded into the kernel); K, D and the static
+        deflections enter as kernel inputs.
       increments: (B, N, n) waypoint increments [rad]; B is padded to a multiple of ``block``
-        with copies of the first lane.
+        with copies of the last lane.
       block: lanes per program (a power of two).
       num_warps: Triton warps per program (default block // 32, one lane per thread).
 
@@ -574,19 +533,14 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     w = rollout.waypoints(problem, increments)  # (B, P, n)
     batch = w.shape[0]
     padded = -(-batch // block) * block
-    if padded != batch:
-        w_in = jnp.concatenate([w, jnp.broadcast_to(w[:1], (padded - batch,) + w.shape[1:])])
-    else:
-        w_in = w
-    rows_w = _pow2(P * n)
-    lanes_in = jnp.zeros((rows_w, padded), dtype).at[: P * n].set(
-        w_in.reshape(padded, P * n).T)
+    w_in = jnp.pad(w, ((0, padded - batch), (0, 0), (0, 0)), mode="edge")  # copies of a lane
+    lanes_in = _pad_to_pow2(w_in.reshape(padded, P * n).T)  # (rows, padded)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
-    basis = basis.reshape(-1)  # index ((step·3 + which)·s + i)·P + r
-    basis = jnp.zeros((_pow2(basis.size),), dtype).at[: basis.size].set(basis)
-    params = jnp.concatenate([problem.stiffness, problem.damping, problem.target_deflection,
-                              problem.start_deflection]).astype(dtype)
-    params = jnp.zeros((_pow2(params.size),), dtype).at[: params.size].set(params)
+    basis = _pad_to_pow2(basis.reshape(-1))  # index ((step·3 + which)·s + i)·P + r
+    params = _pad_to_pow2(jnp.concatenate([problem.stiffness, problem.damping,
+                                           problem.target_deflection,
+                                           problem.start_deflection]).astype(dtype))
+    rows_w = lanes_in.shape[0]
     rows_out = _pow2(2 * n + 3)
 
     def kernel(w_ref, basis_ref, params_ref, out_ref):

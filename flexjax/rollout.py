@@ -276,6 +276,20 @@ def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool, remat: bool =
     return jax.lax.scan(body, (state0, state0, zero, zero, zero), rows)
 
 
+def metrics_at_arrival(problem: Problem, target, deflection, deflection_rate, torque_max,
+                       tip_max, newton_residual) -> Metrics:
+    """``Metrics`` of one simulation from its state at T (δ, δ̇ (n,)) and the running maxima
+    over the steps; ``ok`` is every value finite and the Newton residual within tolerance."""
+    k = problem.stiffness
+    v_d = elastic_energy(k, deflection)
+    e_vib = vibration_energy(problem.dynamics, k, target, deflection, deflection_rate,
+                             problem.target_deflection)
+    values = (v_d, e_vib, torque_max, tip_max, newton_residual)
+    finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]))
+    ok = finite & (newton_residual <= newton_tolerance(problem))
+    return Metrics(v_d, e_vib, torque_max, tip_max, newton_residual, ok)
+
+
 def simulate(problem: Problem, increments: jax.Array, record: bool = False, tip: bool = True,
              remat: bool = False):
     """Simulates the trajectory with waypoint increments (N, n) [rad] from rest at the start.
@@ -295,13 +309,7 @@ def simulate(problem: Problem, increments: jax.Array, record: bool = False, tip:
         problem, w, record, tip, remat
     )
     d_T, v_T = state_T.deflection, state_T.deflection_rate
-    k = problem.stiffness
-    v_d = elastic_energy(k, d_T)
-    e_vib = vibration_energy(problem.dynamics, k, target, d_T, v_T, problem.target_deflection)
-    values = (v_d, e_vib, torque_max, tip_max, newton_residual)
-    finite = jnp.all(jnp.stack([jnp.isfinite(x) for x in values]))
-    ok = finite & (newton_residual <= newton_tolerance(problem))
-    metrics = Metrics(v_d, e_vib, torque_max, tip_max, newton_residual, ok)
+    metrics = metrics_at_arrival(problem, target, d_T, v_T, torque_max, tip_max, newton_residual)
     if not record:
         return metrics
     h = problem.step

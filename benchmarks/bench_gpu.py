@@ -120,15 +120,14 @@ def main():
     if not args.skip_throughput:
         out["throughput_paper_a"] = throughput(dtype, batches, sink=sink)
     if not args.skip_pso:
-        kern = {}
         out["expA_paper_scale"] = experiment_a("paper_a", iterations=args.expa_iterations,
-                                               extra={"simulation.newton_iterations": 1, **kern})
+                                               extra={"simulation.newton_iterations": 1})
         print("exp A paper scale:", out["expA_paper_scale"], flush=True)
         save()
         for dt in [float(x) for x in args.expa_dts.split(",") if x]:
             r = experiment_a("paper_a", iterations=args.expa_iterations, extra={
                 "simulation.newton_iterations": 1, "simulation.dt": dt,
-                "simulation.integrator": "gl3", **kern})
+                "simulation.integrator": "gl3"})
             r["dt"] = dt
             out.setdefault("expA_paper_scale_dt", []).append(r)
             print(f"exp A paper scale, gl3 dt {dt}:", r, flush=True)
@@ -136,7 +135,7 @@ def main():
         flat = []
         for s in [int(x) for x in args.swarms.split(",")]:
             r = experiment_a("fast_a", iterations=10, swarm=s,
-                             extra={"simulation.newton_iterations": 1, **kern})
+                             extra={"simulation.newton_iterations": 1})
             flat.append({"swarm": s, "s_per_iteration": r["run_s"] / 10})
             print("swarm", s, flat[-1], flush=True)
             out["per_iteration_vs_swarm_fast_a"] = flat

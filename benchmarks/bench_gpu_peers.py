@@ -82,6 +82,11 @@ def _reference():
     return robot, w0, refs
 
 
+def _swarm(batches):
+    """Increments for the largest batch, and at least the accuracy lanes 0 .. LANES-1."""
+    return peers.swarm_increments(max(max(batches), LANES))
+
+
 def _accuracy(energies, refs) -> float:
     return max(peers.relative_error(e, r) for e, r in zip(energies, refs))
 
@@ -108,7 +113,7 @@ def _time_batches(fn, inc_all, batches, dtype, label, log):
 
 
 def flexjax_section(robot, w0, refs, settings, batches, log):
-    inc_all = peers.swarm_increments(max(max(batches), LANES))
+    inc_all = _swarm(batches)
     out = {"settings": [], "throughput": {}}
     best = None
     for dt, newton, dtype_name, integrator in settings:
@@ -154,7 +159,7 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=dt, settle=0.0,
                               newton_iterations=newton, dtype=dtype, integrator=integrator)
-    inc_all = peers.swarm_increments(max(max(batches), LANES))
+    inc_all = _swarm(batches)
     out = {"setting": list(setting), "throughput": {}}
     x = jnp.asarray(inc_all[:LANES], dtype)
     ref = jax.device_get(jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))(x))
@@ -234,7 +239,7 @@ class MjxPeer:
 
 
 def mjx_section(robot, w0, refs, steps_ms, batches, log):
-    inc_all = peers.swarm_increments(max(batches))
+    inc_all = _swarm(batches)
     ws = np.stack([peers.with_increments(w0, i) for i in inc_all])
     out = {"steps": [], "throughput": []}
     best = None
@@ -270,7 +275,7 @@ def mjx_section(robot, w0, refs, steps_ms, batches, log):
 
 
 def diffrax_section(robot, w0, refs, batches, rtol, log, repeats=2):
-    inc_all = peers.swarm_increments(max(batches))
+    inc_all = _swarm(batches)
     ws = np.stack([peers.with_increments(w0, i) for i in inc_all])
     peer = peers.DiffraxPeer(robot, peers.PAPER_DURATION, rtol=rtol, atol=rtol * 1e-4)
     out = {"rtol": rtol, "throughput": []}

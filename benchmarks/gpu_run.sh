@@ -17,8 +17,6 @@ for stage in "$@"; do
   paper_a)
     timeout 360 python3 -m flexjax.cli optimize paper_a --seeds 0-7 --out /tmp/runs/paper_a --quiet --no-figures 2>&1 | log experiments.log
     tar -czf $OUT/runs_paper_a.tar.gz -C /tmp runs ;;
-  expA_pallas)
-    timeout ${EXPA_TIMEOUT:-300} python3 benchmarks/bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125 --swarms ${SWARMS:-1,64,1024,4096} --json $OUT/bench_gpu_pso_pallas.json 2>&1 | log bench_gpu.log ;;
   expA_scale)
     timeout 200 python3 benchmarks/bench_gpu.py --batches 64 --swarms 1,64,1024,4096 --json $OUT/bench_gpu_pso.json 2>&1 | log bench_gpu.log ;;
   esac

@@ -28,12 +28,169 @@ from bench_gpu_peers import _best  # noqa: E402
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+#: What the JSON cannot say about a call: how the device tool treated it (folder name → text).
+CALL_NOTES = {
+    "gpu_h100_s4": "The only call of this session that got a machine (of 13 calls, 4 found no "
+                   "machine to start, 7 were refused without a try after those, 1 lost its "
+                   "machine mid-call).",
+}
+
+
 def _load(folder, name):
     path = os.path.join(folder, name)
     if not os.path.exists(path):
         return None
     with open(path) as f:
         return json.load(f)
+
+
+def _stage_seconds(lines_txt):
+    """Wall seconds of each ``== stage HH:MM:SS`` block of gpu.txt."""
+    import datetime
+
+    marks = []
+    for line in lines_txt:
+        if line.startswith("== "):
+            name, clock = line[3:].rsplit(" ", 1)
+            marks.append((name, datetime.datetime.strptime(clock, "%H:%M:%S")))
+    return {a[0]: (b[1] - a[1]).total_seconds() for a, b in zip(marks, marks[1:])}
+
+
+def _kernel_part(run, folder, lines_txt, device, date):
+    """(text, records, best row or None) of the Pallas throughput stage; a stage that left no
+    JSON (killed at its limit while compiling) is reported as such."""
+    if run is None:
+        kernel_s = _stage_seconds(lines_txt).get("pallas throughput")
+        log = os.path.join(folder, "gpu_pallas.log")
+        slow = os.path.exists(log) and "Very slow compile" in open(log).read()
+        text = (
+            f"**Pallas kernel: no result.** The stage (`bench_gpu_peers.py --skip flexjax,mjx,"
+            f"diffrax --pallas-blocks 32`, lbr4, gl3 12.5 ms, float64) was killed at its "
+            f"{kernel_s:.0f}-s limit before its first call returned"
+            + (" (XLA's slow-compile alarm fired for module `jit__lambda`, the kernel's; the "
+               "8-lane vmapped reference before it compiles in about 5 s)" if slow else "")
+            + ": compiling the kernel through Triton takes more than 2 minutes (its loop body "
+            "is about 6,500 scalar operations per lane, unrolled), so it misses the 10-s compile "
+            "target by itself and `flexjax optimize` does not use it. Experiment A below ran the "
+            "vmapped scan (the CP-PSO program jits the problem as an argument, which the kernel "
+            "cannot fold).")
+        return text, [], None
+    sec = run["pallas"]["float64"]
+    dt, newton, dtype, integrator = sec["setting"]
+    setting = f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype}, 20 s, settle 0"
+    blocks = {b: v for b, v in sec["throughput"].items() if "rows" in v}
+    lines = []
+    for b, v in blocks.items():
+        lines.append(f"Block {b} lanes per program: accuracy {v['accuracy']:.1e} (worst of lanes "
+                     f"0-7), agreement with the vmapped scan {v['agreement_vs_vmap']:.1e}, first "
+                     f"call (compile + run at 8 lanes) {v['first_call_s']:.1f} s.\n\n"
+                     + common.md_table(["batch", "sims/s", "s per batch", "compile [s]"], [
+                         [r["batch"], f"{r['sims_per_s']:.1f}", f"{r['median_s']:.3f}",
+                          f"{r['compile_s']:.1f}"] for r in v["rows"]]))
+    lines += [f"Block {b}: did not compile: `{v['error'][:300]}`"
+              for b, v in sec["throughput"].items() if "error" in v]
+    if not blocks:
+        return "\n\n".join(lines), [], None
+    best_block, best = max(((b, _best(v["rows"])) for b, v in blocks.items()),
+                           key=lambda bv: bv[1]["sims_per_s"])
+    best = {**best, "block": best_block, "accuracy": blocks[best_block]["accuracy"],
+            "setting": setting}
+    base = sec["vmap_baseline"]
+    records = [
+        common.record("gpu_sims_per_s_lbr4", best["sims_per_s"], "sims/s",
+                      "target 1e5 (issue 5)", 1e5, best["sims_per_s"] / 1e5,
+                      accuracy=best["accuracy"], date=date, device=device, batch=best["batch"],
+                      setting=setting, kernel=f"pallas, {best_block} lanes per program"),
+        common.record("gpu_pallas_speedup_vs_vmap", best["sims_per_s"], "sims/s",
+                      f"flexjax vmapped scan, same setting, batch {base['batch']}, same process",
+                      base["sims_per_s"], best["sims_per_s"] / base["sims_per_s"],
+                      accuracy=best["accuracy"], date=date, device=device, setting=setting),
+    ]
+    lines.append(
+        f"Baseline in the same process: the vmapped scan at batch {base['batch']:,}, "
+        f"{base['sims_per_s']:.0f} sims/s (compile {base['compile_s']:.1f} s). **Pallas kernel: "
+        f"{best['sims_per_s']:.0f} sims/s at {best['batch']:,} ({best_block} lanes per program), "
+        f"{best['sims_per_s'] / base['sims_per_s']:.1f}× the scan; target 10⁵ sims/s "
+        f"{'met' if best['sims_per_s'] >= 1e5 else 'missed'}.**")
+    return "\n\n".join(lines), records, best
+
+
+def _expa_part(pso, device, date):
+    """(text parts, records) of experiment A at paper scale and the per-iteration times."""
+    if not pso or "expA_paper_scale" not in pso:
+        return [], []
+    ship = pso["expA_paper_scale"]
+    fast = (pso.get("expA_paper_scale_dt") or [None])[-1]
+    rows = []
+    for label, r in (("paper_a as shipped (gl3 6 ms)", ship),
+                     (None if fast is None else
+                      f"paper_a at gl3 {fast['dt'] * 1e3:g} ms (fastest accurate step)", fast)):
+        if r is None:
+            continue
+        how = "measured" if r["iterations"] == 200 else f"from {r['iterations']} iterations"
+        rows.append([label, r["iterations"], f"{r['run_s']:.1f}",
+                     f"{r['run_s'] * 200 / r['iterations']:.1f} ({how})",
+                     f"{r['compile_s']:.1f}"])
+    best = fast or ship
+    wall = best["run_s"] * 200 / best["iterations"]
+    ship_wall = ship["run_s"] * 200 / ship["iterations"]
+    records = [
+        common.record("expA_gpu_wall_s", wall, "s", "target 1 s (issue 5)", 1.0, wall,
+                      date=date, device=device, compile_s=best["compile_s"],
+                      setting=rows[-1][0], kernel="vmapped scan",
+                      note=f"{best['iterations']} iterations x {best['swarm']} particles, "
+                           "run time after compilation"),
+        common.record("expA_gpu_wall_s_paper_a_shipped", ship_wall, "s", "target 1 s (issue 5)",
+                      1.0, ship_wall, date=date, device=device, compile_s=ship["compile_s"],
+                      kernel="vmapped scan"),
+        common.record("gpu_pso_compile_s", best["compile_s"], "s", "target 10 s", 10.0,
+                      best["compile_s"] / 10.0, date=date, device=device,
+                      note="the whole CP-PSO program, " + rows[-1][0]),
+    ]
+    parts = ["### Experiment A at paper scale (200 iterations × 64 particles, "
+             "`bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125`)"
+             "\n\n" + common.md_table(
+                 ["run", "iterations run", "run [s]", "200 iterations [s]", "compile [s]"],
+                 rows)]
+    flat = pso.get("per_iteration_vs_swarm_fast_a")
+    if flat:
+        ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
+        last = flat[-1]["swarm"]
+        records.append(common.record(
+            f"gpu_per_iteration_flatness_to_{last}", ratio, "x", "target 2x (to 4,096)", 2.0,
+            ratio / 2.0, date=date, device=device, rows=flat,
+            note="fast_a, s per iteration at the largest swarm measured over swarm 1"
+                 + ("" if last >= 4096 else "; the 4,096 point was cut by the stage's time "
+                                            "limit")))
+        parts.append("Per-iteration time (`fast_a`, 10 iterations each):\n\n" +
+                     common.md_table(["swarm", "s / iteration"],
+                                     [[r["swarm"], f"{r['s_per_iteration']:.4f}"]
+                                      for r in flat]) +
+                     f"\n\n{last:,} particles take {ratio:.2f}× the time of one (target: "
+                     "within 2× up to 4,096" + ("" if last >= 4096 else
+                                               "; 4,096 not reached in this call") + ").")
+    return parts, records
+
+
+def _mjx_part(mjx_run, best, device, date):
+    """(text, records) of MJX in the same call, with the ratio when the kernel ran."""
+    if not (mjx_run and mjx_run.get("mjx", {}).get("throughput")):
+        return None, []
+    mjx = mjx_run["mjx"]
+    mb = _best(mjx["throughput"])
+    acc = {x["timestep_ms"]: x["accuracy"] for x in mjx["steps"]}.get(mjx["timestep_ms"])
+    text = (f"MJX (`mjx.step` RK4 {mjx['timestep_ms']:g} ms, float64, accuracy {acc:.1e}): "
+            f"{mb['sims_per_s']:.0f} sims/s at batch {mb['batch']:,} (compile "
+            f"{mb['compile_s']:.1f} s)")
+    if best is None:
+        return text + ", as in session 3 on the same kind of card (632).", []
+    ratio = best["sims_per_s"] / mb["sims_per_s"]
+    record = common.record(
+        "gpu_speedup_vs_mjx", best["sims_per_s"], "sims/s",
+        f"MJX RK4 {mjx['timestep_ms']:g} ms float64 vmapped, batch {mb['batch']}",
+        mb["sims_per_s"], ratio, accuracy=best["accuracy"], date=date, device=device,
+        peer_accuracy=acc, setting=best["setting"], kernel="pallas")
+    return text + f". **Pallas kernel / MJX: {ratio:.0f}×** (target 10×).", [record]
 
 
 def main(argv=None) -> int:
@@ -50,216 +207,16 @@ def main(argv=None) -> int:
     device = f"gpu: {card} (jax {meta['jax']})"
     date = meta["date"]
     rel = os.path.relpath(args.dir, os.path.join(HERE, os.pardir))
-    if run is None:
-        return _without_kernel(args.dir, rel, card, device, date, lines_txt, pso, mjx_run)
-    sec = run["pallas"]["float64"]
-    dt, newton, dtype, integrator = sec["setting"]
-    setting = f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype}, 20 s, settle 0"
-    blocks = {b: v for b, v in sec["throughput"].items() if "rows" in v}
-    failed = {b: v["error"] for b, v in sec["throughput"].items() if "error" in v}
-    best_block, best = None, None
-    for b, v in blocks.items():
-        row = _best(v["rows"])
-        if best is None or row["sims_per_s"] > best["sims_per_s"]:
-            best_block, best = b, row
-    base = sec["vmap_baseline"]
-    acc = blocks[best_block]["accuracy"]
-    records = [
-        common.record("gpu_sims_per_s_lbr4", best["sims_per_s"], "sims/s",
-                      "target 1e5 (issue 5)", 1e5, best["sims_per_s"] / 1e5, accuracy=acc,
-                      date=date, device=device, batch=best["batch"], setting=setting,
-                      kernel=f"pallas, {best_block} lanes per program"),
-        common.record("gpu_pallas_speedup_vs_vmap", best["sims_per_s"], "sims/s",
-                      f"flexjax vmapped scan, same setting, batch {base['batch']}, same process",
-                      base["sims_per_s"], best["sims_per_s"] / base["sims_per_s"], accuracy=acc,
-                      date=date, device=device, setting=setting),
-    ]
-    lines = []
-    for b, v in blocks.items():
-        lines.append(f"Block {b} lanes per program: accuracy {v['accuracy']:.1e} (worst of lanes "
-                     f"0-7), agreement with the vmapped scan {v['agreement_vs_vmap']:.1e}, first "
-                     f"call (compile + run at 8 lanes) {v['first_call_s']:.1f} s.\n\n"
-                     + common.md_table(["batch", "sims/s", "s per batch", "compile [s]"], [
-                         [r["batch"], f"{r['sims_per_s']:.1f}", f"{r['median_s']:.3f}",
-                          f"{r['compile_s']:.1f}"] for r in v["rows"]]))
-    for b, e in failed.items():
-        lines.append(f"Block {b}: did not compile: `{e[:300]}`")
-    mjx_text = "MJX: not measured in this call."
-    if mjx_run and mjx_run.get("mjx", {}).get("throughput"):
-        mjx = mjx_run["mjx"]
-        mb = _best(mjx["throughput"])
-        macc = {s["timestep_ms"]: s["accuracy"] for s in mjx["steps"]}
-        records.append(common.record(
-            "gpu_speedup_vs_mjx", best["sims_per_s"], "sims/s",
-            f"MJX RK4 {mjx['timestep_ms']:g} ms float64 vmapped, batch {mb['batch']}",
-            mb["sims_per_s"], best["sims_per_s"] / mb["sims_per_s"], accuracy=acc, date=date,
-            device=device, peer_accuracy=macc.get(mjx["timestep_ms"]), setting=setting,
-            kernel="pallas"))
-        mjx_text = (f"MJX (`mjx.step` RK4 {mjx['timestep_ms']:g} ms, float64, accuracy "
-                    f"{macc.get(mjx['timestep_ms']):.1e}), same call: {mb['sims_per_s']:.0f} "
-                    f"sims/s at {mb['batch']:,}. **Pallas kernel / MJX: "
-                    f"{best['sims_per_s'] / mb['sims_per_s']:.0f}×** (target 10×).")
-    pso_text = "Experiment A: not measured in this call."
-    if pso and "expA_paper_scale" in pso:
-        ship = pso["expA_paper_scale"]
-        runs = [("paper_a as shipped (gl3 6 ms)", ship)] + [
-            (f"paper_a at gl3 {r['dt'] * 1e3:g} ms (the fastest accurate step)", r)
-            for r in pso.get("expA_paper_scale_dt", [])]
-        rows = []
-        for label, r in runs:
-            wall = r["run_s"] * 200 / r["iterations"]
-            how = "measured" if r["iterations"] == 200 else f"from {r['iterations']} iterations"
-            rows.append([label, r["iterations"], f"{r['run_s']:.2f}", f"{wall:.2f} ({how})",
-                         f"{r['compile_s']:.1f}"])
-        fastest = runs[-1][1]
-        wall = fastest["run_s"] * 200 / fastest["iterations"]
-        records.append(common.record(
-            "expA_gpu_wall_s", wall, "s", "target 1 s (issue 5)", 1.0, wall, date=date,
-            device=device, compile_s=fastest["compile_s"], setting=runs[-1][0],
-            kernel="pallas (simulation.kernel = auto)",
-            note=f"{fastest['iterations']} iterations x {fastest['swarm']} particles"))
-        records.append(common.record(
-            "expA_gpu_wall_s_paper_a_shipped", ship["run_s"] * 200 / ship["iterations"], "s",
-            "target 1 s (issue 5)", 1.0, ship["run_s"] * 200 / ship["iterations"], date=date,
-            device=device, compile_s=ship["compile_s"], kernel="pallas"))
-        records.append(common.record(
-            "gpu_pso_compile_s", fastest["compile_s"], "s", "target 10 s", 10.0,
-            fastest["compile_s"] / 10.0, date=date, device=device,
-            note="the whole CP-PSO program (fitness through the Pallas kernel), first run"))
-        pso_text = common.md_table(
-            ["run (200 iterations × 64 particles)", "iterations run", "run [s]",
-             "200 iterations [s]", "compile [s]"], rows)
-        flat = pso.get("per_iteration_vs_swarm_fast_a")
-        if flat:
-            ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
-            records.append(common.record(
-                "gpu_per_iteration_flatness", ratio, "x", "target 2x", 2.0, ratio / 2.0,
-                date=date, device=device, rows=flat, kernel="pallas",
-                note="fast_a, s per iteration at the largest swarm over swarm 1"))
-            pso_text += "\n\nPer-iteration time (`fast_a`, 10 iterations each):\n\n" + \
-                common.md_table(["swarm", "s / iteration"],
-                                [[r["swarm"], f"{r['s_per_iteration']:.4f}"] for r in flat]) + \
-                (f"\n\n{flat[-1]['swarm']:,} particles take {ratio:.2f}× the time of one "
-                 f"(target within 2×: {'met' if ratio <= 2 else 'missed'}).")
-    common.update_results_json(records)
-    text = f"""## GPU: the lane-major Pallas kernel (`gpu_pallas_run.sh`)
 
-{card}, jax {run['jax']}, {date}; raw JSON and logs in `{rel}/` (made by
-`python benchmarks/record_gpu_pallas.py --dir {rel}`). Experiment A's 20-s simulation at the
-fastest setting meeting the accuracy target ({setting}); accuracy = worst relative error of V_d
-and E_vib over lanes 0-7 against SciPy Radau rtol 1e-11, target 0.5%.
-
-""" + "\n\n".join(lines) + f"""
-
-Baseline in the same process: the vmapped scan at batch {base['batch']:,}, {base['sims_per_s']:.0f}
-sims/s (compile {base['compile_s']:.1f} s). **Pallas kernel: {best['sims_per_s']:.0f} sims/s at
-{best['batch']:,} ({best_block} lanes per program), {best['sims_per_s'] / base['sims_per_s']:.1f}×
-the scan; target 10⁵ sims/s {'met' if best['sims_per_s'] >= 1e5 else 'missed'}.**
-
-{mjx_text}
-
-### Experiment A at paper scale with `simulation.kernel = "auto"` (the Pallas kernel)
-
-{pso_text}
-"""
-    common.update_results_md("gpu_pallas", text)
-    print(text)
-    return 0
-
-
-def _stage_seconds(lines_txt):
-    """Wall seconds of each ``== stage HH:MM:SS`` block of gpu.txt."""
-    import datetime
-
-    marks = []
-    for line in lines_txt:
-        if line.startswith("== "):
-            name, clock = line[3:].rsplit(" ", 1)
-            marks.append((name, datetime.datetime.strptime(clock, "%H:%M:%S")))
-    return {a[0]: (b[1] - a[1]).total_seconds() for a, b in zip(marks, marks[1:])}
-
-
-def _without_kernel(folder, rel, card, device, date, lines_txt, pso, mjx_run) -> int:
-    """A call whose Pallas stage produced no result (killed at its timeout while compiling):
-    that fact, and the stages that did run (experiment A and MJX, with the vmapped scan)."""
-    stages = _stage_seconds(lines_txt)
-    kernel_s = stages.get("pallas throughput")
-    records, parts = [], []
-    log = os.path.join(folder, "gpu_pallas.log")
-    slow = os.path.exists(log) and "Very slow compile" in open(log).read()
-    parts.append(
-        f"**Pallas kernel: no result.** The stage (`bench_gpu_peers.py --skip flexjax,mjx,diffrax"
-        f" --pallas-blocks 32`, lbr4, gl3 12.5 ms, float64) was killed at its {kernel_s:.0f}-s "
-        "limit before its first call returned"
-        + (" (XLA's slow-compile alarm fired for module `jit__lambda`, the kernel's; the 8-lane "
-           "vmapped reference before it compiles in about 5 s)" if slow else "")
-        + ": compiling the kernel through Triton takes more than 2 minutes (its loop body is "
-        "about 6,500 scalar operations per lane, unrolled), so it misses the 10-s compile "
-        "target by itself and `flexjax optimize` does not use it. Experiment A below ran the "
-        "vmapped scan (the CP-PSO program jits the problem as an argument, which the kernel "
-        "cannot fold).")
-    if pso and "expA_paper_scale" in pso:
-        ship = pso["expA_paper_scale"]
-        fast = (pso.get("expA_paper_scale_dt") or [None])[-1]
-        rows = []
-        for label, r in (("paper_a as shipped (gl3 6 ms)", ship),
-                         (None if fast is None else
-                          f"paper_a at gl3 {fast['dt'] * 1e3:g} ms (fastest accurate step)", fast)):
-            if r is None:
-                continue
-            how = "measured" if r["iterations"] == 200 else f"from {r['iterations']} iterations"
-            rows.append([label, r["iterations"], f"{r['run_s']:.1f}",
-                         f"{r['run_s'] * 200 / r['iterations']:.1f} ({how})",
-                         f"{r['compile_s']:.1f}"])
-        best = fast or ship
-        wall = best["run_s"] * 200 / best["iterations"]
-        records += [
-            common.record("expA_gpu_wall_s", wall, "s", "target 1 s (issue 5)", 1.0, wall,
-                          date=date, device=device, compile_s=best["compile_s"],
-                          setting=rows[-1][0], kernel="vmapped scan",
-                          note=f"{best['iterations']} iterations x {best['swarm']} particles, "
-                               "run time after compilation"),
-            common.record("expA_gpu_wall_s_paper_a_shipped", ship["run_s"] * 200 / ship[
-                "iterations"], "s", "target 1 s (issue 5)", 1.0,
-                ship["run_s"] * 200 / ship["iterations"], date=date, device=device,
-                compile_s=ship["compile_s"], kernel="vmapped scan"),
-            common.record("gpu_pso_compile_s", best["compile_s"], "s", "target 10 s", 10.0,
-                          best["compile_s"] / 10.0, date=date, device=device,
-                          note="the whole CP-PSO program, " + rows[-1][0]),
-        ]
-        parts.append("### Experiment A at paper scale (200 iterations × 64 particles, "
-                     "`bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125`)"
-                     "\n\n" + common.md_table(
-                         ["run", "iterations run", "run [s]", "200 iterations [s]",
-                          "compile [s]"], rows))
-        flat = pso.get("per_iteration_vs_swarm_fast_a")
-        if flat:
-            ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
-            records.append(common.record(
-                f"gpu_per_iteration_flatness_to_{flat[-1]['swarm']}", ratio, "x",
-                "target 2x (to 4,096)", 2.0, ratio / 2.0, date=date, device=device, rows=flat,
-                note="fast_a, s per iteration at the largest swarm measured over swarm 1; "
-                     "the 4,096 point was cut by the stage's time limit"))
-            parts.append("Per-iteration time (`fast_a`, 10 iterations each):\n\n" +
-                         common.md_table(["swarm", "s / iteration"],
-                                         [[r["swarm"], f"{r['s_per_iteration']:.4f}"]
-                                          for r in flat]) +
-                         f"\n\n{flat[-1]['swarm']:,} particles take {ratio:.2f}× the time of "
-                         "one (target: within 2× up to 4,096; 4,096 not reached in this call).")
-    if mjx_run and mjx_run.get("mjx", {}).get("throughput"):
-        mjx = mjx_run["mjx"]
-        mb = _best(mjx["throughput"])
-        macc = {x["timestep_ms"]: x["accuracy"] for x in mjx["steps"]}
-        parts.append(f"MJX (`mjx.step` RK4 {mjx['timestep_ms']:g} ms, float64, accuracy "
-                     f"{macc.get(mjx['timestep_ms']):.1e}): {mb['sims_per_s']:.0f} sims/s at "
-                     f"batch {mb['batch']:,} (compile {mb['compile_s']:.1f} s), as in session 3 "
-                     "on the same kind of card (632).")
-    common.update_results_json(records)
-    text = (f"## GPU: session 4 (`gpu_pallas_run.sh`)\n\n{card}, jax "
-            f"{(pso or mjx_run)['jax']}, {date}; raw JSON and logs in `{rel}/`, this section "
-            f"made by `python benchmarks/record_gpu_pallas.py --dir {rel}`. The only call of "
-            "this session that got a machine (of 13 calls, 4 found no machine to start, 7 were "
-            "refused without a try after those, 1 lost its machine mid-call).\n\n"
+    kernel_text, records, best = _kernel_part(run, args.dir, lines_txt, device, date)
+    expa_parts, expa_records = _expa_part(pso, device, date)
+    mjx_text, mjx_records = _mjx_part(mjx_run, best, device, date)
+    parts = [kernel_text, *expa_parts] + ([mjx_text] if mjx_text else [])
+    common.update_results_json(records + expa_records + mjx_records)
+    note = CALL_NOTES.get(os.path.basename(os.path.normpath(args.dir)), "")
+    text = (f"## GPU: session 4 (`gpu_pallas_run.sh`)\n\n{card}, jax {meta['jax']}, {date}; raw "
+            f"JSON and logs in `{rel}/`, this section made by `python "
+            f"benchmarks/record_gpu_pallas.py --dir {rel}`. {note}\n\n"
             + "\n\n".join(parts) + "\n")
     common.update_results_md("gpu_session4", text)
     print(text)

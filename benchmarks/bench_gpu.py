@@ -96,15 +96,24 @@ def main():
     p.add_argument("--batches", default="1,64,1024,4096,16384,65536")
     p.add_argument("--swarms", default="1,64,1024,4096")
     p.add_argument("--skip-throughput", action="store_true")
+    p.add_argument("--skip-shipped", action="store_true",
+                   help="skip experiment A with paper_a as shipped (only the --expa-dts runs)")
     p.add_argument("--expa-iterations", type=int, default=20,
                    help="CP-PSO iterations of the paper-scale experiment A runs")
     p.add_argument("--expa-dts", default="",
                    help="comma-separated dt overrides (gl3) for extra experiment A runs, e.g. "
                         "0.0125, the fastest setting meeting the accuracy target")
+    p.add_argument("--small-dots", default=None, choices=("dot", "elementwise", "auto"),
+                   help="flexjax._small.SMALL_DOTS for every run of this process")
     args = p.parse_args()
+    if args.small_dots:
+        from flexjax import _small
+
+        _small.SMALL_DOTS = args.small_dots
     dtype = jnp.float32 if args.dtype == "float32" else jnp.float64
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
+           "small_dots": args.small_dots,
            "date": datetime.date.today().isoformat(), "dtype": args.dtype}
     batches = [int(b) for b in args.batches.split(",") if int(b) <= args.max_batch]
 
@@ -120,10 +129,11 @@ def main():
     if not args.skip_throughput:
         out["throughput_paper_a"] = throughput(dtype, batches, sink=sink)
     if not args.skip_pso:
-        out["expA_paper_scale"] = experiment_a("paper_a", iterations=args.expa_iterations,
-                                               extra={"simulation.newton_iterations": 1})
-        print("exp A paper scale:", out["expA_paper_scale"], flush=True)
-        save()
+        if not args.skip_shipped:
+            out["expA_paper_scale"] = experiment_a("paper_a", iterations=args.expa_iterations,
+                                                   extra={"simulation.newton_iterations": 1})
+            print("exp A paper scale:", out["expA_paper_scale"], flush=True)
+            save()
         for dt in [float(x) for x in args.expa_dts.split(",") if x]:
             r = experiment_a("paper_a", iterations=args.expa_iterations, extra={
                 "simulation.newton_iterations": 1, "simulation.dt": dt,

@@ -132,30 +132,50 @@ def main(argv=None) -> int:
     p.add_argument("--integrator", default=SETTING["integrator"], choices=("gl2", "gl3"))
     p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas"))
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
+    p.add_argument("--from-json", metavar="PATH", help="plot and record a saved run, measure nothing")
     args = p.parse_args(argv)
     SETTING.update(dt=args.dt, integrator=args.integrator, kernel=args.kernel)
     dev = jax.devices()[0]
     device = common.device() if dev.platform == "cpu" else f"{dev.platform}:{dev.device_kind}"
     out = {"device": device, "versions": common.versions(), "date": common.now(),
            "load_average": common.load_average(), "setting": dict(SETTING)}
-    B = 4 if args.quick else args.batch
-    horizon = 2.0
-    batches = [1, 4] if args.quick else [b for b in (1, 8, 64, 256, 1024, 4096, 16384, 65536)
-                                          if b <= args.max_batch]
-    out["batch"] = [_point("lbr4", 10, 20.0, b) for b in batches]
-    out["waypoints"] = [_point("lbr4", n, horizon, B) for n in ((10, 30) if args.quick
-                                                               else (10, 30, 100))]
-    out["joints"] = [_point(r, 10, horizon, B) for r in ("single", "lbr4", "iiwa7dof")]
-    out["horizon"] = [_point("lbr4", 10, t, B) for t in (2.0, 20.0)]
     tag = "cpu" if dev.platform == "cpu" else dev.device_kind.split()[1].lower()
     if args.kernel != "vmap":
         tag += f"_{args.kernel}"
+    if args.from_json:  # re-plot and record a run made elsewhere (a GPU machine without matplotlib)
+        with open(args.from_json) as f:
+            out = json.load(f)
+        args.json = args.from_json
+        tag = out.get("tag", tag)
+    else:
+        out["tag"] = tag
+        B = 4 if args.quick else args.batch
+        horizon = 2.0
+        batches = [1, 4] if args.quick else [b for b in (1, 8, 64, 256, 1024, 4096, 16384, 65536)
+                                              if b <= args.max_batch]
+
+        def save():
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(out, f, indent=2)
+
+        for key, pts in (
+            ("batch", [("lbr4", 10, 20.0, b) for b in batches]),
+            ("waypoints", [("lbr4", n, horizon, B) for n in ((10, 30) if args.quick
+                                                            else (10, 30, 100))]),
+            ("joints", [(r, 10, horizon, B) for r in ("single", "lbr4", "iiwa7dof")]),
+            ("horizon", [("lbr4", 10, t, B) for t in (2.0, 20.0)]),
+        ):
+            out[key] = []
+            for pt in pts:
+                out[key].append(_point(*pt))
+                save()  # each point as it comes: a run cut short keeps what it measured
     png = args.png or os.path.join(HERE, f"scaling_{tag}.png")
-    _plot(out, png)
-    print(f"figure: {png}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
+    try:
+        _plot(out, png)
+        print(f"figure: {png}")
+    except ImportError as exc:  # matplotlib absent: the JSON is enough to plot later
+        print(f"no figure ({exc}); re-plot with --from-json")
     if args.record:
         common.update_results_md(f"bench_scaling_{tag}", _section(out, png, args.json))
     return 0

@@ -25,7 +25,10 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from flexjax import _small
 from flexjax.robot import Robot
+
+_mm = _small.matmul
 
 
 def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
@@ -199,14 +202,14 @@ def _forward_kinematics(cm: ChainModel, q: jax.Array):
     for b in range(nb):  # static, short loop: unrolled under jit
         p = cm.parent[b]
         ppos, prot = (zero, eye) if p < 0 else (pos[p], rot[p])
-        x = ppos + prot @ cm.body_pos[b]
-        r = prot @ cm.body_rot[b]
+        x = ppos + _mm(prot, cm.body_pos[b])
+        r = _mm(prot, cm.body_rot[b])
         j = cm.dof[b]
         if j >= 0:
-            a_w = r @ cm.axis[b]
-            o_w = x + r @ cm.anchor[b]
-            r = r @ _axis_angle(cm.axis[b], q[j])
-            x = o_w - r @ cm.anchor[b]
+            a_w = _mm(r, cm.axis[b])
+            o_w = x + _mm(r, cm.anchor[b])
+            r = _mm(r, _axis_angle(cm.axis[b], q[j]))
+            x = o_w - _mm(r, cm.anchor[b])
         else:
             a_w, o_w = zero, x
         pos[b], rot[b], axw[b], anw[b] = x, r, a_w, o_w
@@ -244,15 +247,15 @@ def chain_terms(cm: ChainModel, q: jax.Array, qd: jax.Array):
     pos, rot, axw, anw = _forward_kinematics(cm, q)
     mask = jnp.asarray(_ancestor_mask(cm), dtype=pos.dtype)  # (nb, n)
     jb = _joint_body(cm)
-    com_w = pos + jnp.einsum("bij,bj->bi", rot, cm.com)  # (nb, 3)
-    inertia_w = jnp.einsum("bij,bjk,blk->bil", rot, cm.inertia, rot)  # (nb, 3, 3)
+    com_w = pos + _small.einsum("bij,bj->bi", rot, cm.com)  # (nb, 3)
+    inertia_w = _small.einsum("bij,bjk,blk->bil", rot, cm.inertia, rot)  # (nb, 3, 3)
     a_j = axw[jb]  # (n, 3)
     o_j = anw[jb]  # (n, 3)
     # Jacobians of every body's COM and angular velocity with respect to every joint.
     lever = com_w[:, None, :] - o_j[None, :, :]  # (nb, n, 3)
     jv = jnp.cross(jnp.broadcast_to(a_j[None], lever.shape), lever) * mask[..., None]
     jw = jnp.broadcast_to(a_j[None], lever.shape) * mask[..., None]
-    mass_matrix = jnp.einsum("bjx,bkx,b->jk", jv, jv, cm.mass) + jnp.einsum(
+    mass_matrix = _small.einsum("bjx,bkx,b->jk", jv, jv, cm.mass) + _small.einsum(
         "bjx,bxy,bky->jk", jw, inertia_w, jw
     )
     mass_matrix = mass_matrix + jnp.diag(cm.armature)
@@ -283,23 +286,23 @@ def chain_terms(cm: ChainModel, q: jax.Array, qd: jax.Array):
     r_c = com_w - pos
     acc_c = acc_s + jnp.cross(alpha_s, r_c) + jnp.cross(omega_s, jnp.cross(omega_s, r_c))
     force = cm.mass[:, None] * acc_c  # (nb, 3)
-    iw = jnp.einsum("bij,bj->bi", inertia_w, omega_s)
-    torque = jnp.einsum("bij,bj->bi", inertia_w, alpha_s) + jnp.cross(omega_s, iw)  # about COM
-    bias = jnp.einsum("bjx,bx->j", jv, force) + jnp.einsum("bjx,bx->j", jw, torque)
+    iw = _small.einsum("bij,bj->bi", inertia_w, omega_s)
+    torque = _small.einsum("bij,bj->bi", inertia_w, alpha_s) + jnp.cross(omega_s, iw)  # about COM
+    bias = _small.einsum("bjx,bx->j", jv, force) + _small.einsum("bjx,bx->j", jw, torque)
     return mass_matrix, bias
 
 
 def chain_potential(cm: ChainModel, q: jax.Array) -> jax.Array:
     """Gravitational potential energy V_g(q) = −Σ_b m_b gᵀ c_b(q) [J] (zero at the world origin)."""
     pos, rot, _, _ = _forward_kinematics(cm, q)
-    com_w = pos + jnp.einsum("bij,bj->bi", rot, cm.com)
-    return -jnp.sum(cm.mass * (com_w @ cm.gravity))
+    com_w = pos + _small.einsum("bij,bj->bi", rot, cm.com)
+    return -jnp.sum(cm.mass * _small.einsum("bi,i->b", com_w, cm.gravity))
 
 
 def chain_tip_position(cm: ChainModel, q: jax.Array) -> jax.Array:
     """World position (3,) [m] of the tip point at joint angles q (n,)."""
     pos, rot, _, _ = _forward_kinematics(cm, q)
-    return pos[cm.tip_body] + rot[cm.tip_body] @ cm.tip_pos
+    return pos[cm.tip_body] + _mm(rot[cm.tip_body], cm.tip_pos)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -30,7 +30,10 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.linalg import lu_factor, lu_solve
 
+from flexjax import _small
 from flexjax.dynamics import Dynamics
+
+_mm = _small.matmul
 
 
 @dataclasses.dataclass(frozen=True)
@@ -103,6 +106,116 @@ def _extrapolation_matrix(c: np.ndarray) -> np.ndarray:
     return out
 
 
+def _lu_unpivoted(m: jax.Array):
+    """(k, k) → (U rows, L multipliers): an LU without pivoting, unrolled over k.
+
+    Elementwise operations on rows and scalars only (no scatter, no LAPACK or cuBLAS call), so
+    XLA fuses it with the rest of the step. Safe without pivoting for the Newton blocks here:
+    each is M̄ (symmetric positive definite) plus positive multiples of diag(K) and diag(D),
+    possibly with an imaginary diagonal part, so its Hermitian part is positive definite.
+    """
+    k = m.shape[-1]
+    rows = [m[i] for i in range(k)]
+    lower = [[] for _ in range(k)]
+    for j in range(k - 1):
+        for i in range(j + 1, k):
+            mult = rows[i][j] / rows[j][j]
+            lower[i].append(mult)
+            rows[i] = rows[i] - mult * rows[j]
+    return tuple(rows), tuple(tuple(x) for x in lower)
+
+
+def _lu_unpivoted_solve(factors, r: jax.Array) -> jax.Array:
+    """Solve L U x = r for ``factors`` = :func:`_lu_unpivoted` of a (k, k) matrix, r (k,)."""
+    upper, lower = factors
+    k = r.shape[-1]
+    y = [r[i] for i in range(k)]
+    for i in range(1, k):
+        for j in range(i):
+            y[i] = y[i] - lower[i][j] * y[j]
+    x = [None] * k
+    for i in range(k - 1, -1, -1):
+        acc = y[i]
+        for j in range(i + 1, k):
+            acc = acc - upper[i][j] * x[j]
+        x[i] = acc / upper[i][i]
+    return jnp.stack(x)
+
+
+def _real_block_form(a: np.ndarray):
+    """A = W Λ W⁻¹ with W real (s, s) and Λ block diagonal: ("r", λ) for a real eigenvalue,
+    ("c", α, β) for the 2×2 block [[α, β], [−β, α]] of a pair α ± iβ (β > 0). Gauss–Legendre
+    A: one pair for s = 2, one real and one pair for s = 3."""
+    lam, vec = np.linalg.eig(a)
+    cols, blocks, used = [], [], np.zeros(lam.size, bool)
+    for i in np.argsort(np.abs(lam.imag), kind="stable"):
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(lam[i].imag) < 1e-12:
+            cols.append(vec[:, i].real)
+            blocks.append(("r", float(lam[i].real)))
+            continue
+        j = next(k for k in range(lam.size) if not used[k] and abs(lam[k] - lam[i].conj()) < 1e-9)
+        used[j] = True
+        top = i if lam[i].imag > 0 else j
+        cols += [vec[:, top].real, vec[:, top].imag]
+        blocks.append(("c", float(lam[top].real), float(lam[top].imag)))
+    return np.stack(cols, 1), tuple(blocks)
+
+
+class NewtonFactors(NamedTuple):
+    """The frozen Newton matrix I⊗M̄ + h² A²⊗K + h A⊗D, factorised in A's real eigenbasis."""
+
+    blocks: tuple  # per block of Λ: :func:`_lu_unpivoted` of an (n, n) real or complex block
+
+
+def newton_factor(tab: ButcherTableau, h: float, mass, stiffness, damping) -> NewtonFactors:
+    """Factorise N = I⊗M̄ + h² A²⊗K + h A⊗D [kg m²] block by block.
+
+    With A = W Λ W⁻¹, N = (W⊗I)(I⊗M̄ + Λ²⊗h²K + Λ⊗hD)(W⁻¹⊗I): one real n × n block
+    M̄ + λ²h²K + λhD per real eigenvalue and, per pair α ± iβ, one complex n × n block
+    P − iQ with P = M̄ + (α² − β²)h²K + αhD and Q = (2αβh²K + βhD) diagonal (the real 2n × 2n
+    block [[P, Q], [−Q, P]] acting on (x, y) is P − iQ acting on x + iy). For s = 3, n = 4
+    that is one real and one complex 4 × 4 LU instead of a 12 × 12 one.
+    """
+    _, blocks = _real_block_form(tab.a)
+    hk, hd = h * h * stiffness, h * damping
+    out = []
+    for blk in blocks:
+        if blk[0] == "r":
+            lam = blk[1]
+            out.append(_lu_unpivoted(mass + jnp.diag(lam * lam * hk + lam * hd)))
+        else:
+            al, be = blk[1], blk[2]
+            p = mass + jnp.diag((al * al - be * be) * hk + al * hd)
+            q = 2.0 * al * be * hk + be * hd
+            out.append(_lu_unpivoted(p - 1j * jnp.diag(q)))
+    return NewtonFactors(tuple(out))
+
+
+def newton_solve(tab: ButcherTableau, factors: NewtonFactors, r: jax.Array) -> jax.Array:
+    """N⁻¹ r for r (s, n) [Nm] → (s, n) [rad/s²], N as factorised by :func:`newton_factor`."""
+    w, blocks = _real_block_form(tab.a)
+    dtype = r.dtype
+    u = _mm(jnp.asarray(np.linalg.inv(w), dtype), r)
+    rows, i = [], 0
+    for blk, f in zip(blocks, factors.blocks):
+        if blk[0] == "r":
+            rows.append(_lu_unpivoted_solve(f, u[i]))
+            i += 1
+        else:
+            z = _lu_unpivoted_solve(f, u[i] + 1j * u[i + 1])
+            rows += [z.real.astype(dtype), z.imag.astype(dtype)]
+            i += 2
+    return _mm(jnp.asarray(w, dtype), jnp.stack(rows))
+
+
+#: How gauss_step solves its Newton system: "eigen" (:func:`newton_factor`, the default) or
+#: "lu" (one pivoted LU of the whole (sn, sn) matrix, LAPACK / cuBLAS). Read at trace time.
+NEWTON_SOLVER = "eigen"
+
+
 class DeflectionState(NamedTuple):
     """Integrator carry."""
 
@@ -168,27 +281,32 @@ def gauss_step(
     d0, v0 = state.deflection, state.deflection_rate
 
     # Frozen Newton matrix (sn, sn) = I⊗M̄ + h² A²⊗K + h A⊗D.
-    eye = jnp.eye(stages, dtype=dtype)
-    newton_matrix = (
-        jnp.kron(eye, state.frozen_mass)
-        + h * h * jnp.kron(a2, jnp.diag(stiffness))
-        + h * jnp.kron(a, jnp.diag(damping))
-    )
-    lu = lu_factor(newton_matrix)
+    if NEWTON_SOLVER == "eigen":
+        factors = newton_factor(tab, h, state.frozen_mass, stiffness, damping)
+        solve = lambda r: newton_solve(tab, factors, r)  # noqa: E731
+    else:
+        eye = jnp.eye(stages, dtype=dtype)
+        newton_matrix = (
+            jnp.kron(eye, state.frozen_mass)
+            + h * h * jnp.kron(a2, jnp.diag(stiffness))
+            + h * jnp.kron(a, jnp.diag(damping))
+        )
+        lu = lu_factor(newton_matrix)
+        solve = lambda r: lu_solve(lu, r.reshape(stages * n)).reshape(stages, n)  # noqa: E731
 
     def stage_residual(acc):
-        delta = d0[None, :] + h * c[:, None] * v0[None, :] + h * h * (a2 @ acc)
-        delta_rate = v0[None, :] + h * (a @ acc)
+        delta = d0[None, :] + h * c[:, None] * v0[None, :] + h * h * _mm(a2, acc)
+        delta_rate = v0[None, :] + h * _mm(a, acc)
         q = drive.pos - delta
         qd = drive.vel - delta_rate
         mass, bias = jax.vmap(dyn.terms)(q, qd)
         spring = stiffness[None, :] * delta + damping[None, :] * delta_rate
-        r = jnp.einsum("sij,sj->si", mass, drive.acc - acc) - (spring - bias)
+        r = _small.einsum("sij,sj->si", mass, drive.acc - acc) - (spring - bias)
         return r, mass
 
     def newton(acc, _):
         r, mass = stage_residual(acc)
-        acc = acc + lu_solve(lu, r.reshape(stages * n)).reshape(stages, n)
+        acc = acc + solve(r)
         return acc, (jnp.max(jnp.abs(r)), mass)
 
     # Predictor: the polynomial through the last step's stage accelerations, extrapolated to this
@@ -198,10 +316,10 @@ def gauss_step(
         slope = (prev[1] - prev[0]) / (c[1] - c[0])
         guess = prev[0][None, :] + (1.0 + c - c[0])[:, None] * slope[None, :]
     else:
-        guess = jnp.asarray(_extrapolation_matrix(tab.c), dtype) @ prev
+        guess = _mm(jnp.asarray(_extrapolation_matrix(tab.c), dtype), prev)
     acc, (residuals, masses) = jax.lax.scan(newton, guess, None, length=newton_iterations)
-    new_d = d0 + h * v0 + h * h * (ba @ acc)
-    new_v = v0 + h * (b @ acc)
+    new_d = d0 + h * v0 + h * h * _mm(ba, acc)
+    new_v = v0 + h * _mm(b, acc)
     # M̄ for the next step: the mass matrix at the stage nearest the step's end.
     new_state = DeflectionState(new_d, new_v, acc, masses[-1, stages - 1])
     return new_state, residuals[-1]

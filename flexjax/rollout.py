@@ -16,11 +16,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flexjax import _small
 from flexjax import trajectory as traj
 from flexjax.dynamics import Dynamics, make_dynamics
 from flexjax.energy import elastic_energy, static_deflection, vibration_energy
 from flexjax.integrate import TABLEAUS, StageDrive, gauss_step, initial_state, stage_times
 from flexjax.robot import Robot
+
+_mm = _small.matmul
 
 TRAJECTORY_KINDS = ("spline", "quintic", "cycloid")
 
@@ -248,7 +251,7 @@ def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool, remat: bool =
     def body(carry, rows):
         state, at_T, torque_max, tip_max, res_max = carry
         index, bp, bv, ba = rows
-        drive = StageDrive(bp @ w, bv @ w, ba @ w)
+        drive = StageDrive(_mm(bp, w), _mm(bv, w), _mm(ba, w))
         state, res = gauss_step(
             dyn, problem.stiffness, problem.damping, problem.step, state, drive,
             problem.newton_iterations,

@@ -186,16 +186,19 @@ def _section(out, png, json_path) -> str:
     st = out["setting"]
 
     def table(rows, key, label):
-        return common.md_table([label, "steps", "sims/s", "compile [s]"], [
-            [r[key], r["steps"], f"{r['sims_per_s']:.1f}", f"{r['compile_s']:.1f}"]
-            for r in rows])
+        mib = lambda b: "-" if b is None else f"{b / 2**20:.0f}"  # noqa: E731
+        return common.md_table([label, "steps", "sims/s", "compile [s]", "memory [MiB]"], [
+            [r[key], r["steps"], f"{r['sims_per_s']:.1f}", f"{r['compile_s']:.1f}",
+             mib(r.get("temp_bytes"))] for r in rows])
 
     rel = lambda p: os.path.relpath(p, os.path.join(HERE, os.pardir)) if p else "-"  # noqa: E731
     return f"""## {out['device'].split(':')[0].upper()}: scaling curves (`bench_scaling.py`)
 
 {out['device']}, {out['date']}, load average {out['load_average']}; float64, {st['integrator']}
 dt {st['dt'] * 1e3:g} ms (steps on the knots, at most one per knot interval), 1 Newton iteration,
-settle 0, kernel `{st['kernel']}`; AOT-compiled, median of 3. Figure `{rel(png)}`, raw
+settle 0, kernel `{st['kernel']}`, commit {out['versions'].get('flexjax_commit', '?')};
+AOT-compiled, median of 3; memory = the compiled program's temporaries and outputs (XLA's
+buffer assignment). Figure `{rel(png)}`, raw
 `{rel(json_path)}`. Single runs on a shared machine: neighbouring points differ by noise (lbr4,
 10 waypoints, 2 s, batch {out['joints'][1]['batch']} appears more than once below).
 

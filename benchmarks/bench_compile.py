@@ -1,0 +1,107 @@
+"""CP-PSO compile time (issue 5, target 3: at most 10 s): experiment A's two programs (the
+initial swarm and a chunk of iterations) compiled one after the other against both at once on
+two threads, as ``experiments.run_pso`` does.
+
+Each measurement runs in a fresh subprocess (no in-process compilation cache; the persistent
+cache is off), the two modes alternating, ``--repeats`` rounds; medians reported. Tracing
+(``lower``) is timed apart from XLA's compile.
+
+Usage::
+
+    python benchmarks/bench_compile.py [--json PATH] [--repeats 2] [--dt 0.0125] [--record]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+
+CHILD = r"""
+import concurrent.futures, json, sys, time
+import jax
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp
+from flexjax import experiments
+from flexjax.io import config as cfgmod
+from flexjax.optim import pso
+
+mode, dt = sys.argv[1], float(sys.argv[2])
+cfg = cfgmod.with_overrides(cfgmod.load_config("paper_a"), {
+    "optimizer.iterations": 200, "optimizer.swarm": 64, "optimizer.chunk": 200,
+    "simulation.newton_iterations": 1, "simulation.dt": dt, "simulation.integrator": "gl3"})
+opt = experiments.make_optimisation(experiments.make_setup(cfg))
+S, D = 64, opt.params.lower.shape[0]
+include = jnp.zeros((1, D), opt.setup.dtype)
+fit = lambda prob: (lambda x: opt.fitness_of(prob, x))
+keys = jnp.stack([jax.random.PRNGKey(0)])
+init_j = jax.jit(jax.vmap(lambda k, p: pso.init(k, opt.params, fit(p), S, include=include),
+                          in_axes=(0, None)))
+run_j = jax.jit(jax.vmap(lambda st, p: pso.run(opt.params, st, fit(p), 200), in_axes=(0, None)))
+t0 = time.perf_counter()
+li = init_j.lower(keys, opt.problem)
+lr = run_j.lower(jax.eval_shape(init_j, keys, opt.problem), opt.problem)
+lower_s = time.perf_counter() - t0
+t0 = time.perf_counter()
+if mode == "sequential":
+    li.compile(); lr.compile()
+else:
+    with concurrent.futures.ThreadPoolExecutor(2) as ex:
+        for f in [ex.submit(li.compile), ex.submit(lr.compile)]:
+            f.result()
+compile_s = time.perf_counter() - t0
+print(json.dumps({"mode": mode, "lower_s": lower_s, "compile_s": compile_s,
+                  "device": jax.devices()[0].device_kind}))
+"""
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--json", metavar="PATH")
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--dt", type=float, default=0.0125)
+    p.add_argument("--record", action="store_true")
+    args = p.parse_args(argv)
+    env = dict(os.environ, FLEXJAX_CACHE_DIR="", JAX_ENABLE_COMPILATION_CACHE="false")
+    rows = []
+    for _ in range(args.repeats):
+        for mode in ("sequential", "parallel"):
+            out = subprocess.run([sys.executable, "-c", CHILD, mode, str(args.dt)], env=env,
+                                 capture_output=True, text=True, check=True)
+            rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+            r = rows[-1]
+            print(f"{mode:10s}: trace {r['lower_s']:.2f} s, compile {r['compile_s']:.2f} s, "
+                  f"total {r['lower_s'] + r['compile_s']:.2f} s ({r['device']})", flush=True)
+    summary = {}
+    for mode in ("sequential", "parallel"):
+        rs = [r for r in rows if r["mode"] == mode]
+        summary[mode] = {k: float(np.median([r[k] for r in rs])) for k in ("lower_s", "compile_s")}
+    result = {"device": rows[0]["device"], "dt": args.dt, "rows": rows, "median": summary}
+    print("median:", json.dumps(summary))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=2)
+    if args.record:
+        import _common as common
+
+        m = summary
+        common.update_results_md("bench_compile", f"""## CP-PSO compile time (`bench_compile.py`)
+
+{result['device']}, {common.now()}; experiment A's programs (initial swarm; 200 iterations × 64
+particles), gl3 dt {args.dt * 1e3:g} ms, a fresh process per measurement, median of
+{args.repeats}. Sequential: trace {m['sequential']['lower_s']:.2f} s + compile
+{m['sequential']['compile_s']:.2f} s; both programs compiled at once on two threads (what
+`run_pso` does): trace {m['parallel']['lower_s']:.2f} s + compile {m['parallel']['compile_s']:.2f} s.
+""")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -105,7 +105,14 @@ def main(argv=None) -> int:
                    help="SOLVER:DOTS, comma-separated; the first is the baseline")
     p.add_argument("--profile", type=int, default=0, metavar="B", help="trace one batch-B call")
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
+    p.add_argument("--from-json", metavar="PATH", help="record a saved run, measure nothing")
     args = p.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            out = _normalise(json.load(f))
+        common.update_results_md(f"bench_newton_solver_{out['device'].split(':')[0]}",
+                                 _section(out, os.path.relpath(args.from_json)))
+        return 0
     batches = [int(b) for b in args.batches.split(",")]
     variants = args.variants.split(",")
     base = variants[0]
@@ -186,11 +193,31 @@ def main(argv=None) -> int:
                           f"{r['kernel'][:90]}", flush=True)
             save()
     if args.record:
-        common.update_results_md(f"bench_newton_solver_{dev.platform}", _section(out))
+        common.update_results_md(f"bench_newton_solver_{dev.platform}",
+                                 _section(out, args.json and os.path.relpath(args.json)))
     return 0
 
 
-def _section(out) -> str:
+def _normalise(out):
+    """A run saved before variants existed (keys "lu", "eigen" = lu:dot, eigen:dot)."""
+    if "variants" in out:
+        return out
+    names = {"lu": "lu:dot", "eigen": "eigen:dot"}
+    out["variants"] = list(names.values())
+    acc = out["accuracy"]
+    out["accuracy"] = {names[k]: dict(v, agreement=0.0 if k == "lu" else out["agreement"])
+                       for k, v in acc.items()}
+    for row in out["throughput"]:
+        for k, v in names.items():
+            row[v] = row.pop(k)
+        row["lu:dot"]["speedup"] = 1.0
+        row["eigen:dot"]["speedup"] = row.pop("speedup")
+    if out.get("profile"):
+        out["profile"] = {names.get(k, k): v for k, v in out["profile"].items()}
+    return out
+
+
+def _section(out, raw=None) -> str:
     st = out["setting"]
     variants = out["variants"]
     rows = [[r["batch"]] + [f"{r[v]['sims_per_s']:.1f} ({r[v]['speedup']:.2f}×)" for v in variants]
@@ -211,7 +238,8 @@ def _section(out) -> str:
 {out['device']}, {out['date']}; experiment A's 20-s simulation, {st['integrator']} dt
 {st['dt'] * 1e3:g} ms ({st['steps']} steps), 1 Newton iteration, {st['dtype']}; variants
 SOLVER:DOTS interleaved per batch, AOT-compiled, median of repeats; speed-up against
-{variants[0]} in brackets. Accuracy (lanes 0-7 against Radau rtol 1e-11): {acc}.
+{variants[0]} in brackets. Accuracy (lanes 0-7 against Radau rtol 1e-11): {acc}. Commit
+{out['versions'].get('flexjax_commit', '?')}; raw `{raw or '-'}`.
 
 {common.md_table(['batch'] + [f'{v} sims/s' for v in variants] + ['compile [s]'], rows)}
 {prof}"""

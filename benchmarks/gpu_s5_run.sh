@@ -17,6 +17,7 @@ for stage in ${STAGES:-solver scaling expa}; do
   case $stage in
     solver) timeout ${T_SOLVER:-200} python3 benchmarks/bench_newton_solver.py \
               --json $OUT/newton_solver.json --batches ${BATCHES:-1,1024,16384,65536} \
+              --variants ${VARIANTS:-lu:dot,eigen:dot,eigen:elementwise} \
               --profile ${PROFILE:-4096} 2>&1 | log newton_solver.log ;;
     scaling) timeout ${T_SCALING:-240} python3 benchmarks/bench_scaling.py --max-batch 65536 \
               --batch ${SCALING_BATCH:-4096} --json $OUT/scaling_gpu.json \

@@ -1,6 +1,8 @@
 """CP-PSO compile time (issue 5, target 3: at most 10 s): experiment A's two programs (the
-initial swarm and a chunk of iterations) compiled one after the other against both at once on
-two threads, as ``experiments.run_pso`` does.
+initial swarm and a chunk of iterations) compiled one after the other, as
+``experiments.run_pso`` does, against both at once on two threads (XLA releases the GIL while
+it compiles). On this 2-core CPU the two threads gained nothing (10.5 against 10.1 s), so
+``run_pso`` stays sequential; the GPU machine's 16 cores are untested.
 
 Each measurement runs in a fresh subprocess (no in-process compilation cache; the persistent
 cache is off), the two modes alternating, ``--repeats`` rounds; medians reported. Tracing
@@ -97,8 +99,8 @@ def main(argv=None) -> int:
 {result['device']}, {common.now()}; experiment A's programs (initial swarm; 200 iterations × 64
 particles), gl3 dt {args.dt * 1e3:g} ms, a fresh process per measurement, median of
 {args.repeats}. Sequential: trace {m['sequential']['lower_s']:.2f} s + compile
-{m['sequential']['compile_s']:.2f} s; both programs compiled at once on two threads (what
-`run_pso` does): trace {m['parallel']['lower_s']:.2f} s + compile {m['parallel']['compile_s']:.2f} s.
+{m['sequential']['compile_s']:.2f} s (what `run_pso` does); both programs compiled at once on
+two threads: trace {m['parallel']['lower_s']:.2f} s + compile {m['parallel']['compile_s']:.2f} s.
 """)
     return 0
 

@@ -8,7 +8,6 @@ References: Cao et al. 2019, §IV.A–B; flexjax DESIGN §5, §6, §8.
 from __future__ import annotations
 
 import dataclasses
-import concurrent.futures
 import math
 import os
 import time
@@ -357,16 +356,13 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     compiled: dict[int, Any] = {}
     compile_time = 0.0
 
-    def lower_run(n):
-        fn = jax.jit(jax.vmap(lambda st, prob: pso.run(opt.params, st, fit(prob), n),
-                              in_axes=(0, task_axis)))
-        return fn.lower(state_shape, probs)
-
     def runner(n):
         nonlocal compile_time
         if n not in compiled:
             c0 = time.perf_counter()
-            compiled[n] = lower_run(n).compile()
+            fn = jax.jit(jax.vmap(lambda st, prob: pso.run(opt.params, st, fit(prob), n),
+                                  in_axes=(0, task_axis)))
+            compiled[n] = fn.lower(state_shape, probs).compile()
             compile_time += time.perf_counter() - c0
         return compiled[n]
 
@@ -384,20 +380,10 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
                 )
             history = [list(h) for h in meta["history"]]
     if state is None:
-        # The initial swarm's program and the first chunk's are independent: XLA compiles them
-        # on two threads at once (it releases the GIL), so the wait is the longer of the two.
         c0 = time.perf_counter()
-        first = min(chunk, o.iterations)
-        lowered = {"init": init_j.lower(keys, probs)}
-        if first > 0:
-            lowered["run"] = lower_run(first)
-        with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
-            futures = {k: pool.submit(v.compile) for k, v in lowered.items()}
-            done_c = {k: f.result() for k, f in futures.items()}
-        if first > 0:
-            compiled[first] = done_c["run"]
+        init_c = init_j.lower(keys, probs).compile()
         compile_time += time.perf_counter() - c0
-        state = done_c["init"](keys, probs)
+        state = init_c(keys, probs)
         history = [[float(f)] for f in np.asarray(state.global_best_fitness)]
     done = int(np.asarray(state.iteration)[0])
     resumed_from = done

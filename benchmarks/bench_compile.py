@@ -30,26 +30,19 @@ CHILD = r"""
 import concurrent.futures, json, sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
-import jax.numpy as jnp
 from flexjax import experiments
 from flexjax.io import config as cfgmod
-from flexjax.optim import pso
 
 mode, dt = sys.argv[1], float(sys.argv[2])
 cfg = cfgmod.with_overrides(cfgmod.load_config("paper_a"), {
     "optimizer.iterations": 200, "optimizer.swarm": 64, "optimizer.chunk": 200,
     "simulation.newton_iterations": 1, "simulation.dt": dt, "simulation.integrator": "gl3"})
 opt = experiments.make_optimisation(experiments.make_setup(cfg))
-S, D = 64, opt.params.lower.shape[0]
-include = jnp.zeros((1, D), opt.setup.dtype)
-fit = lambda prob: (lambda x: opt.fitness_of(prob, x))
-keys = jnp.stack([jax.random.PRNGKey(0)])
-init_j = jax.jit(jax.vmap(lambda k, p: pso.init(k, opt.params, fit(p), S, include=include),
-                          in_axes=(0, None)))
-run_j = jax.jit(jax.vmap(lambda st, p: pso.run(opt.params, st, fit(p), 200), in_axes=(0, None)))
+init_j, run_j = experiments.pso_programs(opt)
+keys = jax.numpy.stack([jax.random.PRNGKey(0)])
 t0 = time.perf_counter()
 li = init_j.lower(keys, opt.problem)
-lr = run_j.lower(jax.eval_shape(init_j, keys, opt.problem), opt.problem)
+lr = run_j(200).lower(jax.eval_shape(init_j, keys, opt.problem), opt.problem)
 lower_s = time.perf_counter() - t0
 t0 = time.perf_counter()
 if mode == "sequential":

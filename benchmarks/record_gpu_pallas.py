@@ -36,12 +36,14 @@ CALL_NOTES = {
 }
 
 
-def _load(folder, name):
-    path = os.path.join(folder, name)
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        return json.load(f)
+def _load(folder, *names):
+    """The first of ``names`` present in ``folder``, parsed, or None."""
+    for name in names:
+        path = os.path.join(folder, name)
+        if os.path.exists(path):
+            with open(path) as f:
+                return json.load(f)
+    return None
 
 
 def _stage_seconds(lines_txt):
@@ -115,12 +117,16 @@ def _kernel_part(run, folder, lines_txt, device, date):
     return "\n\n".join(lines), records, best
 
 
-def _expa_part(pso, device, date):
-    """(text parts, records) of experiment A at paper scale and the per-iteration times."""
-    if not pso or "expA_paper_scale" not in pso:
+EXPA_COMMAND = "bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125"
+
+
+def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
+    """(text parts, records) of experiment A at paper scale (as shipped and/or at the fastest
+    accurate step, whichever the call ran) and the per-iteration times."""
+    ship = (pso or {}).get("expA_paper_scale")
+    fast = ((pso or {}).get("expA_paper_scale_dt") or [None])[-1]
+    if ship is None and fast is None:
         return [], []
-    ship = pso["expA_paper_scale"]
-    fast = (pso.get("expA_paper_scale_dt") or [None])[-1]
     rows = []
     for label, r in (("paper_a as shipped (gl3 6 ms)", ship),
                      (None if fast is None else
@@ -133,22 +139,22 @@ def _expa_part(pso, device, date):
                      f"{r['compile_s']:.1f}"])
     best = fast or ship
     wall = best["run_s"] * 200 / best["iterations"]
-    ship_wall = ship["run_s"] * 200 / ship["iterations"]
     records = [
         common.record("expA_gpu_wall_s", wall, "s", "target 1 s (issue 5)", 1.0, wall,
                       date=date, device=device, compile_s=best["compile_s"],
-                      setting=rows[-1][0], kernel="vmapped scan",
+                      setting=rows[-1][0], kernel=kernel,
                       note=f"{best['iterations']} iterations x {best['swarm']} particles, "
                            "run time after compilation"),
-        common.record("expA_gpu_wall_s_paper_a_shipped", ship_wall, "s", "target 1 s (issue 5)",
-                      1.0, ship_wall, date=date, device=device, compile_s=ship["compile_s"],
-                      kernel="vmapped scan"),
         common.record("gpu_pso_compile_s", best["compile_s"], "s", "target 10 s", 10.0,
                       best["compile_s"] / 10.0, date=date, device=device,
                       note="the whole CP-PSO program, " + rows[-1][0]),
     ]
-    parts = ["### Experiment A at paper scale (200 iterations × 64 particles, "
-             "`bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125`)"
+    if ship is not None:
+        ship_wall = ship["run_s"] * 200 / ship["iterations"]
+        records.insert(1, common.record(
+            "expA_gpu_wall_s_paper_a_shipped", ship_wall, "s", "target 1 s (issue 5)", 1.0,
+            ship_wall, date=date, device=device, compile_s=ship["compile_s"], kernel=kernel))
+    parts = [f"### Experiment A at paper scale (200 iterations × 64 particles, `{command}`)"
              "\n\n" + common.md_table(
                  ["run", "iterations run", "run [s]", "200 iterations [s]", "compile [s]"],
                  rows)]
@@ -156,8 +162,10 @@ def _expa_part(pso, device, date):
     if flat:
         ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
         last = flat[-1]["swarm"]
+        name = ("gpu_per_iteration_flatness" if last >= 4096
+                else f"gpu_per_iteration_flatness_to_{last}")
         records.append(common.record(
-            f"gpu_per_iteration_flatness_to_{last}", ratio, "x", "target 2x (to 4,096)", 2.0,
+            name, ratio, "x", "target 2x (to 4,096)", 2.0,
             ratio / 2.0, date=date, device=device, rows=flat,
             note="fast_a, s per iteration at the largest swarm measured over swarm 1"
                  + ("" if last >= 4096 else "; the 4,096 point was cut by the stage's time "

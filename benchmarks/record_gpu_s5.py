@@ -15,21 +15,12 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
-
-
-def _load(folder, *names):
-    for name in names:
-        path = os.path.join(folder, name)
-        if os.path.exists(path):
-            with open(path) as f:
-                return json.load(f)
-    return None
+from record_gpu_pallas import _expa_part, _load  # noqa: E402
 
 
 def records(folder: str) -> list[dict]:
@@ -46,47 +37,26 @@ def records(folder: str) -> list[dict]:
         st = solver["setting"]
         setting = (f"{st['integrator']} dt {st['dt'] * 1e3:g} ms, 1 Newton, {st['dtype']}, 20 s, "
                    f"settle 0, Newton solve {variant}")
-        out.append({"name": "gpu_sims_per_s_lbr4", "device": device,
-                    "value": best[variant]["sims_per_s"], "unit": "sims/s",
-                    "peer": "target 1e5 (issue 5)", "peer_value": 1e5,
-                    "ratio": best[variant]["sims_per_s"] / 1e5,
-                    "accuracy": solver["accuracy"][variant]["accuracy"], "date": date,
-                    "batch": best["batch"], "setting": setting})
+        out.append(common.record(
+            "gpu_sims_per_s_lbr4", best[variant]["sims_per_s"], "sims/s", "target 1e5 (issue 5)",
+            1e5, best[variant]["sims_per_s"] / 1e5,
+            accuracy=solver["accuracy"][variant]["accuracy"], date=date, device=device,
+            batch=best["batch"], setting=setting))
         base = solver["variants"][0]
         if base != variant:
-            out.append({"name": "gpu_speedup_eigen_solve_vs_lu", "device": device,
-                        "value": best[variant]["speedup"], "unit": "x", "peer": base,
-                        "peer_value": best[base]["sims_per_s"], "ratio": best[variant]["speedup"],
-                        "accuracy": solver["accuracy"][variant]["accuracy"], "date": date,
-                        "batch": best["batch"],
-                        "rows": [{"batch": r["batch"], "speedup": r[variant]["speedup"]}
-                                 for r in solver["throughput"]]})
+            out.append(common.record(
+                "gpu_speedup_eigen_solve_vs_lu", best[variant]["speedup"], "x", base,
+                best[base]["sims_per_s"], best[variant]["speedup"],
+                accuracy=solver["accuracy"][variant]["accuracy"], date=date, device=device,
+                batch=best["batch"],
+                rows=[{"batch": r["batch"], "speedup": r[variant]["speedup"]}
+                      for r in solver["throughput"]]))
     pso = _load(folder, "pso.json", "pso_dot.json")
     if pso:
         device = f"gpu: {pso['device'].split(':', 1)[1]} (jax {pso['jax']})"
-        for r in pso.get("expA_paper_scale_dt", []):
-            out.append({"name": "expA_gpu_wall_s", "device": device, "value": r["run_s"],
-                        "unit": "s", "peer": "target 1 s (issue 5)", "peer_value": 1.0,
-                        "ratio": r["run_s"], "accuracy": None, "date": pso["date"],
-                        "compile_s": r["compile_s"],
-                        "setting": f"paper_a at gl3 {r['dt'] * 1e3:g} ms (fastest accurate step)",
-                        "kernel": "vmapped scan, eigenbasis Newton solve",
-                        "note": "200 iterations x 64 particles, run time after compilation"})
-            out.append({"name": "gpu_pso_compile_s", "device": device, "value": r["compile_s"],
-                        "unit": "s", "peer": "target 10 s (issue 5)", "peer_value": 10.0,
-                        "ratio": r["compile_s"] / 10.0, "accuracy": None, "date": pso["date"],
-                        "note": "the initial-swarm and 200-iteration programs"})
-        rows = pso.get("per_iteration_vs_swarm_fast_a", [])
-        if len(rows) > 1:
-            one = rows[0]["s_per_iteration"]
-            top = rows[-1]
-            name = ("gpu_per_iteration_flatness" if top["swarm"] >= 4096
-                    else f"gpu_per_iteration_flatness_to_{top['swarm']}")
-            out.append({"name": name, "device": device, "value": top["s_per_iteration"] / one,
-                        "unit": "x", "peer": "target 2x (to 4,096)", "peer_value": 2.0,
-                        "ratio": top["s_per_iteration"] / one / 2.0, "accuracy": None,
-                        "date": pso["date"], "rows": rows,
-                        "note": "fast_a, s per iteration at the largest swarm over swarm 1"})
+        out += _expa_part(pso, device, pso["date"], kernel="vmapped scan, eigenbasis Newton solve",
+                          command="bench_gpu.py --skip-throughput --skip-shipped "
+                                  "--expa-iterations 200 --expa-dts 0.0125")[1]
     return out
 
 

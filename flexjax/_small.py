@@ -53,9 +53,9 @@ def matmul(a: jax.Array, b: jax.Array) -> jax.Array:
     a, b = jnp.asarray(a), jnp.asarray(b)
     if not _elementwise():
         return a @ b
+    if a.ndim not in (1, 2) or b.ndim not in (1, 2):
+        raise ValueError("matmul takes vectors and matrices")
     sa = "ij" if a.ndim == 2 else "j"
     sb = "jk" if b.ndim == 2 else "j"
     so = ("i" if a.ndim == 2 else "") + ("k" if b.ndim == 2 else "")
-    if a.ndim not in (1, 2) or b.ndim not in (1, 2):
-        raise ValueError("matmul takes vectors and matrices")
     return einsum(f"{sa},{sb}->{so}", a, b)

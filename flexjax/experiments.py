@@ -317,6 +317,28 @@ class _Progress:
             self.bar.close()
 
 
+def pso_programs(opt: Optimisation, task_axis: int | None = None):
+    """The two jitted CP-PSO programs of :func:`run_pso`, batched over seeds (axis 0):
+    ``init(keys (B, 2), problem)`` → swarm state (the initial trajectory is particle 0), and
+    ``run(n)(state, problem)`` → (state, best fitness per iteration (B, n)) for n iterations.
+    ``task_axis`` 0 when the problem is stacked per seed, None when shared."""
+    S, D = opt.setup.cfg.optimizer.swarm, opt.params.lower.shape[0]
+    include = jnp.zeros((1, D), opt.setup.dtype)  # the initial trajectory itself
+
+    def fit(prob):
+        return lambda x: opt.fitness_of(prob, x)
+
+    init = jax.jit(jax.vmap(
+        lambda key, prob: pso.init(key, opt.params, fit(prob), S, include=include),
+        in_axes=(0, task_axis)))
+
+    def run(n: int):
+        return jax.jit(jax.vmap(lambda st, prob: pso.run(opt.params, st, fit(prob), n),
+                                in_axes=(0, task_axis)))
+
+    return init, run
+
+
 def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             resume: bool = False, progress: bool = True, stop_after: int | None = None,
             problems: rollout.Problem | None = None) -> dict:
@@ -336,22 +358,16 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     seeds = [int(x) for x in seeds]
     o = opt.setup.cfg.optimizer
     ck = opt.setup.cfg.checkpoint
-    S, D = o.swarm, opt.params.lower.shape[0]
+    S = o.swarm
     chunk = o.chunk
     every = max(chunk, int(math.ceil(ck.every / chunk)) * chunk)
-    include = jnp.zeros((1, D), opt.setup.dtype)  # the initial trajectory itself
 
     t0 = time.perf_counter()
     keys = jnp.stack([jax.random.PRNGKey(sd) for sd in seeds])
     task_axis = None if problems is None else 0
     probs = opt.problem if problems is None else problems
 
-    def fit(prob):
-        return lambda x: opt.fitness_of(prob, x)
-
-    init_j = jax.jit(jax.vmap(
-        lambda key, prob: pso.init(key, opt.params, fit(prob), S, include=include),
-        in_axes=(0, task_axis)))
+    init_j, run_j = pso_programs(opt, task_axis)
     state_shape = jax.eval_shape(init_j, keys, probs)
     compiled: dict[int, Any] = {}
     compile_time = 0.0
@@ -360,9 +376,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
         nonlocal compile_time
         if n not in compiled:
             c0 = time.perf_counter()
-            fn = jax.jit(jax.vmap(lambda st, prob: pso.run(opt.params, st, fit(prob), n),
-                                  in_axes=(0, task_axis)))
-            compiled[n] = fn.lower(state_shape, probs).compile()
+            compiled[n] = run_j(n).lower(state_shape, probs).compile()
             compile_time += time.perf_counter() - c0
         return compiled[n]
 

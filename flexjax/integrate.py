@@ -23,6 +23,7 @@ standard one used here); Hairer & Wanner, Solving ODEs II, §IV.8 (simplified Ne
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -164,6 +165,18 @@ def _real_block_form(a: np.ndarray):
     return np.stack(cols, 1), tuple(blocks)
 
 
+@functools.lru_cache(maxsize=None)
+def _eigenbasis_cached(a_bytes: bytes, s: int):
+    w, blocks = _real_block_form(np.frombuffer(a_bytes).reshape(s, s))
+    return w, np.linalg.inv(w), blocks
+
+
+def _eigenbasis(tab: ButcherTableau):
+    """(W, W⁻¹, blocks) of :func:`_real_block_form` for ``tab``, computed once per tableau."""
+    a = np.ascontiguousarray(tab.a, dtype=np.float64)
+    return _eigenbasis_cached(a.tobytes(), a.shape[0])
+
+
 class NewtonFactors(NamedTuple):
     """The frozen Newton matrix I⊗M̄ + h² A²⊗K + h A⊗D, factorised in A's real eigenbasis."""
 
@@ -179,7 +192,7 @@ def newton_factor(tab: ButcherTableau, h: float, mass, stiffness, damping) -> Ne
     block [[P, Q], [−Q, P]] acting on (x, y) is P − iQ acting on x + iy). For s = 3, n = 4
     that is one real and one complex 4 × 4 LU instead of a 12 × 12 one.
     """
-    _, blocks = _real_block_form(tab.a)
+    _, _, blocks = _eigenbasis(tab)
     hk, hd = h * h * stiffness, h * damping
     out = []
     for blk in blocks:
@@ -196,9 +209,9 @@ def newton_factor(tab: ButcherTableau, h: float, mass, stiffness, damping) -> Ne
 
 def newton_solve(tab: ButcherTableau, factors: NewtonFactors, r: jax.Array) -> jax.Array:
     """N⁻¹ r for r (s, n) [Nm] → (s, n) [rad/s²], N as factorised by :func:`newton_factor`."""
-    w, blocks = _real_block_form(tab.a)
+    w, w_inv, blocks = _eigenbasis(tab)
     dtype = r.dtype
-    u = _mm(jnp.asarray(np.linalg.inv(w), dtype), r)
+    u = _mm(jnp.asarray(w_inv, dtype), r)
     rows, i = [], 0
     for blk, f in zip(blocks, factors.blocks):
         if blk[0] == "r":

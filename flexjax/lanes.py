@@ -57,6 +57,8 @@ def sub(a, b):
 
 
 def mul(a, b):
+    if _const(b) and not _const(a):
+        a, b = b, a  # the constant first, so one set of folds serves both orders
     if _const(a):
         if a == 0.0:
             return 0.0
@@ -64,13 +66,6 @@ def mul(a, b):
             return b
         if a == -1.0:
             return -b
-    if _const(b):
-        if b == 0.0:
-            return 0.0
-        if b == 1.0:
-            return a
-        if b == -1.0:
-            return -a
     return a * b
 
 

@@ -12,7 +12,8 @@ Newton matrix N = I⊗M̄ + h² A²⊗K + h A⊗D is factorised and solved:
 ``_small.SMALL_DOTS`` (DOTS) picks how the tiny contractions (rotations, Jacobian sums, the
 stage algebra) are written: ``dot`` (``jnp.einsum``/``@``) or ``elementwise`` (broadcast
 product and sum). Default variants: ``lu:dot`` (sessions 1-4), ``eigen:dot``,
-``eigen:elementwise``; the first is the baseline of every ratio.
+``eigen:elementwise``; the first is the baseline of every ratio. An optional third field sets
+``rollout.SCAN_UNROLL``, the time steps per iteration of the scan (``eigen:elementwise:4``).
 
 Experiment A's 20-s simulation (lbr4, 10 interior waypoints; lane 0 the initial trajectory,
 lanes 1 on CP-PSO-like increments). For each solver: accuracy of lanes 0-7 against SciPy
@@ -53,21 +54,23 @@ import peers  # noqa: E402
 from bench_gpu_peers import _accuracy, _reference, _swarm  # noqa: E402
 
 import flexjax as fj  # noqa: E402
-from flexjax import _small, integrate  # noqa: E402
+from flexjax import _small, integrate, rollout  # noqa: E402
 
 
 def _compiled(problem, variant, x):
-    """AOT-compiled vmapped simulate under ``variant`` "SOLVER:DOTS" (both read at trace time)."""
-    solver, dots = variant.split(":")
-    saved = integrate.NEWTON_SOLVER, _small.SMALL_DOTS
+    """AOT-compiled vmapped simulate under ``variant`` "SOLVER:DOTS[:UNROLL]" (all read at
+    trace time)."""
+    solver, dots, *unroll = variant.split(":")
+    saved = integrate.NEWTON_SOLVER, _small.SMALL_DOTS, rollout.SCAN_UNROLL
     integrate.NEWTON_SOLVER, _small.SMALL_DOTS = solver, dots
+    rollout.SCAN_UNROLL = int(unroll[0]) if unroll else 1
     try:
         fn = jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))
         t0 = time.perf_counter()
         c = fn.lower(x).compile()
         return c, time.perf_counter() - t0
     finally:
-        integrate.NEWTON_SOLVER, _small.SMALL_DOTS = saved
+        integrate.NEWTON_SOLVER, _small.SMALL_DOTS, rollout.SCAN_UNROLL = saved
 
 
 def _kernel_table(trace_dir, n_steps, top=25):
@@ -102,7 +105,7 @@ def main(argv=None) -> int:
     p.add_argument("--dtype", default="float64", choices=("float64", "float32"))
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--variants", default="lu:dot,eigen:dot,eigen:elementwise",
-                   help="SOLVER:DOTS, comma-separated; the first is the baseline")
+                   help="SOLVER:DOTS[:UNROLL], comma-separated; the first is the baseline")
     p.add_argument("--profile", type=int, default=0, metavar="B", help="trace one batch-B call")
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
     p.add_argument("--from-json", metavar="PATH", help="record a saved run, measure nothing")

@@ -177,6 +177,12 @@ _static_deflection = jax.jit(static_deflection, static_argnames="iterations")
 #: A step whose Newton force residual exceeds this fraction of max(K)·1 rad counts as diverged.
 NEWTON_TOLERANCE_REL = 1e-3
 
+# Time steps per iteration of the scan's loop, read at trace time. Unrolling lets XLA fuse
+# across consecutive steps and pays the loop's per-iteration cost (on a GPU, a condition
+# kernel and a copy of the predicate to the host) once per SCAN_UNROLL steps, at the price of
+# a program SCAN_UNROLL times longer to compile. benchmarks/bench_newton_solver.py measures it.
+SCAN_UNROLL = 1
+
 
 def newton_tolerance(problem: Problem) -> jax.Array:
     """Largest acceptable Newton force residual [Nm] (a divergence detector, not an accuracy
@@ -276,7 +282,7 @@ def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool, remat: bool =
         # Reverse mode keeps only each step's carry and recomputes the step's internals: the
         # backward pass then needs O(steps × state) memory instead of O(steps × intermediates).
         body = jax.checkpoint(body)
-    return jax.lax.scan(body, (state0, state0, zero, zero, zero), rows)
+    return jax.lax.scan(body, (state0, state0, zero, zero, zero), rows, unroll=SCAN_UNROLL)
 
 
 def metrics_at_arrival(problem: Problem, target, deflection, deflection_rate, torque_max,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import flexjax as fj
-from flexjax import _small, integrate
+from flexjax import _small, integrate, rollout
 
 
 def _newton_system(tab, n, rng, h=0.0125):
@@ -98,19 +98,23 @@ def test_einsum_refuses_a_spec_that_does_not_fit(monkeypatch):
 
 @pytest.mark.parametrize("integrator,dt", [("gl2", 0.004), ("gl3", 0.005)])
 def test_every_step_variant_gives_the_same_simulation(integrator, dt, monkeypatch):
-    """lu:dot (sessions 1-4), eigen:dot (the CPU default) and eigen:elementwise (the GPU
-    default) on fast_a's move, a batch of 3: the energies and peaks agree to round-off."""
+    """lu:dot (sessions 1-4), eigen:dot (the CPU default) and eigen:elementwise (meant for
+    the GPU), and the scan unrolled 3 steps per iteration, on fast_a's move, a batch of 3: the
+    energies and peaks agree to round-off."""
     robot = fj.load_robot("lbr4")
     a, b = np.deg2rad([-48.2, -20.4, 42.8, 66.9]), np.deg2rad([-40.7, -33.1, 70.1, 62.5])
     problem = fj.make_problem(robot, fj.initial_waypoints(a, b, 10), 2.0, dt=dt, settle=0.2,
                               newton_iterations=1, integrator=integrator)
     x = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 10, 4)) * np.deg2rad(2.0))
     out = {}
-    for solver, dots in (("lu", "dot"), ("eigen", "dot"), ("eigen", "elementwise")):
+    for solver, dots, unroll in (("lu", "dot", 1), ("eigen", "dot", 1),
+                                 ("eigen", "elementwise", 1), ("eigen", "dot", 3)):
         monkeypatch.setattr(integrate, "NEWTON_SOLVER", solver)
         monkeypatch.setattr(_small, "SMALL_DOTS", dots)
-        out[solver, dots] = jax.jit(jax.vmap(lambda v: fj.simulate(problem, v)))(x)
-    ref = out["lu", "dot"]
+        # 3 does not divide the step count: the scan's remainder steps must be taken too.
+        monkeypatch.setattr(rollout, "SCAN_UNROLL", unroll)
+        out[solver, dots, unroll] = jax.jit(jax.vmap(lambda v: fj.simulate(problem, v)))(x)
+    ref = out["lu", "dot", 1]
     assert bool(np.all(ref.ok))
     for key, m in out.items():
         assert bool(np.all(m.ok)), key

@@ -1,12 +1,16 @@
-"""CP-PSO compile time (issue 5, target 3: at most 10 s): experiment A's two programs (the
-initial swarm and a chunk of iterations) compiled one after the other, as
-``experiments.run_pso`` does, against both at once on two threads (XLA releases the GIL while
-it compiles). On this 2-core CPU the two threads gained nothing (10.5 against 10.1 s), so
-``run_pso`` stays sequential; the GPU machine's 16 cores are untested.
+"""CP-PSO compile time (issue 5, target 3: at most 10 s) for experiment A (200 iterations × 64
+particles).
 
-Each measurement runs in a fresh subprocess (no in-process compilation cache; the persistent
-cache is off), the two modes alternating, ``--repeats`` rounds; medians reported. Tracing
-(``lower``) is timed apart from XLA's compile.
+- ``two``: the sessions 1-5 design, two programs each holding the fitness: the initial swarm
+  (``pso.init``) and a chunk of iterations (``pso.run``), compiled in turn;
+- ``one``: ``experiments.pso_programs`` as ``run_pso`` uses it now: an initial swarm without the
+  fitness (``pso.init_unevaluated``) and one loop (``pso.advance``) whose first step evaluates
+  it, so XLA compiles the fitness once.
+
+(Compiling ``two``'s programs at once on two threads gained nothing on this 2-core CPU, 10.5
+against 10.1 s, session 5.) Each measurement runs in a fresh subprocess (no in-process
+compilation cache; the persistent cache is off), the modes alternating, ``--repeats`` rounds;
+medians reported. Tracing (``lower``) is timed apart from XLA's compile.
 
 Usage::
 
@@ -27,34 +31,38 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
 CHILD = r"""
-import concurrent.futures, json, sys, time
+import json, sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
 from flexjax import experiments
 from flexjax.io import config as cfgmod
-
+from flexjax.optim import pso
 mode, dt = sys.argv[1], float(sys.argv[2])
 cfg = cfgmod.with_overrides(cfgmod.load_config("paper_a"), {
     "optimizer.iterations": 200, "optimizer.swarm": 64, "optimizer.chunk": 200,
     "simulation.newton_iterations": 1, "simulation.dt": dt, "simulation.integrator": "gl3"})
 opt = experiments.make_optimisation(experiments.make_setup(cfg))
-init_j, run_j = experiments.pso_programs(opt)
 keys = jax.numpy.stack([jax.random.PRNGKey(0)])
+include = jax.numpy.zeros((1, opt.params.lower.shape[0]), opt.setup.dtype)
 t0 = time.perf_counter()
-li = init_j.lower(keys, opt.problem)
-lr = run_j(200).lower(jax.eval_shape(init_j, keys, opt.problem), opt.problem)
+if mode == "two":
+    init_j = jax.jit(jax.vmap(lambda k: pso.init(k, opt.params, opt.fitness, 64, include)))
+    run_j = jax.jit(jax.vmap(lambda st: pso.run(opt.params, st, opt.fitness, 200)))
+    lowered = [init_j.lower(keys), run_j.lower(jax.eval_shape(init_j, keys))]
+else:
+    init_j, advance_j = experiments.pso_programs(opt, length=201)
+    lowered = [init_j.lower(keys),
+               advance_j.lower(jax.eval_shape(init_j, keys), opt.problem, jax.numpy.int32(0))]
 lower_s = time.perf_counter() - t0
 t0 = time.perf_counter()
-if mode == "sequential":
-    li.compile(); lr.compile()
-else:
-    with concurrent.futures.ThreadPoolExecutor(2) as ex:
-        for f in [ex.submit(li.compile), ex.submit(lr.compile)]:
-            f.result()
+for low in lowered:
+    low.compile()
 compile_s = time.perf_counter() - t0
 print(json.dumps({"mode": mode, "lower_s": lower_s, "compile_s": compile_s,
                   "device": jax.devices()[0].device_kind}))
 """
+
+MODES = ("two", "one")
 
 
 def main(argv=None) -> int:
@@ -67,7 +75,7 @@ def main(argv=None) -> int:
     env = dict(os.environ, FLEXJAX_CACHE_DIR="", JAX_ENABLE_COMPILATION_CACHE="false")
     rows = []
     for _ in range(args.repeats):
-        for mode in ("sequential", "parallel"):
+        for mode in MODES:
             out = subprocess.run([sys.executable, "-c", CHILD, mode, str(args.dt)], env=env,
                                  capture_output=True, text=True, check=True)
             rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
@@ -75,11 +83,14 @@ def main(argv=None) -> int:
             print(f"{mode:10s}: trace {r['lower_s']:.2f} s, compile {r['compile_s']:.2f} s, "
                   f"total {r['lower_s'] + r['compile_s']:.2f} s ({r['device']})", flush=True)
     summary = {}
-    for mode in ("sequential", "parallel"):
+    for mode in MODES:
         rs = [r for r in rows if r["mode"] == mode]
         summary[mode] = {k: float(np.median([r[k] for r in rs])) for k in ("lower_s", "compile_s")}
     result = {"device": rows[0]["device"], "dt": args.dt, "rows": rows, "median": summary}
     print("median:", json.dumps(summary))
+    total = {m: summary[m]["lower_s"] + summary[m]["compile_s"] for m in MODES}
+    print(f"trace + compile: two programs {total['two']:.2f} s, one {total['one']:.2f} s "
+          f"({total['two'] / total['one']:.2f}x)")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
@@ -89,11 +100,17 @@ def main(argv=None) -> int:
         m = summary
         common.update_results_md("bench_compile", f"""## CP-PSO compile time (`bench_compile.py`)
 
-{result['device']}, {common.now()}; experiment A's programs (initial swarm; 200 iterations × 64
-particles), gl3 dt {args.dt * 1e3:g} ms, a fresh process per measurement, median of
-{args.repeats}. Sequential: trace {m['sequential']['lower_s']:.2f} s + compile
-{m['sequential']['compile_s']:.2f} s (what `run_pso` does); both programs compiled at once on
-two threads: trace {m['parallel']['lower_s']:.2f} s + compile {m['parallel']['compile_s']:.2f} s.
+{result['device']}, {common.now()}; experiment A's programs (200 iterations × 64 particles),
+gl3 dt {args.dt * 1e3:g} ms, a fresh process per measurement, median of {args.repeats}.
+
+| programs | trace [s] | compile [s] | total [s] |
+|---|---|---|---|
+| two, each with the fitness (`pso.init`, `pso.run`; sessions 1-5) | {summary['two']['lower_s']:.2f} | {summary['two']['compile_s']:.2f} | {total['two']:.2f} |
+| one fitness (`pso.init_unevaluated`, `pso.advance`; `run_pso` now) | {summary['one']['lower_s']:.2f} | {summary['one']['compile_s']:.2f} | {total['one']:.2f} |
+
+The single fitness call site takes {total['two'] / total['one']:.2f}× less time to trace and compile.
+(Session 5: compiling the two programs at once on two threads gained nothing here, 10.5 against
+10.1 s.)
 """)
     return 0
 

@@ -317,26 +317,24 @@ class _Progress:
             self.bar.close()
 
 
-def pso_programs(opt: Optimisation, task_axis: int | None = None):
+def pso_programs(opt: Optimisation, task_axis: int | None = None, length: int = 1):
     """The two jitted CP-PSO programs of :func:`run_pso`, batched over seeds (axis 0):
-    ``init(keys (B, 2), problem)`` → swarm state (the initial trajectory is particle 0), and
-    ``run(n)(state, problem)`` → (state, best fitness per iteration (B, n)) for n iterations.
-    ``task_axis`` 0 when the problem is stacked per seed, None when shared."""
-    S, D = opt.setup.cfg.optimizer.swarm, opt.params.lower.shape[0]
+    ``init(keys (B, 2))`` → an unevaluated swarm (``pso.init_unevaluated``; the initial
+    trajectory is particle 0), and ``advance(state, problem, n)`` → (state, best fitness after
+    each step (B, length)) for a traced n ≤ ``length`` steps (``pso.advance``). The fitness
+    appears only in ``advance``, so it is compiled once: the first call's extra step evaluates
+    the initial swarm. ``task_axis`` 0 when the problem is stacked per seed, None when shared."""
+    S = opt.setup.cfg.optimizer.swarm
+    D = opt.params.lower.shape[0]
     include = jnp.zeros((1, D), opt.setup.dtype)  # the initial trajectory itself
 
-    def fit(prob):
-        return lambda x: opt.fitness_of(prob, x)
-
     init = jax.jit(jax.vmap(
-        lambda key, prob: pso.init(key, opt.params, fit(prob), S, include=include),
-        in_axes=(0, task_axis)))
-
-    def run(n: int):
-        return jax.jit(jax.vmap(lambda st, prob: pso.run(opt.params, st, fit(prob), n),
-                                in_axes=(0, task_axis)))
-
-    return init, run
+        lambda key: pso.init_unevaluated(key, opt.params, S, include=include)))
+    advance = jax.jit(jax.vmap(
+        lambda st, prob, n: pso.advance(opt.params, st, lambda x: opt.fitness_of(prob, x), n,
+                                        length),
+        in_axes=(0, task_axis, None)))
+    return init, advance
 
 
 def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
@@ -367,21 +365,23 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     task_axis = None if problems is None else 0
     probs = opt.problem if problems is None else problems
 
-    init_j, run_j = pso_programs(opt, task_axis)
-    state_shape = jax.eval_shape(init_j, keys, probs)
-    compiled: dict[int, Any] = {}
+    # One program for every chunk: ``chunk`` iterations, plus the initial evaluation in the first.
+    init_j, advance_j = pso_programs(opt, task_axis, length=chunk + 1)
+    state_shape = jax.eval_shape(init_j, keys)
     compile_time = 0.0
+    advance_c = None
 
-    def runner(n):
-        nonlocal compile_time
-        if n not in compiled:
+    def advance(state, steps):
+        nonlocal compile_time, advance_c
+        if advance_c is None:
             c0 = time.perf_counter()
-            compiled[n] = run_j(n).lower(state_shape, probs).compile()
+            advance_c = advance_j.lower(state_shape, probs, jnp.int32(0)).compile()
             compile_time += time.perf_counter() - c0
-        return compiled[n]
+        return advance_c(state, probs, jnp.int32(steps))
 
     checkpointer = None
     state = None
+    history = [[] for _ in seeds]
     if checkpoint_dir is not None:
         from flexjax.io.checkpoint import Checkpointer
 
@@ -393,31 +393,34 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
                     "--resume", f"checkpoint has seeds {meta.get('seeds')}, not {seeds}"
                 )
             history = [list(h) for h in meta["history"]]
-    if state is None:
+    pending = state is None  # the initial swarm is evaluated by the first chunk's first step
+    if pending:
         c0 = time.perf_counter()
-        init_c = init_j.lower(keys, probs).compile()
+        init_c = init_j.lower(keys).compile()
         compile_time += time.perf_counter() - c0
-        state = init_c(keys, probs)
-        history = [[float(f)] for f in np.asarray(state.global_best_fitness)]
-    done = int(np.asarray(state.iteration)[0])
+        state = init_c(keys)
+        done = 0
+    else:
+        done = int(np.asarray(state.iteration)[0])
     resumed_from = done
-    if done < o.iterations:
-        runner(min(chunk, o.iterations - done))
+    if pending or done < o.iterations:
+        advance(state, 0)  # compiles outside the timed loop (0 steps change nothing)
     bar = _Progress(o.iterations, progress, initial=done)
     run_start = time.perf_counter()
     try:
-        while done < o.iterations:
+        while pending or done < o.iterations:
             n = min(chunk, o.iterations - done)
-            fn = runner(n)
+            steps = n + int(pending)
             t_chunk = time.perf_counter()
-            state, hist = fn(state, probs)
-            hist = np.asarray(hist)  # (B, n); blocks until the chunk is done
+            state, hist = advance(state, steps)
+            hist = np.asarray(hist)[:, :steps]  # (B, steps); blocks until the chunk is done
             dt = time.perf_counter() - t_chunk
             for b in range(len(seeds)):
                 history[b].extend(float(h) for h in hist[b])
             done += n
+            pending = False
             best = float(np.min(np.asarray(state.global_best_fitness)))
-            bar.update(n, best, n * S * len(seeds) / max(dt, 1e-9))
+            bar.update(n, best, steps * S * len(seeds) / max(dt, 1e-9))
             if checkpointer is not None and (done % every == 0 or done == o.iterations):
                 checkpointer.save(done, state, {"seeds": seeds, "history": history})
             if stop_after is not None and done >= stop_after:

@@ -161,6 +161,64 @@ def test_vmap_over_seeds_and_tasks_equals_single_runs():
         np.testing.assert_array_equal(history_b[i], history)
 
 
+def _reference_init(key, params, fitness_fn, swarm_size):
+    """The initial swarm written out directly (uniform box, ±½ v_max, evaluated, argmin)."""
+    key, key_x, key_v = jax.random.split(key, 3)
+    dim = params.lower.shape[0]
+    x = params.lower[None, :] + jax.random.uniform(key_x, (swarm_size, dim)) * (
+        params.upper - params.lower)[None, :]
+    v = pso.INIT_VELOCITY_FRACTION * jax.random.uniform(
+        key_v, (swarm_size, dim), minval=-1.0, maxval=1.0) * params.v_max[None, :]
+    f = fitness_fn(x)
+    return x, v, f, key
+
+
+def test_init_is_the_first_step_of_an_unevaluated_swarm():
+    """init = init_unevaluated then one step: positions and velocities not moved, the key not
+    consumed, the bests those of the initial positions (written out independently here)."""
+    params = _sphere_params()
+    key = jax.random.PRNGKey(3)
+    fresh = pso.init_unevaluated(key, params, SWARM)
+    assert int(fresh.iteration) == -1 and int(fresh.evaluations) == 0
+    assert np.all(np.isinf(np.asarray(fresh.best_fitness)))
+    state = _init(key, params, sphere, SWARM)
+    x, v, f, k = _reference_init(key, params, sphere, SWARM)
+    np.testing.assert_allclose(np.asarray(state.position), np.asarray(x), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.velocity), np.asarray(v), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(state.best_fitness), np.asarray(f), rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(state.key), np.asarray(k))
+    assert int(np.argmin(np.asarray(f))) == int(np.argmin(np.asarray(state.best_fitness)))
+    np.testing.assert_allclose(float(state.global_best_fitness), float(np.min(f)), rtol=1e-5)
+    assert int(state.iteration) == 0 and int(state.evaluations) == SWARM
+
+
+def test_advance_with_a_traced_count_equals_run():
+    """One compiled ``advance`` (traced step count ≤ length) serves every chunk: from an
+    unevaluated swarm, 21 steps then 20 are bitwise 41 in one call, and equal init then run(40)
+    (another program, so to round-off), state and history."""
+    params = _sphere_params()
+    key = jax.random.PRNGKey(4)
+    length = 41
+    adv = jax.jit(lambda st, n: pso.advance(params, st, sphere, n, length))
+    fresh = pso.init_unevaluated(key, params, SWARM)
+    a, h1 = adv(fresh, jnp.int32(21))
+    a, h2 = adv(a, jnp.int32(20))
+    assert np.all(np.isinf(np.asarray(h2)[20:]))  # entries past a chunk's steps stay empty
+    whole, h = adv(fresh, jnp.int32(41))
+    _assert_trees_equal(a, whole)
+    np.testing.assert_array_equal(np.asarray(h), np.concatenate([h1[:21], h2[:20]]))
+    ref0 = _init(key, params, sphere, SWARM)
+    ref, hist = _run(params, ref0, sphere, 40)
+    assert int(whole.iteration) == 40 and int(whole.evaluations) == 41 * SWARM
+    for x, y in zip(jax.tree.leaves(whole), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        np.asarray(h), np.concatenate([[float(ref0.global_best_fitness)], np.asarray(hist)]),
+        rtol=1e-10)
+    _, h0 = adv(whole, jnp.int32(0))  # zero steps: nothing changes
+    assert np.all(np.isinf(np.asarray(h0)))
+
+
 def test_nan_fitness_counts_as_inf():
     """Particles whose fitness is NaN never become personal or global bests."""
 

@@ -168,29 +168,23 @@ def _evaluate(fitness_fn: FitnessFn, position: jax.Array, dtype) -> jax.Array:
     return jnp.where(jnp.isnan(fitness), jnp.inf, fitness)
 
 
-def init(
+def init_unevaluated(
     key: jax.Array,
     params: PSOParams,
-    fitness_fn: FitnessFn,
     swarm_size: int,
     include: jax.Array | None = None,
 ) -> SwarmState:
-    """A fresh swarm: positions uniform in the box, velocities uniform in ±½ v_max.
+    """A fresh swarm whose positions are not evaluated yet: the first `step` evaluates them
+    (without moving them) and so completes what `init` does.
 
-    Args:
-      key: PRNG key, raw uint32 (2,) as from `jax.random.PRNGKey` (a typed key is converted).
-      params: PSO coefficients and search box (D dimensions).
-      fitness_fn: (S, D) → (S,) fitness to minimise; evaluated once here.
-      swarm_size: number of particles S (static Python int).
-      include: optional (k, D) positions, k ≤ S, used as the first k particles (e.g. the zero
-        increment = the initial trajectory, so the result is never worse than it). They are
-        clipped to the box like every position; their velocities are random like the others.
+    Lets a driver run the initial evaluation and the iterations through one fitness call site
+    (one `step` in one compiled loop): XLA then compiles the fitness once instead of twice.
+
+    Args: as for `init`, without the fitness.
 
     Returns:
-      SwarmState with iteration = 0 and evaluations = S.
-
-    Raises:
-      ValueError: on bad shapes (at trace time).
+      SwarmState with iteration = −1, evaluations = 0, every best fitness +inf and the bests'
+      positions the initial positions (so an all-NaN first evaluation leaves what `init` leaves).
     """
     if swarm_size < 1:
         raise ValueError(f"pso: swarm_size must be >= 1, got {swarm_size}")
@@ -212,23 +206,54 @@ def init(
             )
         position = position.at[: include.shape[0]].set(include)
         position = jnp.clip(position, lower[None, :], upper[None, :])
-    fitness = _evaluate(fitness_fn, position, dtype)
-    best = jnp.argmin(fitness)
+    inf = jnp.full((swarm_size,), jnp.inf, dtype)
     return SwarmState(
         position=position,
         velocity=velocity,
         best_position=position,
-        best_fitness=fitness,
-        global_best_position=position[best],
-        global_best_fitness=fitness[best],
+        best_fitness=inf,
+        global_best_position=position[0],
+        global_best_fitness=inf[0],
         key=key,
-        iteration=jnp.zeros((), jnp.int32),
-        evaluations=jnp.asarray(swarm_size, jnp.int32),
+        iteration=jnp.full((), -1, jnp.int32),
+        evaluations=jnp.zeros((), jnp.int32),
     )
+
+
+def init(
+    key: jax.Array,
+    params: PSOParams,
+    fitness_fn: FitnessFn,
+    swarm_size: int,
+    include: jax.Array | None = None,
+) -> SwarmState:
+    """A fresh swarm: positions uniform in the box, velocities uniform in ±½ v_max.
+
+    Args:
+      key: PRNG key, raw uint32 (2,) as from `jax.random.PRNGKey` (a typed key is converted).
+      params: PSO coefficients and search box (D dimensions).
+      fitness_fn: (S, D) → (S,) fitness to minimise; evaluated once here.
+      swarm_size: number of particles S (static Python int).
+      include: optional (k, D) positions, k ≤ S, used as the first k particles (e.g. the zero
+        increment = the initial trajectory, so the result is never worse than it). They are
+        clipped to the box like every position; their velocities are random like the others.
+
+    Returns:
+      SwarmState with iteration = 0 and evaluations = S: `init_unevaluated` and its first
+      `step`.
+
+    Raises:
+      ValueError: on bad shapes (at trace time).
+    """
+    return step(params, init_unevaluated(key, params, swarm_size, include), fitness_fn)
 
 
 def step(params: PSOParams, state: SwarmState, fitness_fn: FitnessFn) -> SwarmState:
     """One synchronous CP-PSO iteration (eq. 14), then fitness and best updates.
+
+    A swarm from `init_unevaluated` (iteration −1) is not moved: this step evaluates its
+    initial positions and draws no random numbers (selected with ``where``, so the fitness
+    stays one call site).
 
     Args:
       params: PSO coefficients and search box.
@@ -245,6 +270,7 @@ def step(params: PSOParams, state: SwarmState, fitness_fn: FitnessFn) -> SwarmSt
     v_max = params.v_max[None, :]
     dtype = state.position.dtype
     x = state.position
+    fresh = state.iteration < 0
     key, key_1, key_2 = jax.random.split(state.key, 3)
     r1 = jax.random.uniform(key_1, x.shape, dtype)
     r2 = jax.random.uniform(key_2, x.shape, dtype)
@@ -259,6 +285,9 @@ def step(params: PSOParams, state: SwarmState, fitness_fn: FitnessFn) -> SwarmSt
     position = jnp.clip(unclipped, lower, upper)
     # Absorbing walls: a clipped component stops, instead of pressing on against the wall.
     velocity = jnp.where(position == unclipped, velocity, jnp.zeros_like(velocity))
+    position = jnp.where(fresh, x, position)
+    velocity = jnp.where(fresh, state.velocity, velocity)
+    key = jnp.where(fresh, state.key, key)
 
     fitness = _evaluate(fitness_fn, position, state.best_fitness.dtype)
     improved = fitness < state.best_fitness  # Strict: ties keep the old personal best.
@@ -309,3 +338,32 @@ def run(
         return carry, carry.global_best_fitness
 
     return jax.lax.scan(body, state, None, length=n_iterations)
+
+
+def advance(
+    params: PSOParams, state: SwarmState, fitness_fn: FitnessFn, n_steps: jax.Array, length: int
+) -> tuple[SwarmState, jax.Array]:
+    """`n_steps` steps, a traced count ≤ ``length``, in one ``while`` loop.
+
+    One compiled program then serves every chunk size up to ``length`` (a driver's full chunks,
+    its last, shorter one, and a first one that also evaluates an `init_unevaluated` swarm), so
+    the fitness is compiled once. Same states as `run` for the same number of steps.
+
+    Args:
+      n_steps: () int, 0 ≤ n_steps ≤ length (not checked on device: larger counts stop at
+        ``length`` entries of history but keep stepping).
+      length: size of the history buffer (static Python int ≥ 1).
+
+    Returns:
+      (final state, history) with history (length,): the global best fitness after each step,
+      +inf after the n_steps-th.
+    """
+    dtype = state.global_best_fitness.dtype
+    hist = jnp.full((length,), jnp.inf, dtype)
+
+    def body(i, carry):
+        st, h = carry
+        st = step(params, st, fitness_fn)
+        return st, jax.lax.dynamic_update_index_in_dim(h, st.global_best_fitness, i, 0)
+
+    return jax.lax.fori_loop(0, n_steps, body, (state, hist))

@@ -71,7 +71,13 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--dt", type=float, default=0.0125)
     p.add_argument("--record", action="store_true")
+    p.add_argument("--from-json", metavar="PATH", help="record a saved run, measure nothing")
     args = p.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            result = json.load(f)
+        _record(result, os.path.relpath(args.from_json))
+        return 0
     env = dict(os.environ, FLEXJAX_CACHE_DIR="", JAX_ENABLE_COMPILATION_CACHE="false")
     rows = []
     for _ in range(args.repeats):
@@ -86,7 +92,8 @@ def main(argv=None) -> int:
     for mode in MODES:
         rs = [r for r in rows if r["mode"] == mode]
         summary[mode] = {k: float(np.median([r[k] for r in rs])) for k in ("lower_s", "compile_s")}
-    result = {"device": rows[0]["device"], "dt": args.dt, "rows": rows, "median": summary}
+    result = {"device": rows[0]["device"], "dt": args.dt, "rows": rows, "median": summary,
+              "repeats": args.repeats, "date": _now()}
     print("median:", json.dumps(summary))
     total = {m: summary[m]["lower_s"] + summary[m]["compile_s"] for m in MODES}
     print(f"trace + compile: two programs {total['two']:.2f} s, one {total['one']:.2f} s "
@@ -95,24 +102,37 @@ def main(argv=None) -> int:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
     if args.record:
-        import _common as common
+        _record(result, args.json and os.path.relpath(args.json))
+    return 0
 
-        m = summary
-        common.update_results_md("bench_compile", f"""## CP-PSO compile time (`bench_compile.py`)
 
-{result['device']}, {common.now()}; experiment A's programs (200 iterations × 64 particles),
-gl3 dt {args.dt * 1e3:g} ms, a fresh process per measurement, median of {args.repeats}.
+def _now():
+    import _common as common
+
+    return common.now()
+
+
+def _record(result, raw=None):
+    import _common as common
+
+    summary = result["median"]
+    total = {m: summary[m]["lower_s"] + summary[m]["compile_s"] for m in MODES}
+    name = "bench_compile" if result["device"] == "cpu" else "bench_compile_gpu"
+    common.update_results_md(name, f"""## CP-PSO compile time on {result['device']} (`bench_compile.py`)
+
+{result['device']}, {result.get('date', '?')}; experiment A's programs (200 iterations × 64
+particles), gl3 dt {result['dt'] * 1e3:g} ms, a fresh process per measurement, median of
+{result.get('repeats', '?')}; raw `{raw or '-'}`.
 
 | programs | trace [s] | compile [s] | total [s] |
 |---|---|---|---|
 | two, each with the fitness (`pso.init`, `pso.run`; sessions 1-5) | {summary['two']['lower_s']:.2f} | {summary['two']['compile_s']:.2f} | {total['two']:.2f} |
 | one fitness (`pso.init_unevaluated`, `pso.advance`; `run_pso` now) | {summary['one']['lower_s']:.2f} | {summary['one']['compile_s']:.2f} | {total['one']:.2f} |
 
-The single fitness call site takes {total['two'] / total['one']:.2f}× less time to trace and compile.
-(Session 5: compiling the two programs at once on two threads gained nothing here, 10.5 against
-10.1 s.)
+The single fitness call site takes {total['two'] / total['one']:.2f}× less time to trace and
+compile. (Session 5: compiling the two programs at once on two threads gained nothing on the
+2-core CPU, 10.5 against 10.1 s.)
 """)
-    return 0
 
 
 if __name__ == "__main__":

@@ -23,7 +23,11 @@ import _common as common  # noqa: E402
 from record_gpu_pallas import _expa_part, _load  # noqa: E402
 
 
-def records(folder: str) -> list[dict]:
+def records(folder: str, variant: str | None = None,
+            pso_files=("pso.json", "pso_dot.json"), kernel="vmapped scan, eigenbasis Newton solve",
+            small_dots="dot") -> list[dict]:
+    """Records of one device call's folder; ``variant`` is the step variant whose best batch is
+    ``gpu_sims_per_s_lbr4`` (default eigen:dot), ``pso_files`` the experiment-A JSON to use."""
     from bench_newton_solver import _normalise
 
     out = []
@@ -32,7 +36,8 @@ def records(folder: str) -> list[dict]:
         solver = _normalise(solver)
         device = f"gpu: {solver['device'].split(':', 1)[1]} (jax {solver['versions']['jax']})"
         date = solver["date"][:10]
-        variant = "eigen:dot" if "eigen:dot" in solver["variants"] else solver["variants"][-1]
+        if variant is None:
+            variant = "eigen:dot" if "eigen:dot" in solver["variants"] else solver["variants"][-1]
         best = max(solver["throughput"], key=lambda r: r[variant]["sims_per_s"])
         st = solver["setting"]
         setting = (f"{st['integrator']} dt {st['dt'] * 1e3:g} ms, 1 Newton, {st['dtype']}, 20 s, "
@@ -51,12 +56,13 @@ def records(folder: str) -> list[dict]:
                 batch=best["batch"],
                 rows=[{"batch": r["batch"], "speedup": r[variant]["speedup"]}
                       for r in solver["throughput"]]))
-    pso = _load(folder, "pso.json", "pso_dot.json")
+    pso = _load(folder, *pso_files)
     if pso:
         device = f"gpu: {pso['device'].split(':', 1)[1]} (jax {pso['jax']})"
-        out += _expa_part(pso, device, pso["date"], kernel="vmapped scan, eigenbasis Newton solve",
+        out += _expa_part(pso, device, pso["date"], kernel=kernel,
                           command="bench_gpu.py --skip-throughput --skip-shipped "
-                                  "--expa-iterations 200 --expa-dts 0.0125")[1]
+                                  f"--expa-iterations 200 --expa-dts 0.0125 --small-dots "
+                                  f"{small_dots}")[1]
     return out
 
 

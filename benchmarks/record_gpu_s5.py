@@ -66,14 +66,18 @@ def records(folder: str, variant: str | None = None,
     return out
 
 
+def publish(recs: list[dict]) -> None:
+    """Prints the records and writes them into results.json."""
+    for r in recs:
+        print(f"{r['name']:32s} {r['device']:40s} {r['value']:.4g} {r['unit']}")
+    common.update_results_json(recs)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dir", required=True)
     args = p.parse_args(argv)
-    recs = records(args.dir)
-    for r in recs:
-        print(f"{r['name']:32s} {r['device']:40s} {r['value']:.4g} {r['unit']}")
-    common.update_results_json(recs)
+    publish(records(args.dir))
     return 0
 
 

@@ -59,9 +59,7 @@ def main(argv=None) -> int:
             tot["two"], tot["two"] / tot["one"], date=comp.get("date", "?")[:10],
             device=f"gpu: {comp['device']} (jax {jax_v})",
             note="experiment A's CP-PSO programs, trace + compile, gl3 12.5 ms; target 10 s"))
-    for r in recs:
-        print(f"{r['name']:32s} {r['device']:40s} {r['value']:.4g} {r['unit']}")
-    common.update_results_json(recs)
+    record_gpu_s5.publish(recs)
     return 0
 
 

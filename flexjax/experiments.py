@@ -369,15 +369,6 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     init_j, advance_j = pso_programs(opt, task_axis, length=chunk + 1)
     state_shape = jax.eval_shape(init_j, keys)
     compile_time = 0.0
-    advance_c = None
-
-    def advance(state, steps):
-        nonlocal compile_time, advance_c
-        if advance_c is None:
-            c0 = time.perf_counter()
-            advance_c = advance_j.lower(state_shape, probs, jnp.int32(0)).compile()
-            compile_time += time.perf_counter() - c0
-        return advance_c(state, probs, jnp.int32(steps))
 
     checkpointer = None
     state = None
@@ -393,18 +384,20 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
                     "--resume", f"checkpoint has seeds {meta.get('seeds')}, not {seeds}"
                 )
             history = [list(h) for h in meta["history"]]
-    pending = state is None  # the initial swarm is evaluated by the first chunk's first step
-    if pending:
+    if state is None:
         c0 = time.perf_counter()
         init_c = init_j.lower(keys).compile()
         compile_time += time.perf_counter() - c0
         state = init_c(keys)
-        done = 0
-    else:
-        done = int(np.asarray(state.iteration)[0])
+    # Iteration −1: the initial swarm, evaluated by the first chunk's first step.
+    done = int(np.asarray(state.iteration)[0])
+    pending = done < 0
+    done = max(done, 0)
     resumed_from = done
-    if pending or done < o.iterations:
-        advance(state, 0)  # compiles outside the timed loop (0 steps change nothing)
+    if pending or done < o.iterations:  # compiled outside the timed loop
+        c0 = time.perf_counter()
+        advance_c = advance_j.lower(state_shape, probs, jnp.int32(0)).compile()
+        compile_time += time.perf_counter() - c0
     bar = _Progress(o.iterations, progress, initial=done)
     run_start = time.perf_counter()
     try:
@@ -412,7 +405,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             n = min(chunk, o.iterations - done)
             steps = n + int(pending)
             t_chunk = time.perf_counter()
-            state, hist = advance(state, steps)
+            state, hist = advance_c(state, probs, jnp.int32(steps))
             hist = np.asarray(hist)[:, :steps]  # (B, steps); blocks until the chunk is done
             dt = time.perf_counter() - t_chunk
             for b in range(len(seeds)):

@@ -252,8 +252,8 @@ def step(params: PSOParams, state: SwarmState, fitness_fn: FitnessFn) -> SwarmSt
     """One synchronous CP-PSO iteration (eq. 14), then fitness and best updates.
 
     A swarm from `init_unevaluated` (iteration −1) is not moved: this step evaluates its
-    initial positions and draws no random numbers (selected with ``where``, so the fitness
-    stays one call site).
+    initial positions and keeps its key (the move is computed and discarded with ``where``, so
+    the fitness stays one call site).
 
     Args:
       params: PSO coefficients and search box.
@@ -317,7 +317,8 @@ def step(params: PSOParams, state: SwarmState, fitness_fn: FitnessFn) -> SwarmSt
 def run(
     params: PSOParams, state: SwarmState, fitness_fn: FitnessFn, n_iterations: int
 ) -> tuple[SwarmState, jax.Array]:
-    """`n_iterations` steps under `lax.scan`.
+    """`n_iterations` steps: `advance` with the count static (XLA's loop then has a known trip
+    count) and the history exactly n_iterations long.
 
     Running in chunks (run(a) then run(b)) gives the same state as run(a + b): the PRNG key
     travels in the state.
@@ -332,22 +333,19 @@ def run(
       (final state, history) where history (n_iterations,) is the global best fitness after each
       step.
     """
-
-    def body(carry: SwarmState, _):
-        carry = step(params, carry, fitness_fn)
-        return carry, carry.global_best_fitness
-
-    return jax.lax.scan(body, state, None, length=n_iterations)
+    state, history = advance(params, state, fitness_fn, n_iterations, max(n_iterations, 1))
+    return state, history[:n_iterations]
 
 
 def advance(
     params: PSOParams, state: SwarmState, fitness_fn: FitnessFn, n_steps: jax.Array, length: int
 ) -> tuple[SwarmState, jax.Array]:
-    """`n_steps` steps, a traced count ≤ ``length``, in one ``while`` loop.
+    """`n_steps` steps, a count ≤ ``length`` (traced: one ``while`` loop), keeping the global
+    best fitness after each.
 
     One compiled program then serves every chunk size up to ``length`` (a driver's full chunks,
     its last, shorter one, and a first one that also evaluates an `init_unevaluated` swarm), so
-    the fitness is compiled once. Same states as `run` for the same number of steps.
+    the fitness is compiled once.
 
     Args:
       n_steps: () int, 0 ≤ n_steps ≤ length (not checked on device: larger counts stop at

@@ -178,9 +178,10 @@ _static_deflection = jax.jit(static_deflection, static_argnames="iterations")
 NEWTON_TOLERANCE_REL = 1e-3
 
 # Time steps per iteration of the scan's loop, read at trace time. Unrolling lets XLA fuse
-# across consecutive steps and pays the loop's per-iteration cost (on a GPU, a condition
-# kernel and a copy of the predicate to the host) once per SCAN_UNROLL steps, at the price of
-# a program SCAN_UNROLL times longer to compile. benchmarks/bench_newton_solver.py measures it.
+# across consecutive steps and pays the loop's per-iteration cost once per SCAN_UNROLL steps,
+# for a longer program to compile. On the 2-core CPU 4 and 16 were slower (0.56× and 0.31× at
+# batch 1, benchmarks/scan_unroll_cpu.json), so 1 it is; bench_newton_solver.py's variants
+# (SOLVER:DOTS:UNROLL) measure it on other devices.
 SCAN_UNROLL = 1
 
 

@@ -29,6 +29,7 @@ import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
+import _common as common  # noqa: E402
 
 CHILD = r"""
 import json, sys, time
@@ -92,8 +93,10 @@ def main(argv=None) -> int:
     for mode in MODES:
         rs = [r for r in rows if r["mode"] == mode]
         summary[mode] = {k: float(np.median([r[k] for r in rs])) for k in ("lower_s", "compile_s")}
-    result = {"device": rows[0]["device"], "dt": args.dt, "rows": rows, "median": summary,
-              "repeats": args.repeats, "date": _now()}
+    kind = rows[0]["device"]
+    result = {"device": common.device() if kind == "cpu" else f"gpu: {kind}",
+              "jax": common.versions()["jax"], "dt": args.dt, "rows": rows, "median": summary,
+              "repeats": args.repeats, "date": common.now()}
     print("median:", json.dumps(summary))
     total = {m: summary[m]["lower_s"] + summary[m]["compile_s"] for m in MODES}
     print(f"trace + compile: two programs {total['two']:.2f} s, one {total['one']:.2f} s "
@@ -106,19 +109,20 @@ def main(argv=None) -> int:
     return 0
 
 
-def _now():
-    import _common as common
-
-    return common.now()
-
-
 def _record(result, raw=None):
-    import _common as common
-
+    """The RESULTS.md section (CPU or GPU) and the results.json record ``pso_trace_compile_s``."""
     summary = result["median"]
     total = {m: summary[m]["lower_s"] + summary[m]["compile_s"] for m in MODES}
-    name = "bench_compile" if result["device"] == "cpu" else "bench_compile_gpu"
-    common.update_results_md(name, f"""## CP-PSO compile time on {result['device']} (`bench_compile.py`)
+    cpu = result["device"].startswith("cpu")
+    device = result["device"] if cpu else f"{result['device']} (jax {result.get('jax', '?')})"
+    common.update_results_json([common.record(
+        "pso_trace_compile_s", total["one"], "s", "two fitness call sites (sessions 1-5)",
+        total["two"], total["two"] / total["one"], device=device,
+        date=result.get("date", "?"),
+        note="experiment A's CP-PSO programs (200 x 64), trace + compile, gl3 "
+             f"{result['dt'] * 1e3:g} ms, median of {result.get('repeats', '?')} fresh processes; "
+             "issue 5 target 3: 10 s")])
+    common.update_results_md("bench_compile" if cpu else "bench_compile_gpu", f"""## CP-PSO compile time on {result['device']} (`bench_compile.py`)
 
 {result['device']}, {result.get('date', '?')}; experiment A's programs (200 iterations × 64
 particles), gl3 dt {result['dt'] * 1e3:g} ms, a fresh process per measurement, median of

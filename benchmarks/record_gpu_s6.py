@@ -6,7 +6,7 @@ results.json and RESULTS.md. Nothing is typed by hand: every value is read from 
   its RESULTS.md section via ``bench_newton_solver.py --from-json``;
 * ``newton_solver_cb.json``: the same with the scan's loop in the CUDA graph (XLA_FLAGS);
 * ``compile.json``: CP-PSO's programs, two fitness call sites against one
-  (``bench_compile.py --from-json``), recorded as ``gpu_pso_compile_s``;
+  (``bench_compile.py --from-json``: its section and the record ``pso_trace_compile_s``);
 * ``pso_elementwise.json`` / ``pso_cb.json``: experiment A at paper scale and per-iteration
   time against swarm size.
 
@@ -23,9 +23,7 @@ import sys
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-import _common as common  # noqa: E402
 import record_gpu_s5  # noqa: E402
-from record_gpu_pallas import _load  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -44,21 +42,11 @@ def main(argv=None) -> int:
                                  kernel=f"vmapped scan, eigenbasis Newton solve, "
                                         f"{args.small_dots} small contractions",
                                  small_dots=args.small_dots)
-    path = os.path.join(args.dir, "newton_solver.json")
-    if os.path.exists(path):
-        bench_newton_solver.main(["--from-json", rel(path)])
-    comp = _load(args.dir, "compile.json")
-    if comp:
-        bench_compile._record(comp, rel(os.path.join(args.dir, "compile.json")))
-        tot = {m: comp["median"][m]["lower_s"] + comp["median"][m]["compile_s"]
-               for m in bench_compile.MODES}
-        solver = _load(args.dir, "newton_solver.json") or {}
-        jax_v = (solver.get("versions") or {}).get("jax", "?")
-        recs.append(common.record(
-            "gpu_pso_trace_compile_s", tot["one"], "s", "two fitness call sites (sessions 1-5)",
-            tot["two"], tot["two"] / tot["one"], date=comp.get("date", "?")[:10],
-            device=f"gpu: {comp['device']} (jax {jax_v})",
-            note="experiment A's CP-PSO programs, trace + compile, gl3 12.5 ms; target 10 s"))
+    for name, script in (("newton_solver.json", bench_newton_solver),
+                         ("compile.json", bench_compile)):
+        path = os.path.join(args.dir, name)
+        if os.path.exists(path):
+            script.main(["--from-json", rel(path)])
     record_gpu_s5.publish(recs)
     return 0
 

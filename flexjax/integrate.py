@@ -83,12 +83,35 @@ GAUSS_LEGENDRE_3 = ButcherTableau(
     order=6,
 )
 
+
+
+def gauss_legendre_tableau(stages: int) -> ButcherTableau:
+    """The s-stage Gauss–Legendre collocation tableau (order 2s), computed: c the roots of the
+    shifted Legendre polynomial P_s(2x − 1), a_ij = ∫₀^{c_i} ℓ_j with ℓ_j the Lagrange basis
+    polynomials on c, b the Gauss quadrature weights (= ∫₀¹ ℓ_j); Hairer & Wanner II, §IV.5,
+    eq. 5.3. For s = 2 and 3 it equals the closed forms above to round-off
+    (tests/test_step_variants.py)."""
+    x, w = np.polynomial.legendre.leggauss(stages)
+    c, b = 0.5 * (x + 1.0), 0.5 * w  # b: the quadrature weights, more exact than ∫₀¹ ℓ_j
+    a = np.empty((stages, stages))
+    for j in range(stages):
+        lj = np.polynomial.Polynomial.fromroots(np.delete(c, j))
+        lj = (lj / lj(c[j])).integ()
+        a[:, j] = lj(c) - lj(0.0)
+    return ButcherTableau(a=a, b=b, c=c, order=2 * stages)
+
+
+#: The 4-stage Gauss–Legendre tableau (order 8); 4/3 the work of a 3-stage step per Newton
+#: iteration. On experiment A its converged step stays within 0.5% of Radau up to 20 ms, where
+#: the 3-stage one needs 10 ms (benchmarks/RESULTS.md, ``bench_step_accuracy.py``).
+GAUSS_LEGENDRE_4 = gauss_legendre_tableau(4)
+
 #: Integrators by name (``make_problem(integrator=...)``, config ``simulation.integrator``).
-TABLEAUS = {"gl2": GAUSS_LEGENDRE_2, "gl3": GAUSS_LEGENDRE_3}
+TABLEAUS = {"gl2": GAUSS_LEGENDRE_2, "gl3": GAUSS_LEGENDRE_3, "gl4": GAUSS_LEGENDRE_4}
 
 
 def tableau_for_stages(stages: int) -> ButcherTableau:
-    """The Gauss–Legendre tableau with ``stages`` stages (2 or 3)."""
+    """The Gauss–Legendre tableau with ``stages`` stages (2, 3 or 4)."""
     for tab in TABLEAUS.values():
         if tab.b.size == stages:
             return tab
@@ -270,7 +293,7 @@ def gauss_step(
     drive: StageDrive,
     newton_iterations: int,
 ) -> tuple[DeflectionState, jax.Array]:
-    """One Gauss–Legendre step of size h [s]; the stage count s (2 or 3) is that of ``drive``.
+    """One Gauss–Legendre step of size h [s]; the stage count s (2, 3 or 4) is that of ``drive``.
 
     With s = 2 it is the paper's integrator (eqs. 9–10), also available as :func:`gl2_step`.
 

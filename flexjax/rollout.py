@@ -98,10 +98,11 @@ def make_problem(
         amplitudes summing to 1, the same for every joint: the command becomes
         θ_s(t) = Σ_i A_i θ(t − t_i), which arrives at T + times[-1]; the simulation then runs to
         that arrival (``duration`` of the Problem) and the energies are taken there.
-      integrator: ``gl2`` (2-stage Gauss–Legendre, order 4: the paper's) or ``gl3`` (3 stages,
-        order 6: 1.5× the work per step, for longer steps at the same accuracy). With ``gl3``
-        an unshaped spline's step count is rounded to a multiple of its N+1 intervals, so that
-        every step ends on a knot.
+      integrator: ``gl2`` (2-stage Gauss–Legendre, order 4: the paper's), ``gl3`` (3 stages,
+        order 6: 1.5× the work per step, for longer steps at the same accuracy) or ``gl4``
+        (4 stages, order 8: 2× the work of ``gl2``). With ``gl3`` and ``gl4`` an unshaped
+        spline's step count is rounded to a multiple of its N+1 intervals, so that every step
+        ends on a knot.
     """
     if kind not in TRAJECTORY_KINDS:
         raise ValueError(f"trajectory kind must be one of {TRAJECTORY_KINDS}, got {kind!r}")
@@ -119,7 +120,7 @@ def make_problem(
             raise ValueError("shaper: times must start at 0 and increase, amplitudes sum to 1")
     arrival = float(duration) + float(delays[-1])
     n_steps = max(1, int(round(arrival / dt)))
-    if integrator == "gl3" and kind == "spline" and shaper is None:
+    if integrator != "gl2" and kind == "spline" and shaper is None:
         # Steps end on the spline's knots: its third derivative jumps there, and a jump inside a
         # step caps the global order at 2. Measured on paper_a (8 swarm lanes, against Radau
         # rtol 1e-11): GL3 at 4 ms is within 5.2e-4 unaligned and 2.7e-5 aligned.

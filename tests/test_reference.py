@@ -43,7 +43,7 @@ N_WAYPOINTS = 10
 FAST_DURATION = 2.0  # [s] fast_a; paper_a is the same move in 20 s
 
 _DYNAMICS_TOLERANCE = 1e-9  # relative, M and bias vs MuJoCo C, float64
-_ORDER = {"gl2": 4.0, "gl3": 6.0}  # 2- and 3-stage Gauss–Legendre
+_ORDER = {"gl2": 4.0, "gl3": 6.0, "gl4": 8.0}  # 2-, 3- and 4-stage Gauss–Legendre
 _ORDER_TOLERANCE = 0.3
 _RADAU_TOLERANCE = 5e-3  # relative, V_d and E_vib vs Radau
 _REPLAY_TOLERANCE = 1e-2  # relative, V_d and E_vib vs MuJoCo C RK4
@@ -367,8 +367,10 @@ def test_terms_match_mujoco(name, backend):
 
 _ORDER_DURATION = 0.5  # [s] the fast_a move in 0.5 s (E_vib ≈ 0.04 J)
 # Steps per knot interval: h = T/176 … T/1408 (gl2); gl3 is coarser, so that its errors stay far
-# above rounding (1e-13 of the state) at the finest h.
-_ORDER_MULTIPLES = {"gl2": (16, 32, 64, 128), "gl3": (4, 8, 16, 32)}
+# above rounding (1e-13 of the state) at the finest h. gl4 starts at 8: at 1, 2 and 4 steps per
+# interval it is not yet in its asymptotic range (measured local slopes 3.6, 5.9, 7.6, 7.9 from
+# 1 to 16).
+_ORDER_MULTIPLES = {"gl2": (16, 32, 64, 128), "gl3": (4, 8, 16, 32), "gl4": (8, 16, 32)}
 _ORDER_REFERENCE_MULTIPLE = 512
 _ORDER_NEWTON = 4
 
@@ -415,10 +417,10 @@ def _gl_final_state(robot: Robot, waypoints, duration: float, newton_iterations:
     return final_state
 
 
-@pytest.mark.parametrize("integrator", ["gl2", "gl3"])
+@pytest.mark.parametrize("integrator", ["gl2", "gl3", "gl4"])
 def test_gauss_legendre_order(lbr4, integrator):
-    """The slope of log error against log h is 4 ± 0.3 (gl2) or 6 ± 0.3 (gl3) on a brisk lbr4
-    move (T = 0.5 s).
+    """The slope of log error against log h is 4 ± 0.3 (gl2), 6 ± 0.3 (gl3) or 8 ± 0.3 (gl4) on a
+    brisk lbr4 move (T = 0.5 s).
 
     Error: energy norm √(ΔδᵀKΔδ + Δδ̇ᵀM(B)Δδ̇) of the state at T against the same integrator at
     h = T/5632 (256× more accurate than the finest h tested). 4 Newton iterations, so that the
@@ -483,6 +485,23 @@ def test_fast_a_gl3_at_longer_step_matches_radau(lbr4, radau_fast):
     problem = rollout.make_problem(lbr4, fast_a_waypoints(), FAST_DURATION, dt=0.005, settle=0.0,
                                    newton_iterations=1, integrator="gl3")  # fmt: skip
     assert problem.stages == 3
+    metrics = jax.jit(rollout.simulate)(problem, jnp.zeros((N_WAYPOINTS, 4)))
+    assert bool(metrics.ok)
+    assert _rel(metrics.residual_elastic_energy, radau_fast.residual_elastic_energy) < (
+        _RADAU_TOLERANCE
+    )
+    assert _rel(metrics.residual_vibration_energy, radau_fast.residual_vibration_energy) < (
+        _RADAU_TOLERANCE
+    )
+
+
+def test_fast_a_gl4_at_long_step_matches_radau(lbr4, radau_fast):
+    """The 4-stage integrator (order 8) at 20 ms, 10× the paper's step, converged (3 Newton
+    iterations), puts V_d and E_vib of fast_a within 0.5% of Radau rtol 1e-11 (measured: 4e-6
+    and 4e-4)."""
+    problem = rollout.make_problem(lbr4, fast_a_waypoints(), FAST_DURATION, dt=0.02, settle=0.0,
+                                   newton_iterations=3, integrator="gl4")  # fmt: skip
+    assert problem.stages == 4
     metrics = jax.jit(rollout.simulate)(problem, jnp.zeros((N_WAYPOINTS, 4)))
     assert bool(metrics.ok)
     assert _rel(metrics.residual_elastic_energy, radau_fast.residual_elastic_energy) < (

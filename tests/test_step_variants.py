@@ -24,7 +24,7 @@ def _newton_system(tab, n, rng, h=0.0125):
     return mass, k, d, dense
 
 
-@pytest.mark.parametrize("name", ["gl2", "gl3"])
+@pytest.mark.parametrize("name", ["gl2", "gl3", "gl4"])
 @pytest.mark.parametrize("n", [1, 4, 7])
 def test_eigenbasis_newton_solve_equals_dense_pivoted_solve(name, n):
     tab = integrate.TABLEAUS[name]
@@ -49,6 +49,29 @@ def test_eigenbasis_newton_solve_in_float32_stays_real_float32():
     assert got.dtype == jnp.float32
     want = np.linalg.solve(dense, r.reshape(-1)).reshape(r.shape)
     np.testing.assert_allclose(np.asarray(got), want, atol=1e-5 * np.abs(want).max())
+
+
+def test_computed_gauss_legendre_tableaus_equal_the_closed_forms():
+    for tab in (integrate.GAUSS_LEGENDRE_2, integrate.GAUSS_LEGENDRE_3):
+        got = integrate.gauss_legendre_tableau(tab.b.size)
+        for name in ("a", "b", "c"):
+            np.testing.assert_allclose(getattr(got, name), getattr(tab, name), rtol=0, atol=1e-15)
+        assert got.order == tab.order
+
+
+def test_four_stage_tableau_satisfies_the_order_conditions():
+    """B(8), C(4) and D(4) (Hairer & Wanner II, §IV.5): together they give order 8. Tolerance:
+    round-off of float64 sums of four terms of order 1 (the tableau's own check uses 1e-14)."""
+    tab = integrate.GAUSS_LEGENDRE_4
+    a, b, c = tab.a, tab.b, tab.c
+    assert tab.order == 8
+    tol = 1e-14
+    for k in range(1, 9):
+        assert abs(b @ c ** (k - 1) - 1.0 / k) < tol, k
+    for k in range(1, 5):
+        np.testing.assert_allclose(a @ c ** (k - 1), c**k / k, rtol=0, atol=tol)
+        np.testing.assert_allclose((b * c ** (k - 1)) @ a, b * (1.0 - c**k) / k, rtol=0,
+                                   atol=tol)
 
 
 def test_real_block_form_reconstructs_the_tableau():

@@ -73,7 +73,7 @@ _METHODS = ("cp-pso", "gradient", "hybrid")
 _PENALTY_KINDS = ("sign", "smooth")
 _OBJECTIVES = ("residual_vibration_energy", "residual_elastic_energy")
 _ROBUST_MODES = ("mean", "worst")
-_INTEGRATORS = ("gl2", "gl3")
+_INTEGRATORS = ("gl2", "gl3", "gl4")
 _DTYPES = ("float32", "float64")
 _MONITOR_MODES = ("any", "norm")
 
@@ -136,7 +136,7 @@ class SimulationConfig:
     settle_s: float = 1.0  # window after T for peak residual torque / tip amplitude, >= 0
     newton_iterations: int = 1  # simplified-Newton iterations per step, 1..10
     dtype: str = "float64"  # "float32" | "float64"
-    integrator: str = "gl2"  # "gl2" (2 stages, order 4: the paper's) | "gl3" (3 stages, order 6)
+    integrator: str = "gl2"  # "gl2" (2 stages, order 4: the paper's) | "gl3" (order 6) | "gl4" (8)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -479,29 +479,16 @@ def test_fast_a_matches_radau(fast_run, radau_fast):
     )
 
 
-def test_fast_a_gl3_at_longer_step_matches_radau(lbr4, radau_fast):
-    """The 3-stage integrator (order 6) at 2.5× the step (5 ms, 1 Newton iteration) still puts V_d
-    and E_vib of fast_a within 0.5% of Radau rtol 1e-11."""
-    problem = rollout.make_problem(lbr4, fast_a_waypoints(), FAST_DURATION, dt=0.005, settle=0.0,
-                                   newton_iterations=1, integrator="gl3")  # fmt: skip
-    assert problem.stages == 3
-    metrics = jax.jit(rollout.simulate)(problem, jnp.zeros((N_WAYPOINTS, 4)))
-    assert bool(metrics.ok)
-    assert _rel(metrics.residual_elastic_energy, radau_fast.residual_elastic_energy) < (
-        _RADAU_TOLERANCE
-    )
-    assert _rel(metrics.residual_vibration_energy, radau_fast.residual_vibration_energy) < (
-        _RADAU_TOLERANCE
-    )
-
-
-def test_fast_a_gl4_at_long_step_matches_radau(lbr4, radau_fast):
-    """The 4-stage integrator (order 8) at 20 ms, 10× the paper's step, converged (3 Newton
-    iterations), puts V_d and E_vib of fast_a within 0.5% of Radau rtol 1e-11 (measured: 4e-6
-    and 4e-4)."""
-    problem = rollout.make_problem(lbr4, fast_a_waypoints(), FAST_DURATION, dt=0.02, settle=0.0,
-                                   newton_iterations=3, integrator="gl4")  # fmt: skip
-    assert problem.stages == 4
+@pytest.mark.parametrize("integrator,dt,newton_iterations", [
+    ("gl3", 0.005, 1),  # order 6 at 2.5× the paper's step, one Newton iteration
+    ("gl4", 0.02, 3),  # order 8 at 10× the paper's step, converged (measured: 4e-6 and 4e-4)
+])
+def test_fast_a_at_longer_step_matches_radau(lbr4, radau_fast, integrator, dt, newton_iterations):
+    """The 3- and 4-stage integrators at longer steps still put V_d and E_vib of fast_a within
+    0.5% of Radau rtol 1e-11."""
+    problem = rollout.make_problem(lbr4, fast_a_waypoints(), FAST_DURATION, dt=dt, settle=0.0,
+                                   newton_iterations=newton_iterations, integrator=integrator)
+    assert problem.stages == TABLEAUS[integrator].b.size
     metrics = jax.jit(rollout.simulate)(problem, jnp.zeros((N_WAYPOINTS, 4)))
     assert bool(metrics.ok)
     assert _rel(metrics.residual_elastic_energy, radau_fast.residual_elastic_energy) < (

@@ -175,9 +175,7 @@ def main(argv=None) -> int:
         inc = sim.increments(increments[:B])
         sim.compile(inc)
         m = jax.block_until_ready(sim(inc))  # warm-up and accuracy
-        vals = [peers.Energies(float(m.residual_elastic_energy[i]),
-                               float(m.residual_vibration_energy[i]))
-                for i in range(peers.ACCURACY_LANES)]
+        vals = peers.lane_energies(m, peers.ACCURACY_LANES)
         errs = lane_errors(vals, refs)
         ok = max(errs) <= peers.ACCURACY and bool(np.all(m.ok))
         sims[name] = (sim, inc)

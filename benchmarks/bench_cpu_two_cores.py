@@ -74,9 +74,7 @@ def main(argv=None) -> int:
     m1, m2 = jax.device_get(one(x)), jax.device_get(two(x2))
     errs = []
     for m in (m1, m2):
-        e = [peers.Energies(float(m.residual_elastic_energy[i]),
-                            float(m.residual_vibration_energy[i]))
-             for i in range(peers.ACCURACY_LANES)]
+        e = peers.lane_energies(m, peers.ACCURACY_LANES)
         errs.append(max(peers.relative_error(v, r) for v, r in zip(e, refs)))
     same = float(np.max(np.abs(np.asarray(m2.residual_vibration_energy)
                                / np.asarray(m1.residual_vibration_energy) - 1)))

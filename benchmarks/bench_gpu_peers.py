@@ -124,8 +124,7 @@ def flexjax_section(robot, w0, refs, settings, batches, log):
         fn = jax.jit(jax.vmap(lambda x, p=problem: fj.simulate(p, x, tip=False)))
         x = jnp.asarray(inc_all[:LANES], dtype)
         m = jax.device_get(fn(x))
-        e = [peers.Energies(float(m.residual_elastic_energy[i]),
-                            float(m.residual_vibration_energy[i])) for i in range(LANES)]
+        e = peers.lane_energies(m, LANES)
         acc = _accuracy(e, refs)
         cost = problem.n_steps * problem.stages * newton
         row = {"dt": dt, "newton": newton, "dtype": dtype_name, "integrator": integrator,
@@ -175,8 +174,7 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
             out["throughput"][str(block)] = {"error": f"{type(exc).__name__}: {str(exc)[:2000]}"}
             continue
         first_s = time.perf_counter() - t0
-        e = [peers.Energies(float(m.residual_elastic_energy[i]),
-                            float(m.residual_vibration_energy[i])) for i in range(LANES)]
+        e = peers.lane_energies(m, LANES)
         acc = _accuracy(e, refs)
         agree = float(np.max(np.abs(m.residual_vibration_energy - ref.residual_vibration_energy)
                              / np.abs(ref.residual_vibration_energy)))

@@ -143,8 +143,7 @@ def main(argv=None) -> int:
         c, _ = _compiled(problem, v, x8)
         m = jax.device_get(c(x8))
         energies[v] = np.asarray(m.residual_vibration_energy, np.float64)
-        e = [peers.Energies(float(m.residual_elastic_energy[i]),
-                            float(m.residual_vibration_energy[i])) for i in range(len(refs))]
+        e = peers.lane_energies(m, len(refs))
         out["accuracy"][v] = {"accuracy": _accuracy(e, refs), "ok": bool(np.all(m.ok)),
                               "agreement": float(np.max(np.abs(energies[v] - energies[base])
                                                         / np.abs(energies[base])))}

@@ -60,9 +60,8 @@ def main(argv=None) -> int:
                               integrator=SETTING["integrator"])
     fn = jax.jit(jax.vmap(lambda x: fj.simulate(problem, x, tip=False)))
     m = jax.device_get(fn(jnp.asarray(inc[:lanes])))
-    fx_err = max(peers.relative_error(peers.Energies(float(m.residual_elastic_energy[i]),
-                                                     float(m.residual_vibration_energy[i])), r)
-                 for i, r in enumerate(refs))
+    fx_err = max(peers.relative_error(e, r)
+                 for e, r in zip(peers.lane_energies(m, len(refs)), refs))
     x = jnp.asarray(inc[:args.batch])
     c = fn.lower(x).compile()
     jax.block_until_ready(c(x))

@@ -105,9 +105,7 @@ def main(argv=None) -> int:
             metrics = jax.block_until_ready(sim(inc))
         if b >= 2 and accuracy is None:
             errs = []
-            for lane in (0, 1):
-                e = peers.Energies(float(metrics.residual_elastic_energy[lane]),
-                                   float(metrics.residual_vibration_energy[lane]))
+            for lane, e in enumerate(peers.lane_energies(metrics, 2)):
                 errs.append(peers.relative_error(e, refs[lane]["energies"]))
             accuracy = {"max_rel_err_lane0": errs[0], "max_rel_err_lane1": errs[1],
                         "newton_residual_Nm": float(np.max(metrics.newton_residual)),

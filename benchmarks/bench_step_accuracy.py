@@ -57,10 +57,7 @@ def measure(integrators, dts, newtons, log=print) -> list[dict]:
                 problem = _problem(robot, w0, integrator, dt, k)
                 m = jax.device_get(
                     jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))(x))
-                e = [peers.Energies(float(m.residual_elastic_energy[i]),
-                                    float(m.residual_vibration_energy[i]))
-                     for i in range(len(refs))]
-                acc = _accuracy(e, refs)
+                acc = _accuracy(peers.lane_energies(m, len(refs)), refs)
                 rows.append({"integrator": integrator, "dt": dt, "steps": problem.n_steps,
                              "newton": k, "accuracy": acc if np.isfinite(acc) else None,
                              "ok": bool(np.all(m.ok))})
@@ -92,14 +89,14 @@ def throughput(settings, batch, repeats, log=print) -> list[dict]:
     robot, w0, _ = _reference()
     x = jnp.asarray(_swarm([batch])[:batch])
     fns = {}
-    for r in settings:
+    for i, r in enumerate(settings):
         problem = _problem(robot, w0, r["integrator"], r["dt"], r["newton"])
         c = jax.jit(jax.vmap(lambda v, p=problem: fj.simulate(p, v, tip=False))).lower(x).compile()
-        fns[(r["integrator"], r["dt"], r["newton"])] = lambda c=c: c(x)
+        fns[i] = lambda c=c: c(x)
     times = common.interleaved(fns, repeats)
     out = []
-    for r in settings:
-        t = common.median(times[(r["integrator"], r["dt"], r["newton"])])
+    for i, r in enumerate(settings):
+        t = common.median(times[i])
         out.append(dict(r, batch=batch, median_s=t, sims_per_s=batch / t))
         log(f"{r['integrator']} {r['dt'] * 1e3:g} ms {r['newton']} Newton: {batch / t:.1f} sims/s")
     return out
@@ -135,13 +132,14 @@ def section(out: dict) -> str:
             return ""
         if r["accuracy"] is None or not r["ok"]:
             return "diverged"
-        return f"{r['accuracy']:.2e}" + (" ✓" if r["accuracy"] <= TARGET else "")
+        return f"{r['accuracy']:.2e}" + (" ✓" if _good(r) else "")
 
     keys = sorted({(r["integrator"], r["dt"]) for r in rows})
     table = common.md_table(
         ["integrator", "dt [ms]", "steps"] + [f"{k} Newton" for k in newtons],
         [[i, f"{dt * 1e3:g}", cell[(i, dt, newtons[0])]["steps"]]
          + [fmt(cell.get((i, dt, k))) for k in newtons] for i, dt in keys])
+    rows_date = f" (accuracy rows from {out['rows_date']})" if out.get("rows_date") else ""
     speed = ""
     if out.get("throughput"):
         tp = out["throughput"]
@@ -155,7 +153,7 @@ def section(out: dict) -> str:
                        f"{r['sims_per_s'] / base['sims_per_s']:.2f}×"] for r in tp]))
     return f"""## CPU: accuracy against step and Newton iterations (`bench_step_accuracy.py`)
 
-{out['device']}, jax {out['versions'].get('jax', '?')}, {out['date']}. Experiment A's 20-s move,
+{out['device']}, jax {out['versions'].get('jax', '?')}, {out['date']}{rows_date}. Experiment A's 20-s move,
 float64; worst relative error of V_d and E_vib over lanes 0-7 against SciPy Radau rtol 1e-11
 (`gpu_reference.json`); ✓ = within the {TARGET:.1%} target. The stage equations are solved by
 simplified Newton from the extrapolated predictor; where the iteration counts agree the error is
@@ -187,13 +185,14 @@ def main(argv=None) -> int:
             p.error(f"--integrators: {i!r} is not one of {sorted(fj.integrate.TABLEAUS)}")
     dts = [float(s) for s in args.dts.split(",")]
     newtons = [int(s) for s in args.newton.split(",")]
+    out = {"device": common.device(), "versions": common.versions(), "date": common.now()}
     if args.rows_from:
         with open(args.rows_from) as f:
-            rows = json.load(f)["rows"]
+            earlier = json.load(f)
+        out["rows"] = earlier["rows"]
+        out["rows_date"] = earlier.get("rows_date", earlier["date"])
     else:
-        rows = measure(integrators, dts, newtons)
-    out = {"device": common.device(), "versions": common.versions(), "date": common.now(),
-           "rows": rows}
+        out["rows"] = measure(integrators, dts, newtons)
     if args.throughput:
         out["throughput"] = throughput(cheapest(out["rows"]), args.throughput, args.repeats)
     if args.json:

@@ -123,6 +123,12 @@ class Energies(NamedTuple):
     residual_vibration_energy: float  # E_vib [J]
 
 
+def lane_energies(metrics, lanes: int) -> list[Energies]:
+    """The Energies of lanes 0 .. lanes-1 of a batched ``Metrics`` (host or device arrays)."""
+    return [Energies(float(metrics.residual_elastic_energy[i]),
+                     float(metrics.residual_vibration_energy[i])) for i in range(lanes)]
+
+
 def relative_error(value: Energies, reference: Energies) -> float:
     """max of the relative errors of V_d and E_vib (the accuracy measure of every benchmark)."""
     return max(

@@ -84,7 +84,6 @@ GAUSS_LEGENDRE_3 = ButcherTableau(
 )
 
 
-
 def gauss_legendre_tableau(stages: int) -> ButcherTableau:
     """The s-stage Gauss–Legendre collocation tableau (order 2s), computed: c the roots of the
     shifted Legendre polynomial P_s(2x − 1), a_ij = ∫₀^{c_i} ℓ_j with ℓ_j the Lagrange basis

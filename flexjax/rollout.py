@@ -120,7 +120,7 @@ def make_problem(
             raise ValueError("shaper: times must start at 0 and increase, amplitudes sum to 1")
     arrival = float(duration) + float(delays[-1])
     n_steps = max(1, int(round(arrival / dt)))
-    if integrator != "gl2" and kind == "spline" and shaper is None:
+    if tableau.b.size > 2 and kind == "spline" and shaper is None:
         # Steps end on the spline's knots: its third derivative jumps there, and a jump inside a
         # step caps the global order at 2. Measured on paper_a (8 swarm lanes, against Radau
         # rtol 1e-11): GL3 at 4 ms is within 5.2e-4 unaligned and 2.7e-5 aligned.

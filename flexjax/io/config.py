@@ -32,6 +32,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
 from flexjax.errors import ConfigError
+from flexjax.integrate import TABLEAUS
 from flexjax.robot import BUILTIN_MODELS
 
 #: The config `load_config(None)` returns: experiment A's move in 2 s, where suppression shows.
@@ -73,7 +74,7 @@ _METHODS = ("cp-pso", "gradient", "hybrid")
 _PENALTY_KINDS = ("sign", "smooth")
 _OBJECTIVES = ("residual_vibration_energy", "residual_elastic_energy")
 _ROBUST_MODES = ("mean", "worst")
-_INTEGRATORS = ("gl2", "gl3", "gl4")
+_INTEGRATORS = tuple(TABLEAUS)  # "gl2", "gl3", "gl4"
 _DTYPES = ("float32", "float64")
 _MONITOR_MODES = ("any", "norm")
 

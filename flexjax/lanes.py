@@ -539,7 +539,10 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     rows_out = _pow2(2 * n + 3)
 
     def kernel(w_ref, basis_ref, params_ref, out_ref):
-        wl = [[w_ref[r * n + j, :] for j in range(n)] for r in range(P)]
+        # One tensor load and one tensor store per program: Triton's coalescing pass walks the
+        # whole program once per tensor memory access, so ~40 of them cost minutes of compile.
+        rows = [x.reshape(block) for x in jnp.split(w_ref[...], rows_w, axis=0)]
+        wl = [[rows[r * n + j] for j in range(n)] for r in range(P)]
         k = [params_ref[j] for j in range(n)]
         damping = [params_ref[n + j] for j in range(n)]
         static = [params_ref[2 * n + j] for j in range(n)]
@@ -558,12 +561,12 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
 
         carry = jax.lax.fori_loop(0, st.n_total, body, _initial_carry(st, wl, start, full))
         _, at_t, torque_max, tip_max, res_max = carry
-        for j in range(n):
-            out_ref[j, :] = at_t[0][j]
-            out_ref[n + j, :] = at_t[1][j]
-        out_ref[2 * n, :] = torque_max
-        out_ref[2 * n + 1, :] = tip_max
-        out_ref[2 * n + 2, :] = res_max
+        values = [*at_t[0], *at_t[1], torque_max, tip_max, res_max]
+        row = jax.lax.broadcasted_iota(jnp.int32, (rows_out, block), 0)
+        out = jnp.zeros((rows_out, block), dtype)
+        for r, v in enumerate(values):
+            out = jnp.where(row == r, v[None, :], out)
+        out_ref[...] = out
 
     extra = {}
     if not interpret:

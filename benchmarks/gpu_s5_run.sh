@@ -7,6 +7,8 @@
 #   expa     bench_gpu.py: experiment A 200 × 64 at gl3 12.5 ms, per-iteration time vs swarm
 #   expa_ew  the same with the elementwise small contractions (_small.SMALL_DOTS)
 #   compile  bench_compile.py: CP-PSO's programs, two fitness call sites against one
+#   pallas   bench_gpu_peers.py: the lane-major Pallas kernel (stages looped, session 8) against
+#            the vmapped scan at the largest batch, in the same run
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -39,6 +41,10 @@ for stage in ${STAGES:-solver scaling expa}; do
     expa) expa dot pso_dot ;;
     expa_ew) expa elementwise pso_elementwise ;;
     expa_cb) XLA_FLAGS="$CB_FLAGS" expa ${CB_DOTS:-elementwise} pso_cb ;;
+    pallas) timeout ${T_PALLAS:-200} python3 benchmarks/bench_gpu_peers.py --json $OUT/gpu_pallas.json \
+              --skip flexjax,mjx,diffrax --pallas-batches ${PALLAS_BATCHES:-4096,65536} \
+              --pallas-blocks ${PALLAS_BLOCKS:-32,64} --pallas-dtypes ${PALLAS_DTYPES:-float32} \
+              2>&1 | log gpu_pallas.log ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \
               --json $OUT/compile.json 2>&1 | log compile.log ;;
   esac

@@ -292,22 +292,73 @@ def lu_solve(factors, rhs):
 # --------------------------------------------------------------------------- the step
 
 
-def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state, drive, iterations):
+def _pick(i, values, like):
+    """``values[i]`` for a stage index ``i``: a Python float when ``i`` is an int or all values
+    are equal (so the lane arithmetic still folds it), else a lane array shaped like ``like``
+    chosen by selects. Lane arrays, not 0-d ones: Pallas's Triton lowering mistypes a select
+    between scalars."""
+    values = [float(v) for v in values]
+    if isinstance(i, int):
+        return values[i]
+    if all(v == values[0] for v in values):
+        return values[0]
+    out = jnp.full_like(like, values[-1])
+    for k in range(len(values) - 2, -1, -1):
+        out = jnp.where(i == k, jnp.full_like(like, values[k]), out)
+    return out
+
+
+def _stage_residual(chain, stiffness, damping, h, tab, d0, v0, acc, drive_i, i):
+    """Stage i's residual r_i (list of n) [Nm] and M at the stage, eq. (10): the stage
+    deflections from the accelerations ``acc`` (s × n) and the drive (θ, θ̇, θ̈) at the stage.
+    ``i`` is an int (stages unrolled) or a traced index (stages looped); tableau entries are
+    chosen by ``_pick`` either way."""
+    n, s = chain.n, tab.b.size
+    a, a2, c = tab.a, tab.a @ tab.a, tab.c
+    pos, vel, acc_cmd = drive_i
+    hc = _pick(i, h * c, d0[0])
+    if isinstance(i, int):
+        acc_i = acc[i]
+    else:
+        acc_i = list(acc[s - 1])
+        for k in range(s - 2, -1, -1):
+            acc_i = [jnp.where(i == k, acc[k][j], acc_i[j]) for j in range(n)]
+    ha2 = [_pick(i, h * h * a2[:, k], d0[0]) for k in range(s)]
+    ha = [_pick(i, h * a[:, k], d0[0]) for k in range(s)]
+    delta = [add(add(d0[j], mul(hc, v0[j])), total(mul(ha2[k], acc[k][j]) for k in range(s)))
+             for j in range(n)]
+    rate = [add(v0[j], total(mul(ha[k], acc[k][j]) for k in range(s))) for j in range(n)]
+    q = [sub(pos[j], delta[j]) for j in range(n)]
+    qd = [sub(vel[j], rate[j]) for j in range(n)]
+    m_i, bias = chain.terms(q, qd)
+    r = []
+    for j in range(n):
+        inertial = total(mul(m_i[j][m], sub(acc_cmd[m], acc_i[m])) for m in range(n))
+        spring = add(mul(stiffness[j], delta[j]), mul(damping[j], rate[j]))
+        r.append(sub(inertial, sub(spring, bias[j])))
+    return r, m_i
+
+
+def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state, drive, iterations,
+                     loop: bool = False):
     """``integrate.gauss_step`` on lane scalars.
 
     Args:
       stiffness, damping: lists of n lane scalars, K [Nm/rad] and D [Nm s/rad].
       state: (δ list n, δ̇ list n, stage accelerations s × n, M̄ n × n).
-      drive: (θ, θ̇, θ̈), each s × n lane scalars, at the stage times.
+      drive: ``drive(i)`` → (θ, θ̇, θ̈) at stage i, each a list of n lane scalars; ``i`` is an int
+        or, when ``loop``, a traced stage index.
+      loop: evaluate the stages and Newton iterations in ``fori_loop``s instead of unrolled: the
+        same arithmetic in a program a stage's size (what the Pallas kernel compiles), the
+        stages' residuals gathered with selects.
 
     Returns:
-      (new state, max |r| of the last iteration's residual [Nm], M at the stages).
+      (new state, max |r| of the last iteration's residual [Nm], M at the last stage).
     """
     n, s = chain.n, tab.b.size
     a, a2 = tab.a, tab.a @ tab.a
-    ba, b, c = tab.b @ tab.a, tab.b, tab.c
+    ba, b = tab.b @ tab.a, tab.b
     d0, v0, prev, mbar = state
-    pos, vel, acc_cmd = drive
 
     newton = [[0.0] * (s * n) for _ in range(s * n)]
     for i in range(s):
@@ -321,37 +372,52 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
                     newton[i * n + j][k * n + m] = e
     factors = lu_factor(newton)
 
-    extrap = _extrapolation_matrix(tab.c)
-    acc = [[total(mul(float(extrap[i, k]), prev[k][j]) for k in range(s)) for j in range(n)]
-           for i in range(s)]
-    residual = masses = None
-    for _ in range(iterations):
-        r, masses = [], []
-        for i in range(s):
-            delta = [add(add(d0[j], mul(float(h * c[i]), v0[j])),
-                         total(mul(float(h * h * a2[i, k]), acc[k][j]) for k in range(s)))
-                     for j in range(n)]
-            rate = [add(v0[j], total(mul(float(h * a[i, k]), acc[k][j]) for k in range(s)))
-                    for j in range(n)]
-            q = [sub(pos[i][j], delta[j]) for j in range(n)]
-            qd = [sub(vel[i][j], rate[j]) for j in range(n)]
-            m_i, bias = chain.terms(q, qd)
-            masses.append(m_i)
-            for j in range(n):
-                inertial = total(mul(m_i[j][m], sub(acc_cmd[i][m], acc[i][m])) for m in range(n))
-                spring = add(mul(stiffness[j], delta[j]), mul(damping[j], rate[j]))
-                r.append(sub(inertial, sub(spring, bias[j])))
+    def stages(acc):
+        """Residuals (s × n) and M at the last stage."""
+        if not loop:
+            out = [_stage_residual(chain, stiffness, damping, h, tab, d0, v0, acc, drive(i), i)
+                   for i in range(s)]
+            return [r for r, _ in out], out[-1][1]
+
+        def one(i, carry):
+            rs, m_last = carry
+            r, m_i = _stage_residual(chain, stiffness, damping, h, tab, d0, v0, acc, drive(i), i)
+            rs = [[jnp.where(i == k, r[j], rs[k][j]) for j in range(n)] for k in range(s)]
+            m_last = [[jnp.where(i == s - 1, m_i[j][m], m_last[j][m]) for m in range(n)]
+                      for j in range(n)]
+            return rs, m_last
+
+        like = jnp.zeros_like(d0[0])
+        init = ([[like] * n for _ in range(s)], [[like + mbar[j][m] for m in range(n)]
+                                                 for j in range(n)])
+        return jax.lax.fori_loop(0, s, one, init)
+
+    def iterate(acc):
+        rs, m_last = stages(acc)
+        r = [x for row in rs for x in row]
         res = jnp.abs(r[0])
         for x in r[1:]:
             res = jnp.maximum(res, jnp.abs(x))
-        residual = res
         corr = lu_solve(factors, r)
         acc = [[add(acc[i][j], corr[i * n + j]) for j in range(n)] for i in range(s)]
+        return acc, res, m_last
+
+    extrap = _extrapolation_matrix(tab.c)
+    acc = [[total(mul(float(extrap[i, k]), prev[k][j]) for k in range(s)) for j in range(n)]
+           for i in range(s)]
+    if loop:
+        like = jnp.zeros_like(d0[0])
+        acc = [[add(like, x) for x in row] for row in acc]
+        init = (acc, like, [[add(like, mbar[j][m]) for m in range(n)] for j in range(n)])
+        acc, residual, m_last = jax.lax.fori_loop(0, iterations, lambda _, c: iterate(c[0]), init)
+    else:
+        for _ in range(iterations):
+            acc, residual, m_last = iterate(acc)
     new_d = [add(add(d0[j], mul(h, v0[j])),
                  total(mul(float(h * h * ba[i]), acc[i][j]) for i in range(s))) for j in range(n)]
     new_v = [add(v0[j], total(mul(float(h * b[i]), acc[i][j]) for i in range(s)))
              for j in range(n)]
-    return (new_d, new_v, acc, masses[s - 1]), residual
+    return (new_d, new_v, acc, m_last), residual
 
 
 # --------------------------------------------------------------------------- the batch simulation
@@ -360,7 +426,7 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
 class _Setup:
     """What one lane-major simulation needs besides the lanes themselves."""
 
-    def __init__(self, problem: rollout.Problem, tip: bool):
+    def __init__(self, problem: rollout.Problem, tip: bool, loop: bool = False):
         if problem.dynamics.backend != "chain":
             raise ValueError("the lane-major simulation needs the 'chain' dynamics backend")
         self.chain = LaneChain(problem.dynamics.chain)
@@ -373,6 +439,7 @@ class _Setup:
         self.n_total = problem.basis_pos.shape[0]
         self.iterations = problem.newton_iterations
         self.tip = tip
+        self.loop = loop
 
 
 def _initial_carry(st: _Setup, wl, start, full):
@@ -392,10 +459,12 @@ def _step(st: _Setup, k, damping, static, wl, tip_star, index, basis, carry, ful
     θ̇ (1) or θ̈ (2) basis at stage i for waypoint row k, at this step."""
     n, s, P = st.n, st.s, st.P
     state, at_t, torque_max, tip_max, res_max = carry
-    drive = tuple([[total(mul(basis(which, i, r), wl[r][j]) for r in range(P)) for j in range(n)]
-                   for i in range(s)] for which in range(3))
+    def drive(i):
+        return tuple([total(mul(basis(which, i, r), wl[r][j]) for r in range(P))
+                      for j in range(n)] for which in range(3))
+
     state, res = gauss_step_lanes(st.chain, k, damping, st.h, st.tab, state, drive,
-                                  st.iterations)
+                                  st.iterations, loop=st.loop)
     new_d, new_v = state[0], state[1]
     arrived = index + 1 == st.n_motion
     at_t = tuple([jnp.where(arrived, x, y) for x, y in zip(new, old)]
@@ -428,7 +497,8 @@ def _metrics(problem, w, d_t, v_t, torque_max, tip_max, newton_residual):
         w[:, -1, :], d_t, v_t, torque_max, tip_max, newton_residual)
 
 
-def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = True):
+def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
+                   loop: bool = False):
     """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)``, lane-major, as an XLA
     scan: the kernel body of :func:`simulate_batch_pallas` run as ordinary JAX. Faster than
     ``vmap`` for one or two joints on a CPU, far slower for four (see the module docstring).
@@ -437,11 +507,12 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
       problem: a ``Problem`` with the ``chain`` dynamics backend.
       increments: (B, N, n) waypoint increments [rad].
       tip: compute the tip amplitude over the settle window (static).
+      loop: stages and Newton iterations as loops inside the step (``gauss_step_lanes``).
 
     Returns:
       ``Metrics`` with (B,) fields.
     """
-    st = _Setup(problem, tip)
+    st = _Setup(problem, tip, loop)
     dtype = problem.stiffness.dtype
     increments = jnp.asarray(increments, dtype)
     if increments.ndim != 3:
@@ -491,7 +562,7 @@ def _pad_to_pow2(x):
 
 def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
                           block: int = 32, num_warps: int | None = None,
-                          interpret: bool | None = None):
+                          interpret: bool | None = None, loop: bool = True):
     """``simulate_batch`` as one Pallas kernel: each program keeps ``block`` lanes' state in
     registers for the whole horizon (a ``fori_loop`` over the steps inside the kernel), so a
     step costs its arithmetic and no memory traffic but the basis row, which every program
@@ -506,6 +577,9 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         with copies of the last lane.
       block: lanes per program (a power of two).
       num_warps: Triton warps per program (default block // 32, one lane per thread).
+      loop: stages and Newton iterations as loops inside the step, so the kernel's loop body is
+        one stage's arithmetic (a third of it unrolled for gl3), which Triton compiles in a
+        fraction of the time (benchmarks/bench_triton_compile.py).
 
     Returns:
       ``Metrics`` with (B,) fields.
@@ -519,7 +593,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
                          "model (not a jit argument nor batched over problems)")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    st = _Setup(problem, tip)
+    st = _Setup(problem, tip, loop)
     n, P, s = st.n, st.P, st.s
     dtype = problem.stiffness.dtype
     increments = jnp.asarray(increments, dtype)

@@ -91,10 +91,12 @@ def test_lane_scan_and_pallas_kernel_equal_vmapped_simulate(integrator):
     p = _problem(integrator)
     x = _increments(p, 5)  # not a multiple of the block: padded lanes must not leak
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
-    scan = jax.jit(lambda v: lanes.simulate_batch(p, v))(x)
-    kernel = jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, block=4))(x)
-    _assert_same(ref, scan)
-    _assert_same(ref, kernel)
+    for loop in (False, True):  # stages unrolled, and looped (the kernel's default)
+        scan = jax.jit(lambda v, lp=loop: lanes.simulate_batch(p, v, loop=lp))(x)
+        kernel = jax.jit(lambda v, lp=loop: lanes.simulate_batch_pallas(p, v, block=4,
+                                                                        loop=lp))(x)
+        _assert_same(ref, scan)
+        _assert_same(ref, kernel)
     assert np.all(ref.ok) and np.all(np.asarray(ref.tip_amplitude) > 0)
 
 

@@ -10,11 +10,20 @@ so the step is one elementwise program without reductions; model constants (zero
 components, identity rotations, the tableau, h) are folded while tracing, so only the arithmetic
 that depends on the lane is left (about 6,500 operations per GL3 step for ``lbr4``).
 
-Measured (benchmarks/RESULTS.md): as an XLA scan the program is fast for one joint (11× the
-vmapped scan on the CPU) and pathological for four (XLA splits the step into a dozen fusions that
-each recompute the shared values: 500× slower); as one Pallas kernel, the time loop inside and
-the lanes' state in registers, its Triton compile on an H100 took more than 2 minutes, so no
-throughput has been measured yet. Nothing in the optimiser uses this module.
+The Newton system is solved as ``gauss_step`` solves it (``integrate.NEWTON_SOLVER``): by
+default in A's eigenbasis, one real and one complex n × n LU for gl3 (complex numbers as (re, im)
+pairs of lane scalars); the stages and Newton iterations can be loops inside the step
+(``loop``), so that a program holds one stage's arithmetic, not s of them.
+
+Measured (benchmarks/RESULTS.md): as an XLA scan with the stages unrolled, the program is fast
+for one joint (11× the vmapped scan on the CPU) and pathological for four (XLA splits the step
+into a dozen fusions that each recompute the shared values: 500× slower). As one Pallas kernel,
+the time loop inside and the lanes' state in registers: session 4's version took more than
+2 minutes to compile through Triton on an H100. Its compile is now measured without a GPU
+(benchmarks/bench_triton_compile.py: lowered for CUDA here, compiled by upstream Triton for
+sm_90): one tensor load and one store per program instead of one per row, the stages looped and
+the eigenbasis solve took it from minutes to seconds. Its GPU throughput is not measured yet.
+Nothing in the optimiser uses this module.
 
 Values here are *lane scalars*: a Python ``float`` (a constant, folded) or an array of the batch
 shape (e.g. (B,)). Vectors are 3-tuples, matrices 3-tuples of rows, n-vectors Python lists.
@@ -31,7 +40,8 @@ import numpy as np
 
 from flexjax import rollout
 from flexjax.dynamics import ChainModel, _ancestor_mask, _joint_body
-from flexjax.integrate import _extrapolation_matrix, tableau_for_stages
+from flexjax import integrate
+from flexjax.integrate import _eigenbasis, _extrapolation_matrix, tableau_for_stages
 
 # --------------------------------------------------------------------------- lane-scalar algebra
 
@@ -289,6 +299,97 @@ def lu_solve(factors, rhs):
     return x
 
 
+def _cmul(a, b):
+    """(re, im) · (re, im) of lane scalars (Triton has no complex type)."""
+    return (sub(mul(a[0], b[0]), mul(a[1], b[1])), add(mul(a[0], b[1]), mul(a[1], b[0])))
+
+
+def _crecip(a):
+    r = 1.0 / add(mul(a[0], a[0]), mul(a[1], a[1]))
+    return (mul(a[0], r), mul(-1.0, mul(a[1], r)))
+
+
+def _csub(a, b):
+    return (sub(a[0], b[0]), sub(a[1], b[1]))
+
+
+def _clu_factor(a):
+    """:func:`lu_factor` of a complex matrix whose entries are (re, im) lane-scalar pairs."""
+    m = len(a)
+    u = [list(row) for row in a]
+    inv = [None] * m
+    for p in range(m):
+        inv[p] = _crecip(u[p][p])
+        for r in range(p + 1, m):
+            if all(_const(x) and x == 0.0 for x in u[r][p]):
+                continue
+            f = _cmul(u[r][p], inv[p])
+            u[r][p] = f
+            for c in range(p + 1, m):
+                u[r][c] = _csub(u[r][c], _cmul(f, u[p][c]))
+    return u, inv
+
+
+def _clu_solve(factors, rhs):
+    u, inv = factors
+    m = len(rhs)
+    y = list(rhs)
+    for r in range(m):
+        for c in range(r):
+            y[r] = _csub(y[r], _cmul(u[r][c], y[c]))
+    x = [None] * m
+    for r in range(m - 1, -1, -1):
+        acc = y[r]
+        for c in range(r + 1, m):
+            acc = _csub(acc, _cmul(u[r][c], x[c]))
+        x[r] = _cmul(acc, inv[r])
+    return x
+
+
+def newton_factor_lanes(tab, h: float, mbar, stiffness, damping):
+    """``integrate.newton_factor`` on lane scalars: I⊗M̄ + h²A²⊗K + hA⊗D [kg m²] factorised in
+    A's real eigenbasis, one real n × n LU per real eigenvalue of A and one complex one per
+    pair (for gl3 and n = 4: a real and a complex 4 × 4 instead of one 12 × 12)."""
+    n = len(mbar)
+    _, _, blocks = _eigenbasis(tab)
+    hk = [mul(float(h * h), k) for k in stiffness]
+    hd = [mul(float(h), d) for d in damping]
+    out = []
+    for blk in blocks:
+        if blk[0] == "r":
+            lam = blk[1]
+            m = [[add(mbar[j][k], add(mul(lam * lam, hk[j]), mul(lam, hd[j])))
+                  if j == k else mbar[j][k] for k in range(n)] for j in range(n)]
+            out.append(lu_factor(m))
+        else:
+            al, be = blk[1], blk[2]
+            m = [[(add(mbar[j][k], add(mul(al * al - be * be, hk[j]), mul(al, hd[j]))),
+                   mul(-1.0, add(mul(2.0 * al * be, hk[j]), mul(be, hd[j]))))
+                  if j == k else (mbar[j][k], 0.0) for k in range(n)] for j in range(n)]
+            out.append(_clu_factor(m))
+    return out
+
+
+def newton_solve_lanes(tab, factors, r):
+    """N⁻¹ r for the stage residuals r (s × n lane scalars) [Nm] → (s × n) [rad/s²], N as
+    factorised by :func:`newton_factor_lanes` (``integrate.newton_solve``)."""
+    w, w_inv, blocks = _eigenbasis(tab)
+    s, n = len(r), len(r[0])
+    u = [[total(mul(float(w_inv[i, k]), r[k][j]) for k in range(s)) for j in range(n)]
+         for i in range(s)]
+    rows, i = [], 0
+    for blk, f in zip(blocks, factors):
+        if blk[0] == "r":
+            rows.append(lu_solve(f, u[i]))
+            i += 1
+        else:
+            z = _clu_solve(f, [(u[i][j], u[i + 1][j]) for j in range(n)])
+            rows += [[x[0] for x in z], [x[1] for x in z]]
+            i += 2
+    return [[total(mul(float(w[i, k]), rows[k][j]) for k in range(s)) for j in range(n)]
+            for i in range(s)]
+
+
 # --------------------------------------------------------------------------- the step
 
 
@@ -360,17 +461,21 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
     ba, b = tab.b @ tab.a, tab.b
     d0, v0, prev, mbar = state
 
-    newton = [[0.0] * (s * n) for _ in range(s * n)]
-    for i in range(s):
-        for k in range(s):
-            for j in range(n):
-                for m in range(n):
-                    e = mbar[j][m] if i == k else 0.0
-                    if j == m:
-                        e = add(e, add(mul(float(h * h * a2[i, k]), stiffness[j]),
-                                       mul(float(h * a[i, k]), damping[j])))
-                    newton[i * n + j][k * n + m] = e
-    factors = lu_factor(newton)
+    eigen = integrate.NEWTON_SOLVER == "eigen"  # as gauss_step solves it (read at trace time)
+    if eigen:
+        factors = newton_factor_lanes(tab, h, mbar, stiffness, damping)
+    else:
+        newton = [[0.0] * (s * n) for _ in range(s * n)]
+        for i in range(s):
+            for k in range(s):
+                for j in range(n):
+                    for m in range(n):
+                        e = mbar[j][m] if i == k else 0.0
+                        if j == m:
+                            e = add(e, add(mul(float(h * h * a2[i, k]), stiffness[j]),
+                                           mul(float(h * a[i, k]), damping[j])))
+                        newton[i * n + j][k * n + m] = e
+        factors = lu_factor(newton)
 
     def stages(acc):
         """Residuals (s × n) and M at the last stage."""
@@ -398,8 +503,12 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
         res = jnp.abs(r[0])
         for x in r[1:]:
             res = jnp.maximum(res, jnp.abs(x))
-        corr = lu_solve(factors, r)
-        acc = [[add(acc[i][j], corr[i * n + j]) for j in range(n)] for i in range(s)]
+        if eigen:
+            corr = newton_solve_lanes(tab, factors, rs)
+        else:
+            flat = lu_solve(factors, r)
+            corr = [flat[i * n: (i + 1) * n] for i in range(s)]
+        acc = [[add(acc[i][j], corr[i][j]) for j in range(n)] for i in range(s)]
         return acc, res, m_last
 
     extrap = _extrapolation_matrix(tab.c)

@@ -16,7 +16,7 @@ import pytest
 import flexjax as fj
 from flexjax import lanes
 from flexjax.dynamics import chain_terms
-from flexjax.integrate import GAUSS_LEGENDRE_2, GAUSS_LEGENDRE_3
+from flexjax.integrate import GAUSS_LEGENDRE_2, GAUSS_LEGENDRE_3, GAUSS_LEGENDRE_4
 
 ROUNDOFF = 1e-11  # relative; float64 sums of a few thousand terms in a different order
 FIELDS = ("residual_elastic_energy", "residual_vibration_energy", "peak_residual_torque",
@@ -62,6 +62,28 @@ def test_unpivoted_lu_solves_the_newton_matrix(tab, stiff):
     np.testing.assert_allclose(x, np.linalg.solve(big, rhs), rtol=1e-10, atol=1e-12)
 
 
+@pytest.mark.parametrize("tab", [GAUSS_LEGENDRE_2, GAUSS_LEGENDRE_3, GAUSS_LEGENDRE_4])
+@pytest.mark.parametrize("stiff", [0.01, 1.0, 20.0])
+def test_eigenbasis_lane_solve_solves_the_newton_matrix(tab, stiff):
+    """The lane-scalar eigenbasis solve (a real and a complex n × n LU per eigenvalue block of
+    A, the complex one on (re, im) pairs) equals numpy's solve of I⊗M̄ + h²A²⊗K + hA⊗D."""
+    rng = np.random.default_rng(3)
+    n, s = 4, tab.b.size
+    g = rng.normal(size=(n, n))
+    mbar = g @ g.T + n * np.eye(n)
+    k = stiff * np.diag(mbar) * rng.uniform(0.5, 2.0, n)
+    d = 0.1 * np.sqrt(k) * rng.uniform(0, 1, n)
+    h = 0.7  # any h: K and D above are scaled for h = 1, so fold h back out of them
+    big = (np.kron(np.eye(s), mbar) + np.kron(tab.a @ tab.a, np.diag(k))
+           + np.kron(tab.a, np.diag(d)))
+    rhs = rng.normal(size=(s, n))
+    factors = lanes.newton_factor_lanes(tab, h, [[float(x) for x in row] for row in mbar],
+                                        [float(x) for x in k / h**2], [float(x) for x in d / h])
+    x = lanes.newton_solve_lanes(tab, factors, [[float(v) for v in row] for row in rhs])
+    np.testing.assert_allclose(np.asarray(x, float).ravel(), np.linalg.solve(big, rhs.ravel()),
+                               rtol=1e-10, atol=1e-12)
+
+
 def _problem(integrator, joints=("joint1", "joint2"), dtype=jnp.float64, dt=0.01,
              move_deg=(10.0, 20.0), duration=0.5, newton=2):
     robot = fj.load_robot("lbr4", joints=joints)
@@ -98,6 +120,15 @@ def test_lane_scan_and_pallas_kernel_equal_vmapped_simulate(integrator):
         _assert_same(ref, scan)
         _assert_same(ref, kernel)
     assert np.all(ref.ok) and np.all(np.asarray(ref.tip_amplitude) > 0)
+
+
+def test_pallas_kernel_follows_the_lu_newton_solver(monkeypatch):
+    """With ``integrate.NEWTON_SOLVER = "lu"`` both paths solve the whole (sn, sn) system."""
+    monkeypatch.setattr(fj.integrate, "NEWTON_SOLVER", "lu")
+    p = _problem("gl3")
+    x = _increments(p, 4)
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
+    _assert_same(ref, jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, block=4))(x))
 
 
 def test_pallas_kernel_without_tip_and_refusing_a_traced_model():

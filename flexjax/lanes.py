@@ -551,12 +551,18 @@ class _Setup:
         self.loop = loop
 
 
-def _initial_carry(st: _Setup, wl, start, full):
-    """Carry at rest: δ = δ*(start), δ̇ = 0, zero stage accelerations, M̄ = M(θ₀ − δ);
-    ``full(x)`` makes a lane array of the batch shape from a lane scalar."""
+def _initial_mass(st: _Setup, wl, start):
+    """M(θ₀ − δ*(start)) (n × n lane scalars) [kg m²]: M̄ of the first step."""
+    return st.chain.terms([sub(wl[0][j], start[j]) for j in range(st.n)], [0.0] * st.n)[0]
+
+
+def _initial_carry(st: _Setup, wl, start, full, m0=None):
+    """Carry at rest: δ = δ*(start), δ̇ = 0, zero stage accelerations, M̄ = M(θ₀ − δ) (``m0``
+    when given); ``full(x)`` makes a lane array of the batch shape from a lane scalar."""
     n, s = st.n, st.s
     d0 = [full(start[j]) for j in range(n)]
-    m0, _ = st.chain.terms([sub(wl[0][j], d0[j]) for j in range(n)], [0.0] * n)
+    if m0 is None:
+        m0 = _initial_mass(st, wl, start)
     zero = full(0.0)
     state = (d0, [zero] * n, [[zero] * n for _ in range(s)],
              [[full(m0[j][k]) for k in range(n)] for j in range(n)])
@@ -712,7 +718,18 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     batch = w.shape[0]
     padded = -(-batch // block) * block
     w_in = jnp.pad(w, ((0, padded - batch), (0, 0), (0, 0)), mode="edge")  # copies of a lane
-    lanes_in = _pad_to_pow2(w_in.reshape(padded, P * n).T)  # (rows, padded)
+    # What the lanes need once, computed here as ordinary JAX so that the kernel holds the step
+    # alone: the waypoints (P·n rows), M̄ of the first step (n·n) and the tip's static target
+    # (3), all in one (rows, padded) array that each program reads with a single load.
+    wl_all = [[w_in[:, r, j] for j in range(n)] for r in range(P)]
+    static_all = [problem.target_deflection[j] for j in range(n)]
+    m0 = _initial_mass(st, wl_all, [problem.start_deflection[j] for j in range(n)])
+    rows_in = [x for row in wl_all for x in row]
+    rows_in += [jnp.broadcast_to(jnp.asarray(x, dtype), (padded,)) for row in m0 for x in row]
+    if tip:
+        rows_in += [jnp.broadcast_to(jnp.asarray(x, dtype), (padded,))
+                    for x in _tip_star(st, wl_all, static_all)]
+    lanes_in = _pad_to_pow2(jnp.stack(rows_in))  # (rows, padded)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
     basis = _pad_to_pow2(basis.reshape(-1))  # index ((step·3 + which)·s + i)·P + r
     params = _pad_to_pow2(jnp.concatenate([problem.stiffness, problem.damping,
@@ -726,6 +743,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         # whole program once per tensor memory access, so ~40 of them cost minutes of compile.
         rows = [x.reshape(block) for x in jnp.split(w_ref[...], rows_w, axis=0)]
         wl = [[rows[r * n + j] for j in range(n)] for r in range(P)]
+        m0 = [[rows[P * n + j * n + m] for m in range(n)] for j in range(n)]
+        tip_star = tuple(rows[P * n + n * n + a] for a in range(3)) if tip else None
         k = [params_ref[j] for j in range(n)]
         damping = [params_ref[n + j] for j in range(n)]
         static = [params_ref[2 * n + j] for j in range(n)]
@@ -734,15 +753,14 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         def full(x):
             return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
 
-        tip_star = _tip_star(st, wl, static)
-
         def body(index, carry):
             base = index * (3 * s * P)
             return _step(st, k, damping, static, wl, tip_star, index,
                          lambda which, i, r: basis_ref[base + (which * s + i) * P + r],
                          carry, full)
 
-        carry = jax.lax.fori_loop(0, st.n_total, body, _initial_carry(st, wl, start, full))
+        carry = jax.lax.fori_loop(0, st.n_total, body,
+                                  _initial_carry(st, wl, start, full, m0))
         _, at_t, torque_max, tip_max, res_max = carry
         values = [*at_t[0], *at_t[1], torque_max, tip_max, res_max]
         row = jax.lax.broadcasted_iota(jnp.int32, (rows_out, block), 0)

@@ -72,10 +72,13 @@ def throughput(dtype, batches, duration=20.0, dt=0.002, newton=1, settle=1.0, si
     return rows
 
 
+KERNEL = "scan"  # simulation.kernel of every experiment A run (--kernel)
+
+
 def experiment_a(name, iterations=200, swarm=64, seeds=(0,), extra=None):
     cfg = cfgmod.load_config(name)
     over = {"optimizer.iterations": iterations, "optimizer.swarm": swarm,
-            "optimizer.chunk": iterations}
+            "optimizer.chunk": iterations, "simulation.kernel": KERNEL}
     over.update(extra or {})
     cfg = cfgmod.with_overrides(cfg, over)
     setup = experiments.make_setup(cfg)
@@ -105,7 +108,12 @@ def main():
                         "0.0125, the fastest setting meeting the accuracy target")
     p.add_argument("--small-dots", default=None, choices=("dot", "elementwise", "auto"),
                    help="flexjax._small.SMALL_DOTS for every run of this process")
+    p.add_argument("--kernel", default="scan", choices=("scan", "pallas"),
+                   help="simulation.kernel of the experiment A runs: the vmapped scan or the "
+                        "lane-major Pallas kernel")
     args = p.parse_args()
+    global KERNEL
+    KERNEL = args.kernel
     if args.small_dots:
         from flexjax import _small
 
@@ -113,7 +121,7 @@ def main():
     dtype = jnp.float32 if args.dtype == "float32" else jnp.float64
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
-           "small_dots": args.small_dots,
+           "small_dots": args.small_dots, "kernel": args.kernel,
            "date": datetime.date.today().isoformat(), "dtype": args.dtype}
     batches = [int(b) for b in args.batches.split(",") if int(b) <= args.max_batch]
 

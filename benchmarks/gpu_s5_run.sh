@@ -9,6 +9,8 @@
 #   compile  bench_compile.py: CP-PSO's programs, two fitness call sites against one
 #   pallas   bench_gpu_peers.py: the lane-major Pallas kernel (stages looped, session 8) against
 #            the vmapped scan at the largest batch, in the same run
+#   expa_pallas  bench_gpu.py's experiment A and per-iteration time vs swarm with the kernel
+#            (simulation.kernel = "pallas"); compare with expa / expa_ew of the same call
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -22,10 +24,11 @@ solver() {  # NAME ARGS...: bench_newton_solver.py into $OUT/NAME.json and NAME.
     2>&1 | log $name.log
 }
 
-expa() {  # DOTS NAME: bench_gpu.py's experiment A into $OUT/NAME.json and NAME.log
+expa() {  # DOTS NAME [ARGS]: bench_gpu.py's experiment A into $OUT/NAME.json and NAME.log
+  local dots=$1 name=$2; shift 2
   timeout ${T_EXPA:-200} python3 benchmarks/bench_gpu.py --skip-throughput --skip-shipped \
     --expa-iterations 200 --expa-dts 0.0125 --swarms ${SWARMS:-1,64,1024,4096} \
-    --small-dots $1 --json $OUT/$2.json 2>&1 | log $2.log
+    --small-dots $dots --json $OUT/$name.json "$@" 2>&1 | log $name.log
 }
 
 for stage in ${STAGES:-solver scaling expa}; do
@@ -41,9 +44,10 @@ for stage in ${STAGES:-solver scaling expa}; do
     expa) expa dot pso_dot ;;
     expa_ew) expa elementwise pso_elementwise ;;
     expa_cb) XLA_FLAGS="$CB_FLAGS" expa ${CB_DOTS:-elementwise} pso_cb ;;
+    expa_pallas) expa dot pso_pallas --kernel pallas ;;
     pallas) timeout ${T_PALLAS:-200} python3 benchmarks/bench_gpu_peers.py --json $OUT/gpu_pallas.json \
               --skip flexjax,mjx,diffrax --pallas-batches ${PALLAS_BATCHES:-4096,65536} \
-              --pallas-blocks ${PALLAS_BLOCKS:-32,64} --pallas-dtypes ${PALLAS_DTYPES:-float32} \
+              --pallas-blocks ${PALLAS_BLOCKS:-32} --pallas-dtypes ${PALLAS_DTYPES:-float64} \
               2>&1 | log gpu_pallas.log ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \
               --json $OUT/compile.json 2>&1 | log compile.log ;;

@@ -187,3 +187,34 @@ def test_pallas_kernel_under_vmap_over_seeds():
     ref = jax.jit(jax.vmap(jax.vmap(lambda v: fj.simulate(p, v))))(x)
     out = jax.jit(jax.vmap(lambda v: lanes.simulate_batch_pallas(p, v, block=4)))(x)
     _assert_same(ref, out)
+
+
+def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
+    """``simulation.kernel = "pallas"``: the swarm's fitness, and a short CP-PSO run from the
+    same seed, equal those of the vmapped scan (the kernel interpreted on this CPU)."""
+    from flexjax import experiments
+    from flexjax.io.config import load_config, with_overrides
+
+    over = {"optimizer.swarm": 8, "optimizer.iterations": 2, "optimizer.chunk": 2,
+            "task.duration_s": 0.5, "simulation.settle_s": 0.1}
+    opts = {k: experiments.make_optimisation(experiments.make_setup(
+        with_overrides(load_config("quick_a"), {**over, "simulation.kernel": k})))
+        for k in ("scan", "pallas")}
+    d = opts["scan"].params.lower.shape[0]
+    x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (8, d)))
+    f_scan = np.asarray(jax.jit(opts["scan"].fitness)(x))
+    f_kernel = np.asarray(jax.jit(opts["pallas"].fitness)(x))
+    assert np.sum(np.isfinite(f_scan)) >= 6  # (a diverged lane scores +inf in both)
+    np.testing.assert_allclose(f_kernel, f_scan, rtol=ROUNDOFF)
+    runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
+    np.testing.assert_allclose(np.asarray(runs["pallas"]["state"].global_best_fitness),
+                               np.asarray(runs["scan"]["state"].global_best_fitness),
+                               rtol=ROUNDOFF)
+
+
+def test_bad_kernel_name_is_a_config_error():
+    from flexjax.errors import ConfigError
+    from flexjax.io.config import load_config, with_overrides
+
+    with pytest.raises(ConfigError, match="simulation.kernel"):
+        with_overrides(load_config("quick_a"), {"simulation.kernel": "cuda"})

@@ -76,6 +76,7 @@ _OBJECTIVES = ("residual_vibration_energy", "residual_elastic_energy")
 _ROBUST_MODES = ("mean", "worst")
 _INTEGRATORS = tuple(TABLEAUS)  # "gl2", "gl3", "gl4"
 _DTYPES = ("float32", "float64")
+_KERNELS = ("scan", "pallas")
 _MONITOR_MODES = ("any", "norm")
 
 
@@ -138,6 +139,9 @@ class SimulationConfig:
     newton_iterations: int = 1  # simplified-Newton iterations per step, 1..10
     dtype: str = "float64"  # "float32" | "float64"
     integrator: str = "gl2"  # "gl2" (2 stages, order 4: the paper's) | "gl3" (order 6) | "gl4" (8)
+    # How CP-PSO simulates its swarm: "scan" (vmapped lax.scan, XLA) | "pallas" (one Pallas
+    # kernel per swarm, the time loop inside: flexjax.lanes; for GPUs, interpreted elsewhere)
+    kernel: str = "scan"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -652,6 +656,7 @@ def _parse_simulation(t: dict[str, Any]) -> SimulationConfig:
         newton_iterations=_integer(t, p, "newton_iterations", d.newton_iterations, ge=1, le=10),
         dtype=_choice(t, p, "dtype", d.dtype, _DTYPES),
         integrator=_choice(t, p, "integrator", d.integrator, _INTEGRATORS),
+        kernel=_choice(t, p, "kernel", d.kernel, _KERNELS),
     )
 
 

@@ -1,0 +1,251 @@
+"""Triton compile time of the lane-major Pallas kernel, measured on a machine without a GPU.
+
+The 10-s compile target (issue 5, target 3) ruled the Pallas kernel out in session 4: on an H100
+its Triton compile had not finished after 2 minutes. GPU time is scarce, so this script measures
+the same compile here: it lowers ``lanes.simulate_batch_pallas`` for CUDA (``jax.jit(...).trace()
+.lower(lowering_platforms=("cuda",))``, which runs Pallas's Triton lowering without a device),
+takes the Triton module that lowering builds, and compiles it with the upstream ``triton``
+package for sm_90 (H100/H200) to PTX and a cubin, timing each part. ``ptxas -v`` on the PTX gives
+the registers and spills per thread (spills cost local-memory traffic at run time).
+
+The jaxlib GPU plugin embeds its own Triton, so the absolute seconds on a GPU host differ; the
+ratios between variants measured here, in one run, are what this script is for. Each variant runs
+in its own process (a compile is single-threaded; isolation keeps one variant's caches out of
+the next), variants in turn.
+
+Variants: ``stages`` = ``loop`` (the stages and Newton iterations as loops in the step, the
+kernel's default), ``unrolled`` (stages unrolled, one tensor load and one store per program) or
+``session4`` (the kernel as session 4 left it, the named baseline: stages unrolled and a tensor
+load or store per waypoint row and output, ``flexjax/lanes.py`` read from git at
+``SESSION4_COMMIT``); dtype float32 or float64. lbr4, experiment A's 20-s move, gl3 at 12.5 ms, one Newton iteration, block 32.
+
+Needs ``pip install triton`` (Linux x86-64; no GPU or CUDA install needed).
+
+Usage::
+
+    python benchmarks/bench_triton_compile.py [--variants loop:float32,unrolled:float32,...]
+        [--json OUT.json] [--record]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import _common as common  # noqa: E402
+
+SETTING = {"model": "lbr4", "dt": 0.0125, "integrator": "gl3", "newton": 1, "block": 32}
+DEFAULT_VARIANTS = "session4:float32,unrolled:float32,loop:float32,loop:float64"
+SESSION4_COMMIT = "da8a4e9"  # the last commit with session 4's kernel
+STAGES = ("session4", "unrolled", "loop")
+
+
+def _session4_lanes():
+    """``flexjax.lanes`` as of SESSION4_COMMIT, imported from git as a module of its own."""
+    import importlib.util
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    text = subprocess.run(["git", "-C", root, "show", f"{SESSION4_COMMIT}:flexjax/lanes.py"],
+                          capture_output=True, text=True, check=True).stdout
+    spec = importlib.util.spec_from_loader("lanes_session4", loader=None)
+    module = importlib.util.module_from_spec(spec)
+    exec(compile(text, f"lanes.py@{SESSION4_COMMIT}", "exec"), module.__dict__)
+    return module
+
+
+def _child(stages: str, dtype_name: str, workdir: str) -> dict:
+    """Lower and compile one variant (run in a fresh process); returns its figures."""
+    import jax
+
+    if dtype_name == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    from jax._src.pallas.triton import pallas_call_registration as registration
+
+    import flexjax as fj
+    from flexjax import lanes
+
+    import peers
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    robot, w0 = peers.experiment_a()
+    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=SETTING["dt"], settle=0.0,
+                              newton_iterations=SETTING["newton"], dtype=dtype,
+                              integrator=SETTING["integrator"])
+    x = jnp.zeros((SETTING["block"], problem.n_waypoints, problem.n_joints), dtype)
+    modules = []
+    lower = registration.lowering.lower_jaxpr_to_triton_module
+
+    def grab(*args, **kwargs):  # keep the Triton module the lowering builds
+        result = lower(*args, **kwargs)
+        modules.append(result.module.operation.get_asm())
+        return result
+
+    registration.lowering.lower_jaxpr_to_triton_module = grab
+    if stages == "session4":
+        old = _session4_lanes()
+        fn = jax.jit(lambda v: old.simulate_batch_pallas(
+            problem, v, tip=False, block=SETTING["block"], interpret=False))
+    else:
+        fn = jax.jit(lambda v: lanes.simulate_batch_pallas(
+            problem, v, tip=False, block=SETTING["block"], interpret=False,
+            loop=stages == "loop"))
+    t0 = time.perf_counter()
+    fn.trace(x).lower(lowering_platforms=("cuda",))
+    lower_s = time.perf_counter() - t0
+    [ttir] = modules
+    path = os.path.join(workdir, f"kernel_{stages}_{dtype_name}.ttir")
+    with open(path, "w") as f:
+        f.write(ttir)
+
+    import triton
+    from triton.backends.compiler import GPUTarget
+
+    t0 = time.perf_counter()
+    kernel = triton.compile(path, target=GPUTarget("cuda", 90, 32),
+                            options={"num_warps": max(1, SETTING["block"] // 32),
+                                     "num_stages": 3})
+    compile_s = time.perf_counter() - t0
+    ptx = kernel.asm["ptx"]
+    out = {"stages": stages, "dtype": dtype_name, "lower_s": lower_s, "compile_s": compile_s,
+           "ttir_ops": sum(1 for line in ttir.splitlines() if " = " in line),
+           "tensor_memory_ops": len(re.findall(r"tt\.(?:load|store) [^\n]*tensor<", ttir)),
+           "steps": int(problem.basis_pos.shape[0])}
+    out.update(_ptxas(ptx, workdir, f"{stages}_{dtype_name}"))
+    return out
+
+
+def _ptxas(ptx: str, workdir: str, tag: str) -> dict:
+    """Registers, spill bytes and stack per thread from ``ptxas -v`` (the one Triton ships)."""
+    import triton
+
+    exe = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "ptxas")
+    path = os.path.join(workdir, f"{tag}.ptx")
+
+    def assemble(text):
+        with open(path, "w") as f:
+            f.write(text)
+        run = subprocess.run([exe, "-v", "-arch=sm_90a", path, "-o", path + ".cubin"],
+                             capture_output=True, text=True)
+        return run.stderr + run.stdout
+
+    info = assemble(ptx)
+    # Triton writes the newest PTX ISA version; the ptxas it ships may know an older one only,
+    # and says which: assemble again at that version (the kernel uses no newer instruction).
+    older = re.search(r"current version is '(\d+\.\d+)'", info)
+    if older:
+        info = assemble(re.sub(r"^\.version \d+\.\d+", f".version {older[1]}", ptx, count=1,
+                               flags=re.M))
+    regs = re.search(r"Used (\d+) registers", info)
+    spill = re.search(r"(\d+) bytes spill stores, (\d+) bytes spill loads", info)
+    stack = re.search(r"(\d+) bytes stack frame", info)
+    if not regs:
+        return {"ptxas_error": info.strip().splitlines()[-1] if info.strip() else "no output"}
+    return {"registers": int(regs[1]), "spill_store_bytes": int(spill[1]) if spill else 0,
+            "spill_load_bytes": int(spill[2]) if spill else 0,
+            "stack_bytes": int(stack[1]) if stack else 0}
+
+
+def run_variant(variant: str, timeout: float) -> dict:
+    stages, dtype_name = variant.split(":")
+    with tempfile.TemporaryDirectory() as workdir:
+        cmd = [sys.executable, os.path.abspath(__file__), "--child", variant, "--workdir",
+               workdir]
+        # A cache of its own: Triton would otherwise reuse an earlier run's kernel.
+        env = dict(os.environ, TRITON_DEFAULT_FP_FUSION="1",
+                   TRITON_CACHE_DIR=os.path.join(workdir, "cache"))
+        t0 = time.perf_counter()
+        try:
+            run = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            return {"stages": stages, "dtype": dtype_name,
+                    "error": f"not finished after {timeout:.0f} s"}
+        wall = time.perf_counter() - t0
+        lines = [line for line in run.stdout.splitlines() if line.startswith("{")]
+        if run.returncode or not lines:
+            tail = (run.stderr.strip().splitlines() or ["no output"])[-1]
+            return {"stages": stages, "dtype": dtype_name, "error": tail}
+        out = json.loads(lines[-1])
+        out["process_s"] = wall
+        return out
+
+
+def section(out: dict) -> str:
+    rows = out["rows"]
+    base = next((r for r in rows if r["stages"] == "session4" and "compile_s" in r), None)
+
+    def ratio(r):
+        if base is None or "compile_s" not in r or r is base:
+            return ""
+        return f"{base['compile_s'] / r['compile_s']:.1f}× faster"
+
+    table = common.md_table(
+        ["stages", "dtype", "Triton ops", "tensor loads/stores", "lower [s]", "Triton compile [s]",
+         "vs session 4", "registers", "spills (store/load B)"],
+        [[r["stages"], r["dtype"], f"{r['ttir_ops']:,}", r["tensor_memory_ops"],
+          f"{r['lower_s']:.1f}", f"{r['compile_s']:.1f}", ratio(r), r.get("registers", "?"),
+          f"{r.get('spill_store_bytes', '?')}/{r.get('spill_load_bytes', '?')}"]
+         if "compile_s" in r else [r["stages"], r["dtype"], "", "", "", r["error"], "", "", ""]
+         for r in rows])
+    s = SETTING
+    return f"""## Pallas kernel: Triton compile time, measured without a GPU (`bench_triton_compile.py`)
+
+{out['device']}, jax {out['versions'].get('jax', '?')}, triton {out['triton']}, {out['date']}.
+`lanes.simulate_batch_pallas` ({s['model']}, experiment A's 20-s move, {s['integrator']} at
+{s['dt'] * 1e3:g} ms, {s['newton']} Newton iteration, block {s['block']}) lowered for CUDA on this
+machine and compiled by upstream Triton for sm_90 (PTX, then cubin), one process per variant;
+registers and spills per thread from `ptxas -v`. The GPU plugin's embedded Triton differs, so the
+ratios between variants are the finding, not the absolute seconds.
+
+{table}
+"""
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--variants", default=DEFAULT_VARIANTS,
+                   help="comma-separated stages:dtype, stages = " + " | ".join(STAGES))
+    p.add_argument("--timeout", type=float, default=900.0, help="seconds per variant")
+    p.add_argument("--json", metavar="PATH")
+    p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
+    p.add_argument("--child", help=argparse.SUPPRESS)
+    p.add_argument("--workdir", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        print(json.dumps(_child(*args.child.split(":"), args.workdir)))
+        return 0
+    variants = args.variants.split(",")
+    for v in variants:
+        stages, _, dtype_name = v.partition(":")
+        if stages not in STAGES or dtype_name not in ("float32", "float64"):
+            p.error(f"--variants: {v!r} is not stages:dtype with stages "
+                    f"{'|'.join(STAGES)} and dtype float32|float64")
+    try:
+        import triton
+    except ImportError:
+        p.error("needs the triton package: pip install triton")
+    out = {"device": common.device(), "versions": common.versions(), "date": common.now(),
+           "triton": triton.__version__, "setting": SETTING, "rows": []}
+    for v in variants:
+        row = run_variant(v, args.timeout)
+        print(json.dumps(row), flush=True)
+        out["rows"].append(row)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=2)
+    text = section(out)
+    print(text)
+    if args.record:
+        common.update_results_md("bench_triton_compile", text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

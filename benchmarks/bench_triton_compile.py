@@ -153,6 +153,48 @@ def _ptxas(ptx: str, workdir: str, tag: str) -> dict:
             "stack_bytes": int(stack[1]) if stack else 0}
 
 
+def step_account() -> dict:
+    """Arithmetic of one lane-step of the kernel's program (float64, stages unrolled, so each
+    operation is counted once per step): operations by kind and the critical path, the longest
+    chain of dependent operations from the step's carry in to its carry out (sin, cos, div and
+    sqrt weighted 20, their rough instruction count in float64). An account, not a timing."""
+    import collections
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import flexjax as fj
+    from flexjax import lanes
+
+    import peers
+
+    robot, w0 = peers.experiment_a()
+    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=SETTING["dt"], settle=0.0,
+                              newton_iterations=SETTING["newton"],
+                              integrator=SETTING["integrator"])
+    x = jnp.zeros((8, problem.n_waypoints, problem.n_joints))
+    jaxpr = jax.make_jaxpr(lambda v: lanes.simulate_batch(problem, v, tip=False, loop=False))(x)
+    [scan] = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+    body = scan.params["jaxpr"].jaxpr
+    kinds = collections.Counter(e.primitive.name for e in body.eqns)
+    arith = ("mul", "add", "sub", "neg", "div", "max", "min", "abs", "sin", "cos", "sqrt",
+             "select_n")
+    heavy = {"sin": 20, "cos": 20, "div": 20, "sqrt": 20}
+    depth = {}
+    for e in body.eqns:
+        d_in = max([depth.get(id(v), 0) for v in e.invars if type(v).__name__ != "Literal"]
+                   + [0])
+        cost = heavy.get(e.primitive.name, 1 if e.primitive.name in arith else 0)
+        for o in e.outvars:
+            depth[id(o)] = d_in + cost
+    return {"steps": int(scan.params["length"]),
+            "ops_per_lane_step": {k: kinds[k] for k in arith if kinds[k]},
+            "arith_per_lane_step": sum(kinds[k] for k in arith),
+            "critical_path": max(depth.get(id(v), 0) for v in body.outvars)}
+
+
 def run_variant(variant: str, timeout: float) -> dict:
     stages, dtype_name = variant.split(":")
     with tempfile.TemporaryDirectory() as workdir:
@@ -195,6 +237,19 @@ def section(out: dict) -> str:
          if "compile_s" in r else [r["stages"], r["dtype"], "", "", "", r["error"], "", "", ""]
          for r in rows])
     s = SETTING
+    acc = out.get("account")
+    account = ""
+    if acc:
+        flop = acc["arith_per_lane_step"] * acc["steps"]
+        kinds = ", ".join(f"{k} {v:,}" for k, v in acc["ops_per_lane_step"].items())
+        account = f"""
+What one lane-step of the kernel computes (`step_account()`, counted in its float64 program with
+the stages unrolled): **{acc['arith_per_lane_step']:,} arithmetic operations** ({kinds}), so
+{flop / 1e6:.1f} Mflop per 20-s simulation of {acc['steps']:,} steps; the longest chain of
+dependent operations through one step is {acc['critical_path']} (sin, cos, div, sqrt counted 20).
+At the H100's 34 TFLOP/s float64 vector peak that is {34e12 / flop:,.0f} simulations/s, so 10⁵/s
+needs {1e5 * flop / 34e12:.1%} of peak (estimates from counts, not measurements).
+"""
     return f"""## Pallas kernel: Triton compile time, measured without a GPU (`bench_triton_compile.py`)
 
 {out['device']}, jax {out['versions'].get('jax', '?')}, triton {out['triton']}, {out['date']}.
@@ -205,7 +260,7 @@ registers and spills per thread from `ptxas -v`. The GPU plugin's embedded Trito
 ratios between variants are the finding, not the absolute seconds.
 
 {table}
-"""
+{account}"""
 
 
 def main(argv=None) -> int:
@@ -213,6 +268,9 @@ def main(argv=None) -> int:
     p.add_argument("--variants", default=DEFAULT_VARIANTS,
                    help="comma-separated stages:dtype, stages = " + " | ".join(STAGES))
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per variant")
+    p.add_argument("--rows-from", metavar="PATH",
+                   help="take the compile rows from this script's earlier JSON (keeping their "
+                        "date and versions), compute only the step account")
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
     p.add_argument("--child", help=argparse.SUPPRESS)
@@ -233,7 +291,12 @@ def main(argv=None) -> int:
         p.error("needs the triton package: pip install triton")
     out = {"device": common.device(), "versions": common.versions(), "date": common.now(),
            "triton": triton.__version__, "setting": SETTING, "rows": []}
-    for v in variants:
+    if args.rows_from:
+        with open(args.rows_from) as f:
+            out = json.load(f)
+    out["account"] = step_account()
+    print(json.dumps(out["account"]), flush=True)
+    for v in variants if not args.rows_from else ():
         row = run_variant(v, args.timeout)
         print(json.dumps(row), flush=True)
         out["rows"].append(row)

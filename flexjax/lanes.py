@@ -454,7 +454,8 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
         stages' residuals gathered with selects.
 
     Returns:
-      (new state, max |r| of the last iteration's residual [Nm], M at the last stage).
+      (new state, max |r| of the last iteration's residual [Nm]); the new state's M̄ is M at
+      the last stage (eqs. (9)–(10), DESIGN §3).
     """
     n, s = chain.n, tab.b.size
     a, a2 = tab.a, tab.a @ tab.a

@@ -9,9 +9,13 @@ into records and the "gpu_pallas" section (nothing typed by hand):
   and at the fastest accurate step, and per-iteration time against swarm size;
 * ``gpu_mjx.json``: MJX at its accurate step, same card, same call.
 
+From session 8 the same files come from ``gpu_s5_run.sh`` stages ``pallas`` and
+``expa_pallas`` (experiment A with ``simulation.kernel = "pallas"``), with ``pso_dot.json`` (stage
+``expa``, the vmapped scan) as experiment A's baseline in the same call: ``--session 8``.
+
 Usage::
 
-    python benchmarks/record_gpu_pallas.py --dir DIR
+    python benchmarks/record_gpu_pallas.py --dir DIR [--session 8]
 """
 
 from __future__ import annotations
@@ -204,9 +208,11 @@ def _mjx_part(mjx_run, best, device, date):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--dir", required=True)
+    p.add_argument("--session", type=int, default=4)
     args = p.parse_args(argv)
     run = _load(args.dir, "gpu_pallas.json")
     pso = _load(args.dir, "pso_pallas.json")
+    baseline = _load(args.dir, "pso_dot.json") if args.session >= 8 else None
     mjx_run = _load(args.dir, "gpu_mjx.json")
     with open(os.path.join(args.dir, "gpu.txt")) as f:
         lines_txt = f.read().splitlines()
@@ -217,16 +223,25 @@ def main(argv=None) -> int:
     rel = os.path.relpath(args.dir, os.path.join(HERE, os.pardir))
 
     kernel_text, records, best = _kernel_part(run, args.dir, lines_txt, device, date)
-    expa_parts, expa_records = _expa_part(pso, device, date)
+    kernel = ("pallas" if (pso or {}).get("kernel") == "pallas" else "vmapped scan")
+    expa_parts, expa_records = _expa_part(
+        pso, device, date, kernel=kernel,
+        command=EXPA_COMMAND + (" --kernel pallas" if kernel == "pallas" else ""))
+    if baseline is not None:
+        base_parts, _ = _expa_part(baseline, device, date)
+        expa_parts += ["Baseline in the same call, the vmapped scan (`expa` stage):",
+                       *base_parts]
     mjx_text, mjx_records = _mjx_part(mjx_run, best, device, date)
     parts = [kernel_text, *expa_parts] + ([mjx_text] if mjx_text else [])
     common.update_results_json(records + expa_records + mjx_records)
     note = CALL_NOTES.get(os.path.basename(os.path.normpath(args.dir)), "")
-    text = (f"## GPU: session 4 (`gpu_pallas_run.sh`)\n\n{card}, jax {meta['jax']}, {date}; raw "
+    script = "gpu_pallas_run.sh" if args.session < 8 else "gpu_s5_run.sh pallas expa_pallas expa"
+    flag = "" if args.session == 4 else f" --session {args.session}"
+    text = (f"## GPU: session {args.session} (`{script}`)\n\n{card}, jax {meta['jax']}, {date}; raw "
             f"JSON and logs in `{rel}/`, this section made by `python "
-            f"benchmarks/record_gpu_pallas.py --dir {rel}`. {note}\n\n"
+            f"benchmarks/record_gpu_pallas.py --dir {rel}{flag}`. {note}\n\n"
             + "\n\n".join(parts) + "\n")
-    common.update_results_md("gpu_session4", text)
+    common.update_results_md(f"gpu_session{args.session}", text)
     print(text)
     return 0
 

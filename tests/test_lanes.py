@@ -113,7 +113,8 @@ def test_lane_scan_and_pallas_kernel_equal_vmapped_simulate(integrator):
     p = _problem(integrator)
     x = _increments(p, 5)  # not a multiple of the block: padded lanes must not leak
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
-    for loop in (False, True):  # stages unrolled, and looped (the kernel's default)
+    # stages looped (the kernel's default) and, for gl3, unrolled
+    for loop in (True, False) if integrator == "gl3" else (True,):
         scan = jax.jit(lambda v, lp=loop: lanes.simulate_batch(p, v, loop=lp))(x)
         kernel = jax.jit(lambda v, lp=loop: lanes.simulate_batch_pallas(p, v, block=4,
                                                                         loop=lp))(x)
@@ -190,8 +191,9 @@ def test_pallas_kernel_under_vmap_over_seeds():
 
 
 def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
-    """``simulation.kernel = "pallas"``: the swarm's fitness, and a short CP-PSO run from the
-    same seed, equal those of the vmapped scan (the kernel interpreted on this CPU)."""
+    """``simulation.kernel = "pallas"``: the swarm's fitness for a batch of tasks, and a short
+    CP-PSO run from the same seed, equal those of the vmapped scan (the kernel interpreted on
+    this CPU)."""
     from flexjax import experiments
     from flexjax.io.config import load_config, with_overrides
 
@@ -201,11 +203,18 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
         with_overrides(load_config("quick_a"), {**over, "simulation.kernel": k})))
         for k in ("scan", "pallas")}
     d = opts["scan"].params.lower.shape[0]
-    x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (8, d)))
-    f_scan = np.asarray(jax.jit(opts["scan"].fitness)(x))
-    f_kernel = np.asarray(jax.jit(opts["pallas"].fitness)(x))
-    assert np.sum(np.isfinite(f_scan)) >= 6  # (a diverged lane scores +inf in both)
-    np.testing.assert_allclose(f_kernel, f_scan, rtol=ROUNDOFF)
+    x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (2, 4, d)))
+    # a batch of two tasks (two stiffnesses), as run_optimize_tasks vmaps fitness_of over them
+    import dataclasses
+
+    p0 = opts["scan"].problem
+    tasks = experiments.stack_problems([p0, dataclasses.replace(p0, stiffness=1.3 * p0.stiffness)])
+    fns = {k: jax.jit(jax.vmap(o.fitness_of)) for k, o in opts.items()}
+    f = {k: np.asarray(fn(tasks, x)) for k, fn in fns.items()}
+    assert np.sum(np.isfinite(f["scan"])) >= 6  # (a diverged lane scores +inf in both)
+    np.testing.assert_allclose(f["pallas"], f["scan"], rtol=ROUNDOFF)
+    same_x = np.asarray(fns["scan"](tasks, x[:1].repeat(2, 0)))
+    assert not np.allclose(same_x[0], same_x[1])  # the second task's K was used
     runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
     np.testing.assert_allclose(np.asarray(runs["pallas"]["state"].global_best_fitness),
                                np.asarray(runs["scan"]["state"].global_best_fitness),

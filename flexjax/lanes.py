@@ -34,6 +34,8 @@ ODEs II, §IV.8 (simplified Newton).
 
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -267,38 +269,6 @@ class LaneChain:
 # --------------------------------------------------------------------------- linear algebra
 
 
-def lu_factor(a):
-    """Doolittle LU without pivoting of a (m × m nested lists) → (L below the diagonal, U on and
-    above it, 1/U_pp). The Newton matrix I⊗M̄ + h²A²⊗K + hA⊗D is dominated by its SPD block
-    diagonal I⊗M̄ at the steps flexjax takes, so elimination in natural order is stable there
-    (tests/test_lanes.py checks it against the pivoted LU up to h²K/M = 20)."""
-    m = len(a)
-    u = [list(row) for row in a]
-    inv = [None] * m
-    for p in range(m):
-        inv[p] = 1.0 / u[p][p]
-        for r in range(p + 1, m):
-            if _const(u[r][p]) and u[r][p] == 0.0:
-                continue
-            f = mul(u[r][p], inv[p])
-            u[r][p] = f
-            for c in range(p + 1, m):
-                u[r][c] = sub(u[r][c], mul(f, u[p][c]))
-    return u, inv
-
-
-def lu_solve(factors, rhs):
-    u, inv = factors
-    m = len(rhs)
-    y = list(rhs)
-    for r in range(m):
-        y[r] = sub(y[r], total(mul(u[r][c], y[c]) for c in range(r)))
-    x = [None] * m
-    for r in range(m - 1, -1, -1):
-        x[r] = mul(sub(y[r], total(mul(u[r][c], x[c]) for c in range(r + 1, m))), inv[r])
-    return x
-
-
 def _cmul(a, b):
     """(re, im) · (re, im) of lane scalars (Triton has no complex type)."""
     return (sub(mul(a[0], b[0]), mul(a[1], b[1])), add(mul(a[0], b[1]), mul(a[1], b[0])))
@@ -313,36 +283,54 @@ def _csub(a, b):
     return (sub(a[0], b[0]), sub(a[1], b[1]))
 
 
-def _clu_factor(a):
-    """:func:`lu_factor` of a complex matrix whose entries are (re, im) lane-scalar pairs."""
+class _Field(NamedTuple):
+    """The arithmetic the LU needs, on real lane scalars or on (re, im) pairs of them."""
+
+    sub: Callable
+    mul: Callable
+    recip: Callable
+    is_zero: Callable  # a folded zero: elimination skips it
+
+
+REAL = _Field(sub, mul, lambda a: 1.0 / a, lambda a: _const(a) and a == 0.0)
+COMPLEX = _Field(_csub, _cmul, _crecip, lambda a: all(_const(x) and x == 0.0 for x in a))
+
+
+def lu_factor(a, field: _Field = REAL):
+    """Doolittle LU without pivoting of a (m × m nested lists) → (L below the diagonal, U on and
+    above it, 1/U_pp). The Newton matrix I⊗M̄ + h²A²⊗K + hA⊗D is dominated by its SPD block
+    diagonal I⊗M̄ at the steps flexjax takes, so elimination in natural order is stable there
+    (tests/test_lanes.py checks it against the pivoted LU up to h²K/M = 20); so are the
+    eigenbasis blocks, whose Hermitian part is M̄ plus positive diagonals."""
     m = len(a)
     u = [list(row) for row in a]
     inv = [None] * m
     for p in range(m):
-        inv[p] = _crecip(u[p][p])
+        inv[p] = field.recip(u[p][p])
         for r in range(p + 1, m):
-            if all(_const(x) and x == 0.0 for x in u[r][p]):
+            if field.is_zero(u[r][p]):
                 continue
-            f = _cmul(u[r][p], inv[p])
+            f = field.mul(u[r][p], inv[p])
             u[r][p] = f
             for c in range(p + 1, m):
-                u[r][c] = _csub(u[r][c], _cmul(f, u[p][c]))
+                u[r][c] = field.sub(u[r][c], field.mul(f, u[p][c]))
     return u, inv
 
 
-def _clu_solve(factors, rhs):
+def lu_solve(factors, rhs, field: _Field = REAL):
+    """x with L U x = rhs, for ``factors`` = :func:`lu_factor` (same ``field``)."""
     u, inv = factors
     m = len(rhs)
     y = list(rhs)
     for r in range(m):
         for c in range(r):
-            y[r] = _csub(y[r], _cmul(u[r][c], y[c]))
+            y[r] = field.sub(y[r], field.mul(u[r][c], y[c]))
     x = [None] * m
     for r in range(m - 1, -1, -1):
         acc = y[r]
         for c in range(r + 1, m):
-            acc = _csub(acc, _cmul(u[r][c], x[c]))
-        x[r] = _cmul(acc, inv[r])
+            acc = field.sub(acc, field.mul(u[r][c], x[c]))
+        x[r] = field.mul(acc, inv[r])
     return x
 
 
@@ -366,7 +354,7 @@ def newton_factor_lanes(tab, h: float, mbar, stiffness, damping):
             m = [[(add(mbar[j][k], add(mul(al * al - be * be, hk[j]), mul(al, hd[j]))),
                    mul(-1.0, add(mul(2.0 * al * be, hk[j]), mul(be, hd[j]))))
                   if j == k else (mbar[j][k], 0.0) for k in range(n)] for j in range(n)]
-            out.append(_clu_factor(m))
+            out.append(lu_factor(m, COMPLEX))
     return out
 
 
@@ -383,7 +371,7 @@ def newton_solve_lanes(tab, factors, r):
             rows.append(lu_solve(f, u[i]))
             i += 1
         else:
-            z = _clu_solve(f, [(u[i][j], u[i + 1][j]) for j in range(n)])
+            z = lu_solve(f, [(u[i][j], u[i + 1][j]) for j in range(n)], COMPLEX)
             rows += [[x[0] for x in z], [x[1] for x in z]]
             i += 2
     return [[total(mul(float(w[i, k]), rows[k][j]) for k in range(s)) for j in range(n)]

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import baselines
+from flexjax import baselines, lanes
 from flexjax import objective as obj
 from flexjax import rollout
 from flexjax import trajectory as traj
@@ -281,8 +281,6 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
         if at_arrival:  # energies at T: the settle window after T is not needed
             prob = rollout.motion_only(prob)
         if kernel == "pallas":
-            from flexjax import lanes
-
             # The kernel folds the robot model into its code, so it takes the model from the
             # setup (concrete) and the rest of ``prob`` (K, D, the basis: traced) as inputs; the
             # tasks of one batch share the robot (run_optimize_tasks checks it).

@@ -8,7 +8,8 @@ GPU), each reading and writing the batch's intermediates from memory. Here every
 lane (a joint angle, one entry of M(q), one entry of the LU factors) is an array over the lanes,
 so the step is one elementwise program without reductions; model constants (zero axis
 components, identity rotations, the tableau, h) are folded while tracing, so only the arithmetic
-that depends on the lane is left (about 6,500 operations per GL3 step for ``lbr4``).
+that depends on the lane is left (6,054 operations per GL3 step for ``lbr4``,
+benchmarks/bench_triton_compile.py).
 
 The Newton system is solved as ``gauss_step`` solves it (``integrate.NEWTON_SOLVER``): by
 default in A's eigenbasis, one real and one complex n × n LU for gl3 (complex numbers as (re, im)
@@ -23,7 +24,7 @@ the time loop inside and the lanes' state in registers: session 4's version took
 (benchmarks/bench_triton_compile.py: lowered for CUDA here, compiled by upstream Triton for
 sm_90): one tensor load and one store per program instead of one per row, the stages looped and
 the eigenbasis solve took it from minutes to seconds. Its GPU throughput is not measured yet.
-Nothing in the optimiser uses this module.
+CP-PSO runs it with ``simulation.kernel = "pallas"`` (the default is the vmapped scan).
 
 Values here are *lane scalars*: a Python ``float`` (a constant, folded) or an array of the batch
 shape (e.g. (B,)). Vectors are 3-tuples, matrices 3-tuples of rows, n-vectors Python lists.
@@ -381,39 +382,40 @@ def newton_solve_lanes(tab, factors, r):
 # --------------------------------------------------------------------------- the step
 
 
-def _pick(i, values, like):
-    """``values[i]`` for a stage index ``i``: a Python float when ``i`` is an int or all values
-    are equal (so the lane arithmetic still folds it), else a lane array shaped like ``like``
-    chosen by selects. Lane arrays, not 0-d ones: Pallas's Triton lowering mistypes a select
-    between scalars."""
-    values = [float(v) for v in values]
+def _select(i, items, like):
+    """``items[i]`` for a stage index ``i`` (an int: indexed; traced: chosen by selects). Items
+    are lane scalars; all-equal constants stay a Python float, so the lane arithmetic still
+    folds them. Constants are selected as lane arrays shaped like ``like``, not as 0-d ones:
+    Pallas's Triton lowering mistypes a select between scalars."""
     if isinstance(i, int):
-        return values[i]
-    if all(v == values[0] for v in values):
-        return values[0]
-    out = jnp.full_like(like, values[-1])
-    for k in range(len(values) - 2, -1, -1):
-        out = jnp.where(i == k, jnp.full_like(like, values[k]), out)
+        return items[i]
+    if all(_const(x) for x in items):
+        if all(x == items[0] for x in items):
+            return items[0]
+        items = [jnp.full_like(like, x) for x in items]
+    out = items[-1]
+    for k in range(len(items) - 2, -1, -1):
+        out = jnp.where(i == k, items[k], out)
     return out
 
 
 def _stage_residual(chain, stiffness, damping, h, tab, d0, v0, acc, drive_i, i):
     """Stage i's residual r_i (list of n) [Nm] and M at the stage, eq. (10): the stage
     deflections from the accelerations ``acc`` (s × n) and the drive (θ, θ̇, θ̈) at the stage.
-    ``i`` is an int (stages unrolled) or a traced index (stages looped); tableau entries are
-    chosen by ``_pick`` either way."""
+    ``i`` is an int (stages unrolled) or a traced index (stages looped); tableau entries and
+    the stage's accelerations are chosen by ``_select`` either way."""
     n, s = chain.n, tab.b.size
     a, a2, c = tab.a, tab.a @ tab.a, tab.c
     pos, vel, acc_cmd = drive_i
-    hc = _pick(i, h * c, d0[0])
-    if isinstance(i, int):
-        acc_i = acc[i]
-    else:
-        acc_i = list(acc[s - 1])
-        for k in range(s - 2, -1, -1):
-            acc_i = [jnp.where(i == k, acc[k][j], acc_i[j]) for j in range(n)]
-    ha2 = [_pick(i, h * h * a2[:, k], d0[0]) for k in range(s)]
-    ha = [_pick(i, h * a[:, k], d0[0]) for k in range(s)]
+    like = d0[0]
+
+    def column(x):  # a column of a tableau matrix, as Python floats
+        return [float(v) for v in x]
+
+    hc = _select(i, column(h * c), like)
+    acc_i = [_select(i, [acc[k][j] for k in range(s)], like) for j in range(n)]
+    ha2 = [_select(i, column(h * h * a2[:, k]), like) for k in range(s)]
+    ha = [_select(i, column(h * a[:, k]), like) for k in range(s)]
     delta = [add(add(d0[j], mul(hc, v0[j])), total(mul(ha2[k], acc[k][j]) for k in range(s)))
              for j in range(n)]
     rate = [add(v0[j], total(mul(ha[k], acc[k][j]) for k in range(s))) for j in range(n)]
@@ -465,6 +467,9 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
                                            mul(float(h * a[i, k]), damping[j])))
                         newton[i * n + j][k * n + m] = e
         factors = lu_factor(newton)
+    if loop:  # loop carries must be lane arrays of one shape, not folded Python floats
+        zero = jnp.zeros_like(d0[0])
+        mbar_lanes = [[add(zero, x) for x in row] for row in mbar]
 
     def stages(acc):
         """Residuals (s × n) and M at the last stage."""
@@ -481,10 +486,7 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
                       for j in range(n)]
             return rs, m_last
 
-        like = jnp.zeros_like(d0[0])
-        init = ([[like] * n for _ in range(s)], [[like + mbar[j][m] for m in range(n)]
-                                                 for j in range(n)])
-        return jax.lax.fori_loop(0, s, one, init)
+        return jax.lax.fori_loop(0, s, one, ([[zero] * n for _ in range(s)], mbar_lanes))
 
     def iterate(acc):
         rs, m_last = stages(acc)
@@ -504,9 +506,7 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
     acc = [[total(mul(float(extrap[i, k]), prev[k][j]) for k in range(s)) for j in range(n)]
            for i in range(s)]
     if loop:
-        like = jnp.zeros_like(d0[0])
-        acc = [[add(like, x) for x in row] for row in acc]
-        init = (acc, like, [[add(like, mbar[j][m]) for m in range(n)] for j in range(n)])
+        init = ([[add(zero, x) for x in row] for row in acc], zero, mbar_lanes)
         acc, residual, m_last = jax.lax.fori_loop(0, iterations, lambda _, c: iterate(c[0]), init)
     else:
         for _ in range(iterations):

@@ -290,6 +290,17 @@ def update_results_md(section: str, text: str, path: str = RESULTS_MD) -> None:
         os.replace(tmp, path)
 
 
+def finish(out: dict, json_path: str | None, section: str, text: str, record: bool) -> None:
+    """A benchmark's last steps: its raw figures to ``json_path`` (when given), its section
+    printed and, with ``record``, written into RESULTS.md."""
+    if json_path:
+        with open(json_path, "w") as f:
+            json.dump(out, f, indent=2)
+    print(text)
+    if record:
+        update_results_md(section, text)
+
+
 def md_table(header: list[str], rows: list[list]) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]

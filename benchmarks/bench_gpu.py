@@ -72,13 +72,10 @@ def throughput(dtype, batches, duration=20.0, dt=0.002, newton=1, settle=1.0, si
     return rows
 
 
-KERNEL = "scan"  # simulation.kernel of every experiment A run (--kernel)
-
-
-def experiment_a(name, iterations=200, swarm=64, seeds=(0,), extra=None):
+def experiment_a(name, iterations=200, swarm=64, seeds=(0,), extra=None, kernel="scan"):
     cfg = cfgmod.load_config(name)
     over = {"optimizer.iterations": iterations, "optimizer.swarm": swarm,
-            "optimizer.chunk": iterations, "simulation.kernel": KERNEL}
+            "optimizer.chunk": iterations, "simulation.kernel": kernel}
     over.update(extra or {})
     cfg = cfgmod.with_overrides(cfg, over)
     setup = experiments.make_setup(cfg)
@@ -112,8 +109,6 @@ def main():
                    help="simulation.kernel of the experiment A runs: the vmapped scan or the "
                         "lane-major Pallas kernel")
     args = p.parse_args()
-    global KERNEL
-    KERNEL = args.kernel
     if args.small_dots:
         from flexjax import _small
 
@@ -139,13 +134,14 @@ def main():
     if not args.skip_pso:
         if not args.skip_shipped:
             out["expA_paper_scale"] = experiment_a("paper_a", iterations=args.expa_iterations,
-                                                   extra={"simulation.newton_iterations": 1})
+                                                   extra={"simulation.newton_iterations": 1},
+                                                   kernel=args.kernel)
             print("exp A paper scale:", out["expA_paper_scale"], flush=True)
             save()
         for dt in [float(x) for x in args.expa_dts.split(",") if x]:
             r = experiment_a("paper_a", iterations=args.expa_iterations, extra={
                 "simulation.newton_iterations": 1, "simulation.dt": dt,
-                "simulation.integrator": "gl3"})
+                "simulation.integrator": "gl3"}, kernel=args.kernel)
             r["dt"] = dt
             out.setdefault("expA_paper_scale_dt", []).append(r)
             print(f"exp A paper scale, gl3 dt {dt}:", r, flush=True)
@@ -153,7 +149,7 @@ def main():
         flat = []
         for s in [int(x) for x in args.swarms.split(",")]:
             r = experiment_a("fast_a", iterations=10, swarm=s,
-                             extra={"simulation.newton_iterations": 1})
+                             extra={"simulation.newton_iterations": 1}, kernel=args.kernel)
             flat.append({"swarm": s, "s_per_iteration": r["run_s"] / 10})
             print("swarm", s, flat[-1], flush=True)
             out["per_iteration_vs_swarm_fast_a"] = flat

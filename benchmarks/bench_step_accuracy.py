@@ -195,13 +195,7 @@ def main(argv=None) -> int:
         out["rows"] = measure(integrators, dts, newtons)
     if args.throughput:
         out["throughput"] = throughput(cheapest(out["rows"]), args.throughput, args.repeats)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
-    text = section(out)
-    print(text)
-    if args.record:
-        common.update_results_md("bench_step_accuracy", text)
+    common.finish(out, args.json, "bench_step_accuracy", section(out), args.record)
     return 0
 
 

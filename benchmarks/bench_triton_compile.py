@@ -60,6 +60,18 @@ def _session4_lanes():
     return module
 
 
+def _problem(dtype):
+    """Experiment A's move at SETTING (settle 0: the fitness needs the energies at T only)."""
+    import flexjax as fj
+
+    import peers
+
+    robot, w0 = peers.experiment_a()
+    return fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=SETTING["dt"], settle=0.0,
+                           newton_iterations=SETTING["newton"], dtype=dtype,
+                           integrator=SETTING["integrator"])
+
+
 def _child(stages: str, dtype_name: str, workdir: str) -> dict:
     """Lower and compile one variant (run in a fresh process); returns its figures."""
     import jax
@@ -69,16 +81,10 @@ def _child(stages: str, dtype_name: str, workdir: str) -> dict:
     import jax.numpy as jnp
     from jax._src.pallas.triton import pallas_call_registration as registration
 
-    import flexjax as fj
     from flexjax import lanes
 
-    import peers
-
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
-    robot, w0 = peers.experiment_a()
-    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=SETTING["dt"], settle=0.0,
-                              newton_iterations=SETTING["newton"], dtype=dtype,
-                              integrator=SETTING["integrator"])
+    problem = _problem(dtype)
     x = jnp.zeros((SETTING["block"], problem.n_waypoints, problem.n_joints), dtype)
     modules = []
     lower = registration.lowering.lower_jaxpr_to_triton_module
@@ -165,15 +171,9 @@ def step_account() -> dict:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    import flexjax as fj
     from flexjax import lanes
 
-    import peers
-
-    robot, w0 = peers.experiment_a()
-    problem = fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=SETTING["dt"], settle=0.0,
-                              newton_iterations=SETTING["newton"],
-                              integrator=SETTING["integrator"])
+    problem = _problem(jnp.float64)
     x = jnp.zeros((8, problem.n_waypoints, problem.n_joints))
     jaxpr = jax.make_jaxpr(lambda v: lanes.simulate_batch(problem, v, tip=False, loop=False))(x)
     [scan] = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
@@ -300,13 +300,7 @@ def main(argv=None) -> int:
         row = run_variant(v, args.timeout)
         print(json.dumps(row), flush=True)
         out["rows"].append(row)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=2)
-    text = section(out)
-    print(text)
-    if args.record:
-        common.update_results_md("bench_triton_compile", text)
+    common.finish(out, args.json, "bench_triton_compile", section(out), args.record)
     return 0
 
 

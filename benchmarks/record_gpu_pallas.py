@@ -11,11 +11,11 @@ into records and the "gpu_pallas" section (nothing typed by hand):
 
 From session 8 the same files come from ``gpu_s5_run.sh`` stages ``pallas`` and
 ``expa_pallas`` (experiment A with ``simulation.kernel = "pallas"``), with ``pso_dot.json`` (stage
-``expa``, the vmapped scan) as experiment A's baseline in the same call: ``--session 8``.
+``expa``, the vmapped scan), when present, as experiment A's baseline in the same call.
 
 Usage::
 
-    python benchmarks/record_gpu_pallas.py --dir DIR [--session 8]
+    python benchmarks/record_gpu_pallas.py --dir DIR [--session N]
 """
 
 from __future__ import annotations
@@ -62,11 +62,12 @@ def _stage_seconds(lines_txt):
     return {a[0]: (b[1] - a[1]).total_seconds() for a, b in zip(marks, marks[1:])}
 
 
-def _kernel_part(run, folder, lines_txt, device, date):
+def _kernel_part(run, folder, lines_txt, device, date, session=4):
     """(text, records, best row or None) of the Pallas throughput stage; a stage that left no
     JSON (killed at its limit while compiling) is reported as such."""
     if run is None:
-        kernel_s = _stage_seconds(lines_txt).get("pallas throughput")
+        stages = _stage_seconds(lines_txt)
+        kernel_s = stages.get("pallas throughput", stages.get("pallas"))  # session 4, 8
         log = os.path.join(folder, "gpu_pallas.log")
         slow = os.path.exists(log) and "Very slow compile" in open(log).read()
         text = (
@@ -75,11 +76,11 @@ def _kernel_part(run, folder, lines_txt, device, date):
             f"{kernel_s:.0f}-s limit before its first call returned"
             + (" (XLA's slow-compile alarm fired for module `jit__lambda`, the kernel's; the "
                "8-lane vmapped reference before it compiles in about 5 s)" if slow else "")
-            + ": compiling the kernel through Triton takes more than 2 minutes (its loop body "
-            "is about 6,500 scalar operations per lane, unrolled), so it misses the 10-s compile "
-            "target by itself and `flexjax optimize` does not use it. Experiment A below ran the "
-            "vmapped scan (the CP-PSO program jits the problem as an argument, which the kernel "
-            "cannot fold).")
+            + (": compiling the kernel through Triton takes more than 2 minutes (its loop body "
+               "is about 6,500 scalar operations per lane, unrolled), so it misses the 10-s "
+               "compile target by itself and `flexjax optimize` does not use it. Experiment A "
+               "below ran the vmapped scan (the CP-PSO program jits the problem as an argument, "
+               "which the kernel cannot fold)." if session == 4 else "."))
         return text, [], None
     sec = run["pallas"]["float64"]
     dt, newton, dtype, integrator = sec["setting"]
@@ -212,7 +213,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     run = _load(args.dir, "gpu_pallas.json")
     pso = _load(args.dir, "pso_pallas.json")
-    baseline = _load(args.dir, "pso_dot.json") if args.session >= 8 else None
+    baseline = _load(args.dir, "pso_dot.json")  # the scan's experiment A, when the call ran it
     mjx_run = _load(args.dir, "gpu_mjx.json")
     with open(os.path.join(args.dir, "gpu.txt")) as f:
         lines_txt = f.read().splitlines()
@@ -222,7 +223,8 @@ def main(argv=None) -> int:
     date = meta["date"]
     rel = os.path.relpath(args.dir, os.path.join(HERE, os.pardir))
 
-    kernel_text, records, best = _kernel_part(run, args.dir, lines_txt, device, date)
+    kernel_text, records, best = _kernel_part(run, args.dir, lines_txt, device, date,
+                                              args.session)
     kernel = ("pallas" if (pso or {}).get("kernel") == "pallas" else "vmapped scan")
     expa_parts, expa_records = _expa_part(
         pso, device, date, kernel=kernel,

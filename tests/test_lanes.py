@@ -8,6 +8,8 @@ again. Small arms and short horizons: the interpreter compiles the kernel body a
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,20 +45,26 @@ def test_lane_terms_equal_chain_terms(model, joints):
     np.testing.assert_allclose(bias, bias_ref, rtol=1e-12, atol=1e-12)
 
 
+def _newton_system(tab, stiff, seed, n=4):
+    """A random SPD M̄ (n × n) with K = stiff · diag(M̄) · U(0.5, 2) and D up to 0.1 √K (h = 1
+    folded in), the Newton matrix I⊗M̄ + A²⊗K + A⊗D, and the generator for the right side."""
+    rng = np.random.default_rng(seed)
+    g = rng.normal(size=(n, n))
+    mbar = g @ g.T + n * np.eye(n)
+    k = stiff * np.diag(mbar) * rng.uniform(0.5, 2.0, n)
+    d = 0.1 * np.sqrt(k) * rng.uniform(0, 1, n)
+    big = (np.kron(np.eye(tab.b.size), mbar) + np.kron(tab.a @ tab.a, np.diag(k))
+           + np.kron(tab.a, np.diag(d)))
+    return mbar, k, d, big, rng
+
+
 @pytest.mark.parametrize("tab", [GAUSS_LEGENDRE_2, GAUSS_LEGENDRE_3])
 @pytest.mark.parametrize("stiff", [0.01, 1.0, 20.0])
 def test_unpivoted_lu_solves_the_newton_matrix(tab, stiff):
     """I⊗M̄ + h²A²⊗K + hA⊗D solved without pivoting equals the pivoted solve, from a mass-
     dominated matrix to one where h²K/M = 20 (far beyond the steps flexjax takes, ~2)."""
-    rng = np.random.default_rng(2)
-    n, s = 4, tab.b.size
-    g = rng.normal(size=(n, n))
-    mbar = g @ g.T + n * np.eye(n)
-    k = stiff * np.diag(mbar) * rng.uniform(0.5, 2.0, n)  # h² folded into K here
-    d = 0.1 * np.sqrt(k) * rng.uniform(0, 1, n)
-    big = (np.kron(np.eye(s), mbar) + np.kron(tab.a @ tab.a, np.diag(k))
-           + np.kron(tab.a, np.diag(d)))
-    rhs = rng.normal(size=s * n)
+    _, _, _, big, rng = _newton_system(tab, stiff, seed=2)
+    rhs = rng.normal(size=big.shape[0])
     nested = [[float(x) for x in row] for row in big]
     x = lanes.lu_solve(lanes.lu_factor(nested), [float(v) for v in rhs])
     np.testing.assert_allclose(x, np.linalg.solve(big, rhs), rtol=1e-10, atol=1e-12)
@@ -67,16 +75,9 @@ def test_unpivoted_lu_solves_the_newton_matrix(tab, stiff):
 def test_eigenbasis_lane_solve_solves_the_newton_matrix(tab, stiff):
     """The lane-scalar eigenbasis solve (a real and a complex n × n LU per eigenvalue block of
     A, the complex one on (re, im) pairs) equals numpy's solve of I⊗M̄ + h²A²⊗K + hA⊗D."""
-    rng = np.random.default_rng(3)
-    n, s = 4, tab.b.size
-    g = rng.normal(size=(n, n))
-    mbar = g @ g.T + n * np.eye(n)
-    k = stiff * np.diag(mbar) * rng.uniform(0.5, 2.0, n)
-    d = 0.1 * np.sqrt(k) * rng.uniform(0, 1, n)
+    mbar, k, d, big, rng = _newton_system(tab, stiff, seed=3)
     h = 0.7  # any h: K and D above are scaled for h = 1, so fold h back out of them
-    big = (np.kron(np.eye(s), mbar) + np.kron(tab.a @ tab.a, np.diag(k))
-           + np.kron(tab.a, np.diag(d)))
-    rhs = rng.normal(size=(s, n))
+    rhs = rng.normal(size=(tab.b.size, mbar.shape[0]))
     factors = lanes.newton_factor_lanes(tab, h, [[float(x) for x in row] for row in mbar],
                                         [float(x) for x in k / h**2], [float(x) for x in d / h])
     x = lanes.newton_solve_lanes(tab, factors, [[float(v) for v in row] for row in rhs])
@@ -205,8 +206,6 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
     d = opts["scan"].params.lower.shape[0]
     x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (2, 4, d)))
     # a batch of two tasks (two stiffnesses), as run_optimize_tasks vmaps fitness_of over them
-    import dataclasses
-
     p0 = opts["scan"].problem
     tasks = experiments.stack_problems([p0, dataclasses.replace(p0, stiffness=1.3 * p0.stiffness)])
     fns = {k: jax.jit(jax.vmap(o.fitness_of)) for k, o in opts.items()}

@@ -44,7 +44,10 @@ import _common as common  # noqa: E402
 SETTING = {"model": "lbr4", "dt": 0.0125, "integrator": "gl3", "newton": 1, "block": 32}
 DEFAULT_VARIANTS = "session4:float32,unrolled:float32,loop:float32,loop:float64"
 SESSION4_COMMIT = "da8a4e9"  # the last commit with session 4's kernel
-STAGES = ("session4", "unrolled", "loop")
+STAGES = ("session4", "unrolled", "loop", "stages")
+#: Lanes per program of the stages layout: 8 lanes × 4 stage threads (gl3 padded) = one warp,
+#: the program size experiment A's 64 particles would use (8 programs).
+STAGES_BLOCK = 8
 
 
 def _session4_lanes():
@@ -86,6 +89,7 @@ def _child(stages: str, dtype_name: str, workdir: str) -> dict:
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     problem = _problem(dtype)
     x = jnp.zeros((SETTING["block"], problem.n_waypoints, problem.n_joints), dtype)
+    threads = SETTING["block"]  # one lane per thread
     modules = []
     lower = registration.lowering.lower_jaxpr_to_triton_module
 
@@ -99,6 +103,11 @@ def _child(stages: str, dtype_name: str, workdir: str) -> dict:
         old = _session4_lanes()
         fn = jax.jit(lambda v: old.simulate_batch_pallas(
             problem, v, tip=False, block=SETTING["block"], interpret=False))
+    elif stages == "stages":
+        block = STAGES_BLOCK
+        fn = jax.jit(lambda v: lanes.simulate_batch_pallas(
+            problem, v, tip=False, block=block, interpret=False, layout="stages"))
+        threads = block * lanes._pow2(problem.stages)
     else:
         fn = jax.jit(lambda v: lanes.simulate_batch_pallas(
             problem, v, tip=False, block=SETTING["block"], interpret=False,
@@ -116,7 +125,7 @@ def _child(stages: str, dtype_name: str, workdir: str) -> dict:
 
     t0 = time.perf_counter()
     kernel = triton.compile(path, target=GPUTarget("cuda", 90, 32),
-                            options={"num_warps": max(1, SETTING["block"] // 32),
+                            options={"num_warps": max(1, threads // 32),
                                      "num_stages": 3})
     compile_s = time.perf_counter() - t0
     ptx = kernel.asm["ptx"]
@@ -124,8 +133,32 @@ def _child(stages: str, dtype_name: str, workdir: str) -> dict:
            "ttir_ops": sum(1 for line in ttir.splitlines() if " = " in line),
            "tensor_memory_ops": len(re.findall(r"tt\.(?:load|store) [^\n]*tensor<", ttir)),
            "steps": int(problem.basis_pos.shape[0])}
+    out["threads_per_program"] = threads
     out.update(_ptxas(ptx, workdir, f"{stages}_{dtype_name}"))
+    out.update(_sass_count(kernel.asm["cubin"], workdir, f"{stages}_{dtype_name}"))
     return out
+
+
+def _sass_count(cubin: bytes, workdir: str, tag: str) -> dict:
+    """Machine instructions in the kernel (``cuobjdump -sass``, the one Triton ships): all of
+    them and the float64 arithmetic ones (DFMA, DADD, DMUL), static counts. With the stages
+    unrolled (``unrolled``, ``stages``) nearly all of them sit in the time loop's body, so the
+    count is close to what one thread issues per step (for ``loop`` the stage body is counted
+    once but runs s times)."""
+    import triton
+
+    exe = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin",
+                       "cuobjdump")
+    path = os.path.join(workdir, f"{tag}.cubin")
+    with open(path, "wb") as f:
+        f.write(cubin)
+    run = subprocess.run([exe, "-sass", path], capture_output=True, text=True)
+    ops = re.findall(r"/\*[0-9a-f]{4,}\*/\s+(?:@!?U?P\w+\s+)?([A-Z][A-Z0-9_.]*)", run.stdout)
+    if not ops:
+        return {"sass_error": (run.stderr.strip().splitlines() or ["no output"])[-1]}
+    return {"sass_instructions": len(ops),
+            "sass_fp64": sum(1 for o in ops if o.split(".")[0] in ("DFMA", "DADD", "DMUL")),
+            "sass_fp32": sum(1 for o in ops if o.split(".")[0] in ("FFMA", "FADD", "FMUL"))}
 
 
 def _ptxas(ptx: str, workdir: str, tag: str) -> dict:

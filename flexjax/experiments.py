@@ -273,19 +273,20 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     at_arrival = energy_field in rollout.AT_ARRIVAL
 
     kernel = cfg.simulation.kernel
-    if kernel == "pallas" and problem.dynamics.backend != "chain":
-        raise ConfigError("simulation.kernel", "'pallas' needs the 'chain' dynamics backend")
+    if kernel != "scan" and problem.dynamics.backend != "chain":
+        raise ConfigError("simulation.kernel", f"{kernel!r} needs the 'chain' dynamics backend")
+    layout = "stages" if kernel == "pallas-stages" else "lanes"
 
     def fitness_of(prob, x):
         inc = x.reshape(x.shape[0], N, n)
         if at_arrival:  # energies at T: the settle window after T is not needed
             prob = rollout.motion_only(prob)
-        if kernel == "pallas":
+        if kernel != "scan":
             # The kernel folds the robot model into its code, so it takes the model from the
             # setup (concrete) and the rest of ``prob`` (K, D, the basis: traced) as inputs; the
             # tasks of one batch share the robot (run_optimize_tasks checks it).
             prob = dataclasses.replace(prob, dynamics=problem.dynamics)
-            m = lanes.simulate_batch_pallas(prob, inc, tip=False)
+            m = lanes.simulate_batch_pallas(prob, inc, tip=False, layout=layout)
         else:
             m = jax.vmap(lambda x: rollout.simulate(prob, x, tip=False))(inc)
         f = getattr(m, energy_field)
@@ -520,12 +521,12 @@ def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) 
     shapes = {(p.n_steps, p.n_settle, p.step, p.basis_pos.shape) for p in problems}
     if len(shapes) != 1:
         raise ConfigError("batch.tasks", "all tasks of one batch need the same duration_s")
-    if cfg.simulation.kernel == "pallas" and not all(
+    if cfg.simulation.kernel != "scan" and not all(
             np.array_equal(x, y) for p in problems[1:] for x, y in zip(
                 jax.tree_util.tree_leaves(p.dynamics),
                 jax.tree_util.tree_leaves(problems[0].dynamics))):
-        raise ConfigError("simulation.kernel", "'pallas' needs one robot model for all tasks of "
-                          "a batch; use 'scan'")
+        raise ConfigError("simulation.kernel", f"{cfg.simulation.kernel!r} needs one robot model "
+                          "for all tasks of a batch; use 'scan'")
     opt = make_optimisation(setups[0], problems[0])
     stacked = stack_problems(problems)
     seeds = [cfg.optimizer.seed] * len(tasks)

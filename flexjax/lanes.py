@@ -518,13 +518,144 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
     return (new_d, new_v, acc, m_last), residual
 
 
+# --------------------------------------------------------------------------- stages in parallel
+#
+# The lane-major step above leaves each lane's whole step to one thread: s stage evaluations in
+# series. In the *stages* layout a lane's s stage evaluations of a Newton iteration (independent
+# given the accelerations, eq. (10)) run side by side: stage values are (B, S) arrays, S = s
+# padded to a power of two (Triton's block sizes), one thread per (lane, stage) in the kernel.
+# The tableau couplings and the eigenbasis solve read every stage, so they go through (B,)
+# lane scalars, picked from the stage axis by reductions. The padding stage has a zero tableau
+# row and is never picked: its evaluation is wasted work, not a wrong value.
+
+
+def _stage_iota(stages: int):
+    """(1, S) int32 stage index, S = ``stages`` padded to a power of two."""
+    return jax.lax.broadcasted_iota(jnp.int32, (1, _pow2(stages)), 1)
+
+
+def _stage_vec(values, sidx, dtype):
+    """(1, S) array of the Python floats ``values`` (one per stage, 0 on the padding); a
+    Python float when all S are equal, so the lane arithmetic folds it."""
+    vals = [float(v) for v in values] + [0.0] * (sidx.shape[1] - len(values))
+    if all(v == vals[0] for v in vals):
+        return vals[0]
+    out = jnp.full(sidx.shape, vals[-1], dtype)
+    for k in range(len(vals) - 2, -1, -1):
+        out = jnp.where(sidx == k, vals[k], out)
+    return out
+
+
+def _pick(x, k, sidx):
+    """Stage k of a (B, S) stage array → (B,) lane scalar (a reduction over the stage axis)."""
+    if _const(x):
+        return x
+    return jnp.sum(jnp.where(sidx == k, x, 0.0), axis=1)
+
+
+def _col(x):
+    """(B,) lane scalar → (B, 1), to broadcast against (B, S) stage arrays."""
+    return x if _const(x) else x[:, None]
+
+
+def _mix(picked, mat, sidx, dtype):
+    """Σ_k mat[i, k] x_k for every stage i, from the picked stage values x_k ((B,) each) →
+    (B, S): a tableau matrix applied across the stages."""
+    return total(mul(_stage_vec(mat[:, k], sidx, dtype), _col(x)) for k, x in enumerate(picked))
+
+
+def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state, drive,
+                      iterations, loop: bool = False):
+    """``gauss_step_lanes`` in the stages layout: the same Gauss–Legendre step, frozen Newton
+    matrix and predictor (equal to round-off), with a lane's s stage evaluations side by side.
+
+    Args:
+      state: (δ list n of (B,), δ̇ list n of (B,), stage accelerations list n of (B, S),
+        M̄ n × n of (B,)).
+      drive: (θ, θ̇, θ̈) at the stages, each a list of n (B, S) arrays.
+      loop: Newton iterations in a ``fori_loop``.
+
+    Returns:
+      (new state, max |r| of the last iteration's residual [Nm], (B,)); the new M̄ is M at the
+      last stage (eqs. (9)–(10), DESIGN §3).
+    """
+    n, s = chain.n, tab.b.size
+    a, a2 = tab.a, tab.a @ tab.a
+    ba, b = tab.b @ tab.a, tab.b
+    d0, v0, prev, mbar = state
+    pos, vel, acc_cmd = drive
+    sidx = _stage_iota(s)
+    live = sidx < s
+    dt = d0[0].dtype
+
+    def vec(values):
+        return _stage_vec(values, sidx, dt)
+
+    def mix(picked, mat):
+        return _mix(picked, mat, sidx, dt)
+
+    if integrate.NEWTON_SOLVER != "eigen":
+        raise ValueError("the stages layout solves the Newton system in the eigenbasis "
+                         "(integrate.NEWTON_SOLVER = 'eigen')")
+    factors = newton_factor_lanes(tab, h, mbar, stiffness, damping)
+    hc = vec(h * tab.c)
+    d0c, v0c = [_col(x) for x in d0], [_col(x) for x in v0]
+
+    def iterate(acc):
+        picked = [[_pick(acc[j], i, sidx) for i in range(s)] for j in range(n)]  # n × s (B,)
+        delta = [add(add(d0c[j], mul(hc, v0c[j])), mix(picked[j], h * h * a2))
+                 for j in range(n)]
+        rate = [add(v0c[j], mix(picked[j], h * a)) for j in range(n)]
+        q = [sub(pos[j], delta[j]) for j in range(n)]
+        qd = [sub(vel[j], rate[j]) for j in range(n)]
+        m_i, bias = chain.terms(q, qd)
+        r = []
+        for j in range(n):
+            inertial = total(mul(m_i[j][m], sub(acc_cmd[m], acc[m])) for m in range(n))
+            spring = add(mul(stiffness[j], delta[j]), mul(damping[j], rate[j]))
+            r.append(sub(inertial, sub(spring, bias[j])))
+        res = None
+        for x in r:
+            x = jnp.max(jnp.where(live, jnp.abs(x), 0.0), axis=1)
+            res = x if res is None else jnp.maximum(res, x)
+        corr = newton_solve_lanes(tab, factors, [[_pick(r[j], i, sidx) for j in range(n)]
+                                                 for i in range(s)])
+        acc = [add(acc[j], total(mul(vec(np.eye(s)[i]), _col(corr[i][j]))
+                                 for i in range(s))) for j in range(n)]
+        last = {}
+        m_last = [[last.setdefault(id(x), _pick(x, s - 1, sidx)) for x in row] for row in m_i]
+        return acc, res, m_last
+
+    extrap = _extrapolation_matrix(tab.c)
+    acc = [mix([_pick(prev[j], i, sidx) for i in range(s)], extrap) for j in range(n)]
+    if loop:
+        zero = jnp.zeros_like(d0[0])
+        like = jnp.zeros(d0[0].shape + (sidx.shape[1],), zero.dtype)
+        init = ([add(like, x) for x in acc], zero, [[add(zero, x) for x in row] for row in mbar])
+        acc, residual, m_last = jax.lax.fori_loop(0, iterations, lambda _, c: iterate(c[0]), init)
+    else:
+        for _ in range(iterations):
+            acc, residual, m_last = iterate(acc)
+    new_d = [add(add(d0[j], mul(h, v0[j])),
+                 jnp.sum(mul(vec(h * h * ba), acc[j]), axis=1)) for j in range(n)]
+    new_v = [add(v0[j], jnp.sum(mul(vec(h * b), acc[j]), axis=1))
+             for j in range(n)]
+    return (new_d, new_v, acc, m_last), residual
+
+
 # --------------------------------------------------------------------------- the batch simulation
+
+
+#: How a step's work is laid out: "lanes", one thread per lane (the whole step in series);
+#: "stages", one thread per (lane, stage), the s stage evaluations side by side.
+LAYOUTS = ("lanes", "stages")
 
 
 class _Setup:
     """What one lane-major simulation needs besides the lanes themselves."""
 
-    def __init__(self, problem: rollout.Problem, tip: bool, loop: bool = False):
+    def __init__(self, problem: rollout.Problem, tip: bool, loop: bool = False,
+                 layout: str = "lanes"):
         if problem.dynamics.backend != "chain":
             raise ValueError("the lane-major simulation needs the 'chain' dynamics backend")
         self.chain = LaneChain(problem.dynamics.chain)
@@ -538,6 +669,10 @@ class _Setup:
         self.iterations = problem.newton_iterations
         self.tip = tip
         self.loop = loop
+        if layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
+        self.layout = layout
+        self.width = _pow2(self.s)  # S, the stage axis of the stages layout
 
 
 def _initial_mass(st: _Setup, wl, start):
@@ -553,7 +688,12 @@ def _initial_carry(st: _Setup, wl, start, full, m0=None):
     if m0 is None:
         m0 = _initial_mass(st, wl, start)
     zero = full(0.0)
-    state = (d0, [zero] * n, [[zero] * n for _ in range(s)],
+    if st.layout == "stages":
+        stage_zero = jnp.zeros(zero.shape + (st.width,), zero.dtype)
+        accs = [stage_zero] * n
+    else:
+        accs = [[zero] * n for _ in range(s)]
+    state = (d0, [zero] * n, accs,
              [[full(m0[j][k]) for k in range(n)] for j in range(n)])
     return (state, (d0, [zero] * n), zero, zero, zero)
 
@@ -563,12 +703,30 @@ def _step(st: _Setup, k, damping, static, wl, tip_star, index, basis, carry, ful
     θ̇ (1) or θ̈ (2) basis at stage i for waypoint row k, at this step."""
     n, s, P = st.n, st.s, st.P
     state, at_t, torque_max, tip_max, res_max = carry
-    def drive(i):
-        return tuple([total(mul(basis(which, i, r), wl[r][j]) for r in range(P))
-                      for j in range(n)] for which in range(3))
+    if st.layout == "stages":
+        sidx = _stage_iota(s)
+        zero = jnp.zeros(sidx.shape, full(0.0).dtype)
 
-    state, res = gauss_step_lanes(st.chain, k, damping, st.h, st.tab, state, drive,
-                                  st.iterations, loop=st.loop)
+        def stage_row(which, r):  # (1, S): the basis at every stage, 0 on the padding
+            out = zero
+            for i in range(s):
+                out = jnp.where(sidx == i, basis(which, i, r), out)
+            return out
+
+        rows = [[stage_row(which, r) for r in range(P)] for which in range(3)]
+        drive = tuple([total(mul(rows[which][r], _col(wl[r][j])) for r in range(P))
+                       for j in range(n)] for which in range(3))
+        state, res = gauss_step_stages(st.chain, k, damping, st.h, st.tab, state, drive,
+                                       st.iterations, loop=st.loop)
+        accs = list(state[2])
+    else:
+        def drive(i):
+            return tuple([total(mul(basis(which, i, r), wl[r][j]) for r in range(P))
+                          for j in range(n)] for which in range(3))
+
+        state, res = gauss_step_lanes(st.chain, k, damping, st.h, st.tab, state, drive,
+                                      st.iterations, loop=st.loop)
+        accs = [[full(x) for x in row] for row in state[2]]
     new_d, new_v = state[0], state[1]
     arrived = index + 1 == st.n_motion
     at_t = tuple([jnp.where(arrived, x, y) for x, y in zip(new, old)]
@@ -583,8 +741,7 @@ def _step(st: _Setup, k, damping, static, wl, tip_star, index, basis, carry, ful
         p = st.chain.tip_position([sub(target[j], new_d[j]) for j in range(n)])
         e = vsub(p, tip_star)
         tip_max = jnp.where(settling, jnp.maximum(tip_max, jnp.sqrt(dot(e, e))), tip_max)
-    state = (new_d, new_v, [[full(x) for x in row] for row in state[2]],
-             [[full(x) for x in row] for row in state[3]])
+    state = (new_d, new_v, accs, [[full(x) for x in row] for row in state[3]])
     return (state, at_t, torque_max, tip_max, jnp.maximum(res_max, res))
 
 
@@ -602,7 +759,7 @@ def _metrics(problem, w, d_t, v_t, torque_max, tip_max, newton_residual):
 
 
 def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
-                   loop: bool = False):
+                   loop: bool = False, layout: str = "lanes"):
     """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)``, lane-major, as an XLA
     scan: the kernel body of :func:`simulate_batch_pallas` run as ordinary JAX. Faster than
     ``vmap`` for one or two joints on a CPU, far slower for four (see the module docstring).
@@ -612,11 +769,12 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
       increments: (B, N, n) waypoint increments [rad].
       tip: compute the tip amplitude over the settle window (static).
       loop: stages and Newton iterations as loops inside the step (``gauss_step_lanes``).
+      layout: "lanes" (``gauss_step_lanes``) or "stages" (``gauss_step_stages``).
 
     Returns:
       ``Metrics`` with (B,) fields.
     """
-    st = _Setup(problem, tip, loop)
+    st = _Setup(problem, tip, loop, layout)
     dtype = problem.stiffness.dtype
     increments = jnp.asarray(increments, dtype)
     if increments.ndim != 3:
@@ -666,7 +824,8 @@ def _pad_to_pow2(x):
 
 def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
                           block: int = 32, num_warps: int | None = None,
-                          interpret: bool | None = None, loop: bool = True):
+                          interpret: bool | None = None, loop: bool = True,
+                          layout: str = "lanes"):
     """``simulate_batch`` as one Pallas kernel: each program keeps ``block`` lanes' state in
     registers for the whole horizon (a ``fori_loop`` over the steps inside the kernel), so a
     step costs its arithmetic and no memory traffic but the basis row, which every program
@@ -680,10 +839,14 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
       increments: (B, N, n) waypoint increments [rad]; B is padded to a multiple of ``block``
         with copies of the last lane.
       block: lanes per program (a power of two).
-      num_warps: Triton warps per program (default block // 32, one lane per thread).
+      num_warps: Triton warps per program (default: one thread per lane, or per (lane, stage)
+        in the stages layout).
       loop: stages and Newton iterations as loops inside the step, so the kernel's loop body is
         one stage's arithmetic (a third of it unrolled for gl3), which Triton compiles in a
         fraction of the time (benchmarks/bench_triton_compile.py).
+      layout: "lanes" (a lane's step in one thread) or "stages" (a lane's stage evaluations in
+        S threads, so a step's serial chain is about one stage long: for small batches, where
+        the lanes are too few to fill the device and each lane's serial step is the bound).
 
     Returns:
       ``Metrics`` with (B,) fields.
@@ -697,7 +860,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
                          "model (not a jit argument nor batched over problems)")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
-    st = _Setup(problem, tip, loop)
+    st = _Setup(problem, tip, loop, layout)
     n, P, s = st.n, st.P, st.s
     dtype = problem.stiffness.dtype
     increments = jnp.asarray(increments, dtype)
@@ -762,7 +925,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     if not interpret:
         from jax.experimental.pallas import triton as plt
 
-        extra["compiler_params"] = plt.CompilerParams(num_warps=num_warps or max(1, block // 32))
+        threads = block * (st.width if layout == "stages" else 1)
+        extra["compiler_params"] = plt.CompilerParams(num_warps=num_warps or max(1, threads // 32))
     out = pl.pallas_call(
         kernel,
         out_shape=jax.ShapeDtypeStruct((rows_out, padded), dtype),

@@ -124,6 +124,30 @@ def test_lane_scan_and_pallas_kernel_equal_vmapped_simulate(integrator):
     assert np.all(ref.ok) and np.all(np.asarray(ref.tip_amplitude) > 0)
 
 
+@pytest.mark.parametrize("integrator", ["gl2", "gl3"])
+def test_stages_layout_equals_vmapped_simulate(integrator):
+    """A lane's stage evaluations side by side (gl3's 3 stages padded to 4, gl2's 2 not): the
+    same step as the vmapped scan, as an XLA scan and as the Pallas kernel."""
+    p = _problem(integrator)
+    x = _increments(p, 5)
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
+    for loop in (True, False):
+        _assert_same(ref, jax.jit(lambda v, lp=loop: lanes.simulate_batch(
+            p, v, loop=lp, layout="stages"))(x))
+    _assert_same(ref, jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, block=4,
+                                                                    layout="stages"))(x))
+
+
+def test_stages_layout_refuses_the_lu_solver_and_bad_layouts(monkeypatch):
+    p = _problem("gl2")
+    x = _increments(p, 4)
+    with pytest.raises(ValueError, match="layout must be one of"):
+        lanes.simulate_batch(p, x, layout="rows")
+    monkeypatch.setattr(fj.integrate, "NEWTON_SOLVER", "lu")
+    with pytest.raises(ValueError, match="eigenbasis"):
+        lanes.simulate_batch(p, x, layout="stages")
+
+
 def test_pallas_kernel_follows_the_lu_newton_solver(monkeypatch):
     """With ``integrate.NEWTON_SOLVER = "lu"`` both paths solve the whole (sn, sn) system."""
     monkeypatch.setattr(fj.integrate, "NEWTON_SOLVER", "lu")
@@ -192,7 +216,7 @@ def test_pallas_kernel_under_vmap_over_seeds():
 
 
 def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
-    """``simulation.kernel = "pallas"``: the swarm's fitness for a batch of tasks, and a short
+    """``simulation.kernel = "pallas"`` and ``"pallas-stages"``: the swarm's fitness for a batch of tasks, and a short
     CP-PSO run from the same seed, equal those of the vmapped scan (the kernel interpreted on
     this CPU)."""
     from flexjax import experiments
@@ -202,7 +226,7 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
             "task.duration_s": 0.5, "simulation.settle_s": 0.1}
     opts = {k: experiments.make_optimisation(experiments.make_setup(
         with_overrides(load_config("quick_a"), {**over, "simulation.kernel": k})))
-        for k in ("scan", "pallas")}
+        for k in ("scan", "pallas", "pallas-stages")}
     d = opts["scan"].params.lower.shape[0]
     x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (2, 4, d)))
     # a batch of two tasks (two stiffnesses), as run_optimize_tasks vmaps fitness_of over them
@@ -212,12 +236,14 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
     f = {k: np.asarray(fn(tasks, x)) for k, fn in fns.items()}
     assert np.sum(np.isfinite(f["scan"])) >= 6  # (a diverged lane scores +inf in both)
     np.testing.assert_allclose(f["pallas"], f["scan"], rtol=ROUNDOFF)
+    np.testing.assert_allclose(f["pallas-stages"], f["scan"], rtol=ROUNDOFF)
     same_x = np.asarray(fns["scan"](tasks, x[:1].repeat(2, 0)))
     assert not np.allclose(same_x[0], same_x[1])  # the second task's K was used
     runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
-    np.testing.assert_allclose(np.asarray(runs["pallas"]["state"].global_best_fitness),
-                               np.asarray(runs["scan"]["state"].global_best_fitness),
-                               rtol=ROUNDOFF)
+    for k in ("pallas", "pallas-stages"):
+        np.testing.assert_allclose(np.asarray(runs[k]["state"].global_best_fitness),
+                                   np.asarray(runs["scan"]["state"].global_best_fitness),
+                                   rtol=ROUNDOFF)
 
 
 def test_bad_kernel_name_is_a_config_error():

@@ -162,26 +162,28 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
     out = {"setting": list(setting), "throughput": {}}
     x = jnp.asarray(inc_all[:LANES], dtype)
     ref = jax.device_get(jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))(x))
-    for block in blocks:
-        fn = jax.jit(lambda v, b=block: lanes.simulate_batch_pallas(problem, v, tip=False,
-                                                                     block=b))
+    for entry in blocks:  # "32": lanes layout, 32 lanes a program; "stages:8": stages layout
+        layout, _, size = entry.rpartition(":")
+        layout, block = layout or "lanes", int(size)
+        fn = jax.jit(lambda v, b=block, lo=layout: lanes.simulate_batch_pallas(
+            problem, v, tip=False, block=b, layout=lo))
         t0 = time.perf_counter()
         try:
             m = jax.device_get(fn(x))
         except Exception as exc:  # a kernel that does not compile: recorded, not fatal
-            log(f"pallas block {block} {dtype_name}: failed: {type(exc).__name__}: "
+            log(f"pallas block {entry} {dtype_name}: failed: {type(exc).__name__}: "
                 f"{str(exc)[:2000]}")
-            out["throughput"][str(block)] = {"error": f"{type(exc).__name__}: {str(exc)[:2000]}"}
+            out["throughput"][entry] = {"error": f"{type(exc).__name__}: {str(exc)[:2000]}"}
             continue
         first_s = time.perf_counter() - t0
         e = peers.lane_energies(m, LANES)
         acc = _accuracy(e, refs)
         agree = float(np.max(np.abs(m.residual_vibration_energy - ref.residual_vibration_energy)
                              / np.abs(ref.residual_vibration_energy)))
-        log(f"pallas block {block} {dtype_name}: accuracy {acc:.2e}, vs vmap {agree:.1e}, "
+        log(f"pallas block {entry} {dtype_name}: accuracy {acc:.2e}, vs vmap {agree:.1e}, "
             f"ok {bool(np.all(m.ok))}, first call {first_s:.1f} s")
-        rows = _time_batches(fn, inc_all, batches, dtype, f"pallas block {block}", log)
-        out["throughput"][str(block)] = {"accuracy": acc, "agreement_vs_vmap": agree,
+        rows = _time_batches(fn, inc_all, batches, dtype, f"pallas block {entry}", log)
+        out["throughput"][entry] = {"accuracy": acc, "agreement_vs_vmap": agree,
                                          "first_call_s": first_s, "rows": rows}
     # The named baseline in the same run: the vmapped scan at the largest batch.
     b = max(batches)
@@ -313,7 +315,9 @@ def main(argv=None) -> int:
     p.add_argument("--diffrax-repeats", type=int, default=2, help="timed runs after the warm-up")
     p.add_argument("--skip", default="", help="comma-separated: flexjax, pallas, mjx, diffrax")
     p.add_argument("--pallas-batches", help="batches for the Pallas kernel")
-    p.add_argument("--pallas-blocks", default="32,64,128", help="lanes per program")
+    p.add_argument("--pallas-blocks",
+                   help="lanes per program, one thread a lane; 'stages:B' for the stages "
+                        "layout (B lanes a program, a thread per lane and stage)")
     p.add_argument("--pallas-dtypes", default="float64,float32")
     p.add_argument("--pallas-setting", default="0.0125,1,gl3",
                    help="dt,Newton,integrator of the Pallas runs")
@@ -366,7 +370,7 @@ def main(argv=None) -> int:
             out["pallas"][dtype_name] = pallas_section(
                 robot, w0, refs, (float(dt), int(newton), dtype_name, integ),
                 ints(args.pallas_batches, "1,4" if q else "1024,16384,65536"),
-                ints(args.pallas_blocks, "4" if q else "32,64,128"), log)
+                (args.pallas_blocks or ("4" if q else "32,64,128")).split(","), log)
             save()
     if "mjx" not in skip:
         out["mjx"] = mjx_section(robot, w0, refs, steps_ms, mjx_batches, log)

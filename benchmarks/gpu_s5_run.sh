@@ -11,6 +11,7 @@
 #            the vmapped scan at the largest batch, in the same run
 #   expa_pallas  bench_gpu.py's experiment A and per-iteration time vs swarm with the kernel
 #            (simulation.kernel = "pallas"); compare with expa / expa_ew of the same call
+#   expa_stages  the same with the kernel's stages layout (simulation.kernel = "pallas-stages")
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -45,9 +46,10 @@ for stage in ${STAGES:-solver scaling expa}; do
     expa_ew) expa elementwise pso_elementwise ;;
     expa_cb) XLA_FLAGS="$CB_FLAGS" expa ${CB_DOTS:-elementwise} pso_cb ;;
     expa_pallas) expa dot pso_pallas --kernel pallas ;;
+    expa_stages) expa dot pso_stages --kernel pallas-stages ;;
     pallas) timeout ${T_PALLAS:-200} python3 benchmarks/bench_gpu_peers.py --json $OUT/gpu_pallas.json \
               --skip flexjax,mjx,diffrax --pallas-batches ${PALLAS_BATCHES:-4096,65536} \
-              --pallas-blocks ${PALLAS_BLOCKS:-32} --pallas-dtypes ${PALLAS_DTYPES:-float64} \
+              --pallas-blocks ${PALLAS_BLOCKS:-32,stages:8} --pallas-dtypes ${PALLAS_DTYPES:-float64} \
               2>&1 | log gpu_pallas.log ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \
               --json $OUT/compile.json 2>&1 | log compile.log ;;

@@ -208,24 +208,40 @@ def step_account() -> dict:
 
     problem = _problem(jnp.float64)
     x = jnp.zeros((8, problem.n_waypoints, problem.n_joints))
-    jaxpr = jax.make_jaxpr(lambda v: lanes.simulate_batch(problem, v, tip=False, loop=False))(x)
-    [scan] = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
-    body = scan.params["jaxpr"].jaxpr
-    kinds = collections.Counter(e.primitive.name for e in body.eqns)
     arith = ("mul", "add", "sub", "neg", "div", "max", "min", "abs", "sin", "cos", "sqrt",
-             "select_n")
+             "select_n", "reduce_sum", "reduce_max")
     heavy = {"sin": 20, "cos": 20, "div": 20, "sqrt": 20}
-    depth = {}
-    for e in body.eqns:
-        d_in = max([depth.get(id(v), 0) for v in e.invars if type(v).__name__ != "Literal"]
-                   + [0])
-        cost = heavy.get(e.primitive.name, 1 if e.primitive.name in arith else 0)
-        for o in e.outvars:
-            depth[id(o)] = d_in + cost
-    return {"steps": int(scan.params["length"]),
-            "ops_per_lane_step": {k: kinds[k] for k in arith if kinds[k]},
-            "arith_per_lane_step": sum(kinds[k] for k in arith),
-            "critical_path": max(depth.get(id(v), 0) for v in body.outvars)}
+
+    def flat(jaxpr):  # jnp.where and friends are nested jaxprs: count what they hold
+        for e in jaxpr.eqns:
+            inner = e.params.get("jaxpr")
+            if e.primitive.name in ("pjit", "jit", "closed_call") and inner is not None:
+                yield from flat(getattr(inner, "jaxpr", inner))
+            else:
+                yield e
+
+    out = {}
+    for layout in ("lanes", "stages"):
+        jaxpr = jax.make_jaxpr(lambda v, lo=layout: lanes.simulate_batch(
+            problem, v, tip=False, loop=False, layout=lo))(x)
+        [scan] = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
+        body = scan.params["jaxpr"].jaxpr
+        kinds = collections.Counter(e.primitive.name for e in flat(body))
+        depth = {}  # through the top-level equations; a nested call passes its inputs' depth
+        for e in body.eqns:
+            d_in = max([depth.get(id(v), 0) for v in e.invars if type(v).__name__ != "Literal"]
+                       + [0])
+            cost = heavy.get(e.primitive.name, 1 if e.primitive.name in arith else 0)
+            for o in e.outvars:
+                depth[id(o)] = d_in + cost
+        row = {"ops_per_lane_step": {k: kinds[k] for k in arith if kinds[k]},
+               "arith_per_lane_step": sum(kinds[k] for k in arith),
+               "critical_path": max(depth.get(id(v), 0) for v in body.outvars)}
+        if layout == "lanes":
+            out.update(row, steps=int(scan.params["length"]))
+        else:
+            out["stages_layout"] = row
+    return out
 
 
 def run_variant(variant: str, timeout: float) -> dict:
@@ -261,13 +277,24 @@ def section(out: dict) -> str:
             return ""
         return f"{base['compile_s'] / r['compile_s']:.1f}× faster"
 
+    def sass(r):
+        if "sass_instructions" not in r:
+            return ""
+        wide = r["sass_fp64"] if r["dtype"] == "float64" else r["sass_fp32"]
+        return f"{r['sass_instructions']:,} ({wide:,})"
+
+    kept = out.get("kept_rows_from", {}).get("date", out["date"])
     table = common.md_table(
-        ["stages", "dtype", "Triton ops", "tensor loads/stores", "lower [s]", "Triton compile [s]",
-         "vs session 4", "registers", "spills (store/load B)"],
-        [[r["stages"], r["dtype"], f"{r['ttir_ops']:,}", r["tensor_memory_ops"],
-          f"{r['lower_s']:.1f}", f"{r['compile_s']:.1f}", ratio(r), r.get("registers", "?"),
-          f"{r.get('spill_store_bytes', '?')}/{r.get('spill_load_bytes', '?')}"]
-         if "compile_s" in r else [r["stages"], r["dtype"], "", "", "", r["error"], "", "", ""]
+        ["stages", "dtype", "threads a program", "Triton ops", "tensor loads/stores",
+         "lower [s]", "Triton compile [s]", "vs session 4", "registers",
+         "spills (store/load B)", "SASS instructions (FP arithmetic)", "run"],
+        [[r["stages"], r["dtype"], r.get("threads_per_program", SETTING["block"]),
+          f"{r['ttir_ops']:,}", r["tensor_memory_ops"], f"{r['lower_s']:.1f}",
+          f"{r['compile_s']:.1f}", ratio(r), r.get("registers", "?"),
+          f"{r.get('spill_store_bytes', '?')}/{r.get('spill_load_bytes', '?')}", sass(r),
+          r.get("date", kept)[:16].replace("T", " ")]
+         if "compile_s" in r else [r["stages"], r["dtype"], "", "", "", "", r["error"], "", "",
+                                   "", "", r.get("date", kept)[:16].replace("T", " ")]
          for r in rows])
     s = SETTING
     acc = out.get("account")
@@ -277,11 +304,24 @@ def section(out: dict) -> str:
         kinds = ", ".join(f"{k} {v:,}" for k, v in acc["ops_per_lane_step"].items())
         account = f"""
 What one lane-step of the kernel computes (`step_account()`, counted in its float64 program with
-the stages unrolled): **{acc['arith_per_lane_step']:,} arithmetic operations** ({kinds}), so
+the stages unrolled, selects inside `jnp.where` included): **{acc['arith_per_lane_step']:,} arithmetic operations** ({kinds}), so
 {flop / 1e6:.1f} Mflop per 20-s simulation of {acc['steps']:,} steps; the longest chain of
 dependent operations through one step is {acc['critical_path']} (sin, cos, div, sqrt counted 20).
 At the H100's 34 TFLOP/s float64 vector peak that is {34e12 / flop:,.0f} simulations/s, so 10⁵/s
 needs {1e5 * flop / 34e12:.1%} of peak (estimates from counts, not measurements).
+"""
+        st = acc.get("stages_layout")
+        if st:
+            account += f"""
+In the stages layout (`layout="stages"`, a thread per lane and stage, gl3's 3 stages padded to
+4) one thread's step is **{st['arith_per_lane_step']:,} operations**
+({', '.join(f"{k} {v:,}" for k, v in st['ops_per_lane_step'].items())}):
+{acc['arith_per_lane_step'] / st['arith_per_lane_step']:.1f}× fewer in series per thread, for
+{4 * st['arith_per_lane_step'] / acc['arith_per_lane_step']:.1f}× the operations per lane in all
+(the padding stage, the solve done by every stage thread). The dependent chain is the same
+({st['critical_path']}): the stages were independent in the lanes layout too, but one thread issued
+them all. So it is the layout for swarms too small to fill the GPU (experiment A's 64 particles are
+8 programs of one warp), and the lanes layout for throughput.
 """
     return f"""## Pallas kernel: Triton compile time, measured without a GPU (`bench_triton_compile.py`)
 
@@ -289,8 +329,12 @@ needs {1e5 * flop / 34e12:.1%} of peak (estimates from counts, not measurements)
 `lanes.simulate_batch_pallas` ({s['model']}, experiment A's 20-s move, {s['integrator']} at
 {s['dt'] * 1e3:g} ms, {s['newton']} Newton iteration, block {s['block']}) lowered for CUDA on this
 machine and compiled by upstream Triton for sm_90 (PTX, then cubin), one process per variant;
-registers and spills per thread from `ptxas -v`. The GPU plugin's embedded Triton differs, so the
-ratios between variants are the finding, not the absolute seconds.
+registers and spills per thread from `ptxas -v`, machine instructions from `cuobjdump -sass`
+(static counts; with the stages unrolled, `unrolled` and `stages`, nearly all sit in the time
+loop, so they are about what one thread issues per step; `loop` holds its stage body once and
+runs it s times). The GPU plugin's embedded Triton differs, so the ratios between variants of
+one run are the finding, not the absolute seconds; rows from different runs (the last column)
+compare only roughly, this 2-core machine being noisy.
 
 {table}
 {account}"""
@@ -298,12 +342,14 @@ ratios between variants are the finding, not the absolute seconds.
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--variants", default=DEFAULT_VARIANTS,
-                   help="comma-separated stages:dtype, stages = " + " | ".join(STAGES))
+    p.add_argument("--variants",
+                   help="comma-separated stages:dtype, stages = " + " | ".join(STAGES)
+                        + f" (default {DEFAULT_VARIANTS}; none with --rows-from)")
     p.add_argument("--timeout", type=float, default=900.0, help="seconds per variant")
     p.add_argument("--rows-from", metavar="PATH",
-                   help="take the compile rows from this script's earlier JSON (keeping their "
-                        "date and versions), compute only the step account")
+                   help="start from this script's earlier JSON: keep its rows, re-run only the "
+                        "--variants given (their rows replace the old ones), recompute the step "
+                        "account")
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
     p.add_argument("--child", help=argparse.SUPPRESS)
@@ -312,7 +358,8 @@ def main(argv=None) -> int:
     if args.child:
         print(json.dumps(_child(*args.child.split(":"), args.workdir)))
         return 0
-    variants = args.variants.split(",")
+    given = args.variants or ("" if args.rows_from else DEFAULT_VARIANTS)
+    variants = [v for v in given.split(",") if v]
     for v in variants:
         stages, _, dtype_name = v.partition(":")
         if stages not in STAGES or dtype_name not in ("float32", "float64"):
@@ -326,13 +373,20 @@ def main(argv=None) -> int:
            "triton": triton.__version__, "setting": SETTING, "rows": []}
     if args.rows_from:
         with open(args.rows_from) as f:
-            out = json.load(f)
+            old = json.load(f)
+        if variants:  # a re-run: this run's device, versions and date, the old rows kept
+            out["rows"] = old["rows"]
+            out["kept_rows_from"] = {"date": old["date"], "versions": old["versions"]}
+        else:
+            out = old
     out["account"] = step_account()
     print(json.dumps(out["account"]), flush=True)
-    for v in variants if not args.rows_from else ():
+    for v in variants:
         row = run_variant(v, args.timeout)
         print(json.dumps(row), flush=True)
-        out["rows"].append(row)
+        key = (row["stages"], row["dtype"])
+        row["date"] = common.now()
+        out["rows"] = [r for r in out["rows"] if (r["stages"], r["dtype"]) != key] + [row]
     common.finish(out, args.json, "bench_triton_compile", section(out), args.record)
     return 0
 

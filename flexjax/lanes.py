@@ -26,6 +26,12 @@ sm_90): one tensor load and one store per program instead of one per row, the st
 the eigenbasis solve took it from minutes to seconds. Its GPU throughput is not measured yet.
 CP-PSO runs it with ``simulation.kernel = "pallas"`` (the default is the vmapped scan).
 
+Two layouts (``layout``): "lanes", one thread per lane, which issues the whole step (s stage
+evaluations in series); "stages" (``gauss_step_stages``), one thread per (lane, stage), so a
+thread issues about one stage evaluation a step (2.4× fewer operations for gl3) and the lanes'
+count of threads is multiplied by S: for batches too small to fill the device (CP-PSO
+``simulation.kernel = "pallas-stages"``).
+
 Values here are *lane scalars*: a Python ``float`` (a constant, folded) or an array of the batch
 shape (e.g. (B,)). Vectors are 3-tuples, matrices 3-tuples of rows, n-vectors Python lists.
 
@@ -529,39 +535,54 @@ def gauss_step_lanes(chain: LaneChain, stiffness, damping, h: float, tab, state,
 # row and is never picked: its evaluation is wasted work, not a wrong value.
 
 
-def _stage_iota(stages: int):
-    """(1, S) int32 stage index, S = ``stages`` padded to a power of two."""
-    return jax.lax.broadcasted_iota(jnp.int32, (1, _pow2(stages)), 1)
+class _StageAxis:
+    """The stage axis of the stages layout, for one step's program: the stage masks and the
+    constant stage vectors are made once and reused (each is a handful of selects)."""
 
+    def __init__(self, stages: int, dtype):
+        self.s, self.width, self.dtype = stages, _pow2(stages), dtype
+        iota = jax.lax.broadcasted_iota(jnp.int32, (1, self.width), 1)
+        self.masks = [iota == k for k in range(self.width)]
+        self.live = iota < stages
+        self._vecs = {}
 
-def _stage_vec(values, sidx, dtype):
-    """(1, S) array of the Python floats ``values`` (one per stage, 0 on the padding); a
-    Python float when all S are equal, so the lane arithmetic folds it."""
-    vals = [float(v) for v in values] + [0.0] * (sidx.shape[1] - len(values))
-    if all(v == vals[0] for v in vals):
-        return vals[0]
-    out = jnp.full(sidx.shape, vals[-1], dtype)
-    for k in range(len(vals) - 2, -1, -1):
-        out = jnp.where(sidx == k, vals[k], out)
-    return out
+    def vec(self, values):
+        """(1, S) array of the Python floats ``values`` (one per stage, 0 on the padding); a
+        Python float when all S are equal, so the lane arithmetic folds it."""
+        vals = tuple(float(v) for v in values) + (0.0,) * (self.width - len(values))
+        if all(v == vals[0] for v in vals):
+            return vals[0]
+        if vals not in self._vecs:
+            out = jnp.full((1, self.width), vals[-1], self.dtype)
+            for k in range(self.width - 2, -1, -1):
+                out = jnp.where(self.masks[k], vals[k], out)
+            self._vecs[vals] = out
+        return self._vecs[vals]
 
+    def spread(self, values, like):
+        """(B, S) (or (1, S)) array with ``values[k]`` (lane scalars) at stage k, 0 on the
+        padding; ``like`` gives the shape."""
+        out = jnp.zeros_like(like)
+        for k, v in enumerate(values):
+            out = jnp.where(self.masks[k], _col(v) if jnp.ndim(v) == 1 else v, out)
+        return out
 
-def _pick(x, k, sidx):
-    """Stage k of a (B, S) stage array → (B,) lane scalar (a reduction over the stage axis)."""
-    if _const(x):
-        return x
-    return jnp.sum(jnp.where(sidx == k, x, 0.0), axis=1)
+    def pick(self, x, k):
+        """Stage k of a (B, S) stage array → (B,) lane scalar (a reduction over the stage
+        axis)."""
+        if _const(x):
+            return x
+        return jnp.sum(jnp.where(self.masks[k], x, 0.0), axis=1)
+
+    def mix(self, picked, mat):
+        """Σ_k mat[i, k] x_k for every stage i, from the picked stage values x_k ((B,) each)
+        → (B, S): a tableau matrix applied across the stages."""
+        return total(mul(self.vec(mat[:, k]), _col(x)) for k, x in enumerate(picked))
 
 
 def _col(x):
     """(B,) lane scalar → (B, 1), to broadcast against (B, S) stage arrays."""
     return x if _const(x) else x[:, None]
-
-
-def _mix(picked, mat, sidx, dtype):
-    """Σ_k mat[i, k] x_k for every stage i, from the picked stage values x_k ((B,) each) →
-    (B, S): a tableau matrix applied across the stages."""
-    return total(mul(_stage_vec(mat[:, k], sidx, dtype), _col(x)) for k, x in enumerate(picked))
 
 
 def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state, drive,
@@ -584,15 +605,8 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
     ba, b = tab.b @ tab.a, tab.b
     d0, v0, prev, mbar = state
     pos, vel, acc_cmd = drive
-    sidx = _stage_iota(s)
-    live = sidx < s
-    dt = d0[0].dtype
-
-    def vec(values):
-        return _stage_vec(values, sidx, dt)
-
-    def mix(picked, mat):
-        return _mix(picked, mat, sidx, dt)
+    ax = _StageAxis(s, d0[0].dtype)
+    vec, mix, pick = ax.vec, ax.mix, ax.pick
 
     if integrate.NEWTON_SOLVER != "eigen":
         raise ValueError("the stages layout solves the Newton system in the eigenbasis "
@@ -602,7 +616,7 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
     d0c, v0c = [_col(x) for x in d0], [_col(x) for x in v0]
 
     def iterate(acc):
-        picked = [[_pick(acc[j], i, sidx) for i in range(s)] for j in range(n)]  # n × s (B,)
+        picked = [[pick(acc[j], i) for i in range(s)] for j in range(n)]  # n × s (B,)
         delta = [add(add(d0c[j], mul(hc, v0c[j])), mix(picked[j], h * h * a2))
                  for j in range(n)]
         rate = [add(v0c[j], mix(picked[j], h * a)) for j in range(n)]
@@ -616,21 +630,20 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
             r.append(sub(inertial, sub(spring, bias[j])))
         res = None
         for x in r:
-            x = jnp.max(jnp.where(live, jnp.abs(x), 0.0), axis=1)
+            x = jnp.max(jnp.where(ax.live, jnp.abs(x), 0.0), axis=1)
             res = x if res is None else jnp.maximum(res, x)
-        corr = newton_solve_lanes(tab, factors, [[_pick(r[j], i, sidx) for j in range(n)]
+        corr = newton_solve_lanes(tab, factors, [[pick(r[j], i) for j in range(n)]
                                                  for i in range(s)])
-        acc = [add(acc[j], total(mul(vec(np.eye(s)[i]), _col(corr[i][j]))
-                                 for i in range(s))) for j in range(n)]
+        acc = [add(acc[j], ax.spread([corr[i][j] for i in range(s)], acc[j])) for j in range(n)]
         last = {}
-        m_last = [[last.setdefault(id(x), _pick(x, s - 1, sidx)) for x in row] for row in m_i]
+        m_last = [[last.setdefault(id(x), pick(x, s - 1)) for x in row] for row in m_i]
         return acc, res, m_last
 
     extrap = _extrapolation_matrix(tab.c)
-    acc = [mix([_pick(prev[j], i, sidx) for i in range(s)], extrap) for j in range(n)]
+    acc = [mix([pick(prev[j], i) for i in range(s)], extrap) for j in range(n)]
     if loop:
         zero = jnp.zeros_like(d0[0])
-        like = jnp.zeros(d0[0].shape + (sidx.shape[1],), zero.dtype)
+        like = jnp.zeros(d0[0].shape + (ax.width,), zero.dtype)
         init = ([add(like, x) for x in acc], zero, [[add(zero, x) for x in row] for row in mbar])
         acc, residual, m_last = jax.lax.fori_loop(0, iterations, lambda _, c: iterate(c[0]), init)
     else:
@@ -700,21 +713,12 @@ def _initial_carry(st: _Setup, wl, start, full, m0=None):
 
 def _step(st: _Setup, k, damping, static, wl, tip_star, index, basis, carry, full):
     """One step of the scan: ``basis(which, i, k)`` is the lane scalar of the θ (which = 0),
-    θ̇ (1) or θ̈ (2) basis at stage i for waypoint row k, at this step."""
+    θ̇ (1) or θ̈ (2) basis at stage i for waypoint row k, at this step; in the stages layout
+    ``basis(which, k)`` is that row at every stage, (1, S), 0 on the padding."""
     n, s, P = st.n, st.s, st.P
     state, at_t, torque_max, tip_max, res_max = carry
     if st.layout == "stages":
-        sidx = _stage_iota(s)
-        zero = jnp.zeros(sidx.shape, full(0.0).dtype)
-
-        def stage_row(which, r):  # (1, S): the basis at every stage, 0 on the padding
-            out = zero
-            for i in range(s):
-                out = jnp.where(sidx == i, basis(which, i, r), out)
-            return out
-
-        rows = [[stage_row(which, r) for r in range(P)] for which in range(3)]
-        drive = tuple([total(mul(rows[which][r], _col(wl[r][j])) for r in range(P))
+        drive = tuple([total(mul(basis(which, r), _col(wl[r][j])) for r in range(P))
                        for j in range(n)] for which in range(3))
         state, res = gauss_step_stages(st.chain, k, damping, st.h, st.tab, state, drive,
                                        st.iterations, loop=st.loop)
@@ -796,8 +800,12 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
     def body(carry, rows):
         index, bp, bv, ba = rows
         tables = (bp, bv, ba)
-        return _step(st, k, damping, static, wl, tip_star, index,
-                     lambda which, i, r: tables[which][i, r], carry, full), None
+        if st.layout == "stages":  # (s, P) → (S, P), 0 on the padding stages
+            tables = [jnp.pad(t, ((0, st.width - st.s), (0, 0))) for t in tables]
+            basis = lambda which, r: tables[which][:, r][None, :]  # noqa: E731
+        else:
+            basis = lambda which, i, r: tables[which][i, r]  # noqa: E731
+        return _step(st, k, damping, static, wl, tip_star, index, basis, carry, full), None
 
     rows = (jnp.arange(st.n_total), problem.basis_pos, problem.basis_vel, problem.basis_acc)
     carry, _ = jax.lax.scan(body, _initial_carry(st, wl, start, full), rows)
@@ -883,7 +891,16 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
                     for x in _tip_star(st, wl_all, static_all)]
     lanes_in = _pad_to_pow2(jnp.stack(rows_in))  # (rows, padded)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
-    basis = _pad_to_pow2(basis.reshape(-1))  # index ((step·3 + which)·s + i)·P + r
+    if layout == "stages":
+        # One (R, S) tensor load a step, R = 3·P padded: row which·P + r is the basis of waypoint
+        # row r at every stage (0 on the padding), as the stage arrays want it. (Scalar loads
+        # would be 3·s·P a step, each a memory op for Triton's coalescing pass to walk.)
+        basis_rows = _pow2(3 * P)
+        basis = jnp.swapaxes(basis, 2, 3).reshape(st.n_total, 3 * P, s)
+        basis = jnp.pad(basis, ((0, 0), (0, basis_rows - 3 * P), (0, st.width - s)))
+        basis = _pad_to_pow2(basis.reshape(st.n_total * basis_rows, st.width))
+    else:
+        basis = _pad_to_pow2(basis.reshape(-1))  # index ((step·3 + which)·s + i)·P + r
     params = _pad_to_pow2(jnp.concatenate([problem.stiffness, problem.damping,
                                            problem.target_deflection,
                                            problem.start_deflection]).astype(dtype))
@@ -906,10 +923,18 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
             return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
 
         def body(index, carry):
-            base = index * (3 * s * P)
-            return _step(st, k, damping, static, wl, tip_star, index,
-                         lambda which, i, r: basis_ref[base + (which * s + i) * P + r],
-                         carry, full)
+            if layout == "stages":
+                block_rows = basis_ref[pl.ds(index * basis_rows, basis_rows), :]
+                rows = jnp.split(block_rows, basis_rows, axis=0)  # (1, S) each
+
+                def basis(which, r):
+                    return rows[which * P + r]
+            else:
+                base = index * (3 * s * P)
+
+                def basis(which, i, r):
+                    return basis_ref[base + (which * s + i) * P + r]
+            return _step(st, k, damping, static, wl, tip_star, index, basis, carry, full)
 
         carry = jax.lax.fori_loop(0, st.n_total, body,
                                   _initial_carry(st, wl, start, full, m0))
@@ -933,7 +958,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         grid=(padded // block,),
         in_specs=[
             pl.BlockSpec((rows_w, block), lambda i: (0, i)),
-            pl.BlockSpec(basis.shape, lambda i: (0,)),
+            pl.BlockSpec(basis.shape, lambda i: (0,) * basis.ndim),
             pl.BlockSpec(params.shape, lambda i: (0,)),
         ],
         out_specs=pl.BlockSpec((rows_out, block), lambda i: (0, i)),

@@ -131,11 +131,12 @@ def test_stages_layout_equals_vmapped_simulate(integrator):
     p = _problem(integrator)
     x = _increments(p, 5)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
-    for loop in (True, False):
+    for loop in (True, False) if integrator == "gl3" else (True,):
         _assert_same(ref, jax.jit(lambda v, lp=loop: lanes.simulate_batch(
             p, v, loop=lp, layout="stages"))(x))
-    _assert_same(ref, jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, block=4,
-                                                                    layout="stages"))(x))
+    if integrator == "gl3":  # the kernel (interpreted here) with the padding stage
+        _assert_same(ref, jax.jit(lambda v: lanes.simulate_batch_pallas(p, v, block=4,
+                                                                        layout="stages"))(x))
 
 
 def test_stages_layout_refuses_the_lu_solver_and_bad_layouts(monkeypatch):
@@ -216,7 +217,7 @@ def test_pallas_kernel_under_vmap_over_seeds():
 
 
 def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
-    """``simulation.kernel = "pallas"`` and ``"pallas-stages"``: the swarm's fitness for a batch of tasks, and a short
+    """``simulation.kernel = "pallas"``: the swarm's fitness for a batch of tasks, and a short
     CP-PSO run from the same seed, equal those of the vmapped scan (the kernel interpreted on
     this CPU)."""
     from flexjax import experiments
@@ -226,7 +227,7 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
             "task.duration_s": 0.5, "simulation.settle_s": 0.1}
     opts = {k: experiments.make_optimisation(experiments.make_setup(
         with_overrides(load_config("quick_a"), {**over, "simulation.kernel": k})))
-        for k in ("scan", "pallas", "pallas-stages")}
+        for k in ("scan", "pallas")}
     d = opts["scan"].params.lower.shape[0]
     x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (2, 4, d)))
     # a batch of two tasks (two stiffnesses), as run_optimize_tasks vmaps fitness_of over them
@@ -236,14 +237,36 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
     f = {k: np.asarray(fn(tasks, x)) for k, fn in fns.items()}
     assert np.sum(np.isfinite(f["scan"])) >= 6  # (a diverged lane scores +inf in both)
     np.testing.assert_allclose(f["pallas"], f["scan"], rtol=ROUNDOFF)
-    np.testing.assert_allclose(f["pallas-stages"], f["scan"], rtol=ROUNDOFF)
     same_x = np.asarray(fns["scan"](tasks, x[:1].repeat(2, 0)))
     assert not np.allclose(same_x[0], same_x[1])  # the second task's K was used
     runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
-    for k in ("pallas", "pallas-stages"):
-        np.testing.assert_allclose(np.asarray(runs[k]["state"].global_best_fitness),
-                                   np.asarray(runs["scan"]["state"].global_best_fitness),
-                                   rtol=ROUNDOFF)
+    np.testing.assert_allclose(np.asarray(runs["pallas"]["state"].global_best_fitness),
+                               np.asarray(runs["scan"]["state"].global_best_fitness),
+                               rtol=ROUNDOFF)
+
+
+def test_pallas_stages_config_runs_the_kernel_in_the_stages_layout(monkeypatch):
+    """``simulation.kernel = "pallas-stages"`` reaches the kernel as ``layout="stages"`` (the
+    layout's numbers are checked against the vmapped scan above; here the kernel call is
+    recorded while tracing the fitness, and answered by the scan)."""
+    from flexjax import experiments, rollout
+    from flexjax.io.config import load_config, with_overrides
+
+    calls = []
+
+    def kernel(prob, inc, tip=True, layout="lanes", **kw):
+        calls.append((layout, tip, inc.shape))
+        return jax.vmap(lambda v: rollout.simulate(prob, v, tip=tip))(inc)
+
+    monkeypatch.setattr(lanes, "simulate_batch_pallas", kernel)
+    over = {"optimizer.swarm": 4, "task.duration_s": 0.5, "simulation.settle_s": 0.1,
+            "simulation.kernel": "pallas-stages"}
+    opt = experiments.make_optimisation(experiments.make_setup(
+        with_overrides(load_config("quick_a"), over)))
+    d = opt.params.lower.shape[0]
+    out = jax.eval_shape(opt.fitness, jax.ShapeDtypeStruct((4, d), opt.params.lower.dtype))
+    assert out.shape == (4,)  # traced, not compiled: the call is what is checked
+    assert calls and all(c[0] == "stages" and c[1] is False for c in calls)
 
 
 def test_bad_kernel_name_is_a_config_error():

@@ -11,7 +11,10 @@ into records and the "gpu_pallas" section (nothing typed by hand):
 
 From session 8 the same files come from ``gpu_s5_run.sh`` stages ``pallas`` and
 ``expa_pallas`` (experiment A with ``simulation.kernel = "pallas"``), with ``pso_dot.json`` (stage
-``expa``, the vmapped scan), when present, as experiment A's baseline in the same call.
+``expa``, the vmapped scan), when present, as experiment A's baseline in the same call; from
+session 9 also ``pso_stages.json`` (stage ``expa_stages``, ``kernel = "pallas-stages"``). Where
+both kernels ran experiment A, the faster one gives the ``expA_gpu_wall_s`` records and the other
+is recorded under the same names with its kernel appended.
 
 Usage::
 
@@ -86,15 +89,20 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
     dt, newton, dtype, integrator = sec["setting"]
     setting = f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype}, 20 s, settle 0"
     blocks = {b: v for b, v in sec["throughput"].items() if "rows" in v}
+    def label(b):  # "32": the lanes layout; "stages:8": the stages layout
+        layout, _, size = b.rpartition(":")
+        return (f"Stages layout, {size} lanes per program ({size} × 4 threads)" if layout
+                else f"Block {b} lanes per program")
+
     lines = []
     for b, v in blocks.items():
-        lines.append(f"Block {b} lanes per program: accuracy {v['accuracy']:.1e} (worst of lanes "
+        lines.append(f"{label(b)}: accuracy {v['accuracy']:.1e} (worst of lanes "
                      f"0-7), agreement with the vmapped scan {v['agreement_vs_vmap']:.1e}, first "
                      f"call (compile + run at 8 lanes) {v['first_call_s']:.1f} s.\n\n"
                      + common.md_table(["batch", "sims/s", "s per batch", "compile [s]"], [
                          [r["batch"], f"{r['sims_per_s']:.1f}", f"{r['median_s']:.3f}",
                           f"{r['compile_s']:.1f}"] for r in v["rows"]]))
-    lines += [f"Block {b}: did not compile: `{v['error'][:300]}`"
+    lines += [f"{label(b)}: did not compile: `{v['error'][:300]}`"
               for b, v in sec["throughput"].items() if "error" in v]
     if not blocks:
         return "\n\n".join(lines), [], None
@@ -123,6 +131,14 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
 
 
 EXPA_COMMAND = "bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125"
+
+
+def _wall(pso) -> float:
+    """Experiment A's 200-iteration wall time [s] of a bench_gpu.py JSON (the fastest accurate
+    step where it ran, else as shipped); inf where neither ran."""
+    r = ((pso or {}).get("expA_paper_scale_dt") or [None])[-1] or (pso or {}).get(
+        "expA_paper_scale")
+    return float("inf") if r is None else r["run_s"] * 200 / r["iterations"]
 
 
 def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
@@ -213,22 +229,34 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     run = _load(args.dir, "gpu_pallas.json")
     pso = _load(args.dir, "pso_pallas.json")
+    stages_run = _load(args.dir, "pso_stages.json")
     baseline = _load(args.dir, "pso_dot.json")  # the scan's experiment A, when the call ran it
     mjx_run = _load(args.dir, "gpu_mjx.json")
     with open(os.path.join(args.dir, "gpu.txt")) as f:
         lines_txt = f.read().splitlines()
     card = lines_txt[0].split(",")[0].strip()
-    meta = run or pso or mjx_run
+    meta = run or pso or stages_run or mjx_run
     device = f"gpu: {card} (jax {meta['jax']})"
     date = meta["date"]
     rel = os.path.relpath(args.dir, os.path.join(HERE, os.pardir))
 
     kernel_text, records, best = _kernel_part(run, args.dir, lines_txt, device, date,
                                               args.session)
-    kernel = ("pallas" if (pso or {}).get("kernel") == "pallas" else "vmapped scan")
-    expa_parts, expa_records = _expa_part(
-        pso, device, date, kernel=kernel,
-        command=EXPA_COMMAND + (" --kernel pallas" if kernel == "pallas" else ""))
+    expa_parts, expa_records = [], []
+    # the kernel each file's runs used (session 4's pso_pallas.json ran the vmapped scan)
+    kernels = ("pallas", "pallas-stages")
+    kernel_runs = [(r.get("kernel") if r.get("kernel") in kernels else "scan", r)
+                   for r in (pso, stages_run) if r]
+    kernel_runs.sort(key=lambda kr: _wall(kr[1]))  # the fastest first: it names the records
+    for i, (k, r) in enumerate(kernel_runs):
+        parts_k, records_k = _expa_part(
+            r, device, date, kernel="vmapped scan" if k == "scan" else k,
+            command=EXPA_COMMAND + ("" if k == "scan" else f" --kernel {k}"))
+        if i:
+            records_k = [{**rec, "name": f"{rec['name']}_{k.replace('-', '_')}"}
+                         for rec in records_k]
+        expa_parts += parts_k
+        expa_records += records_k
     if baseline is not None:
         base_parts, _ = _expa_part(baseline, device, date)
         expa_parts += ["Baseline in the same call, the vmapped scan (`expa` stage):",
@@ -237,7 +265,8 @@ def main(argv=None) -> int:
     parts = [kernel_text, *expa_parts] + ([mjx_text] if mjx_text else [])
     common.update_results_json(records + expa_records + mjx_records)
     note = CALL_NOTES.get(os.path.basename(os.path.normpath(args.dir)), "")
-    script = "gpu_pallas_run.sh" if args.session < 8 else "gpu_s5_run.sh pallas expa_pallas expa"
+    script = ("gpu_pallas_run.sh" if args.session < 8 else "gpu_s5_run.sh pallas expa_pallas expa"
+              + (" expa_stages" if stages_run else ""))
     flag = "" if args.session == 4 else f" --session {args.session}"
     text = (f"## GPU: session {args.session} (`{script}`)\n\n{card}, jax {meta['jax']}, {date}; raw "
             f"JSON and logs in `{rel}/`, this section made by `python "

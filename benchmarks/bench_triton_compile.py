@@ -304,7 +304,8 @@ def section(out: dict) -> str:
         kinds = ", ".join(f"{k} {v:,}" for k, v in acc["ops_per_lane_step"].items())
         account = f"""
 What one lane-step of the kernel computes (`step_account()`, counted in its float64 program with
-the stages unrolled, selects inside `jnp.where` included): **{acc['arith_per_lane_step']:,} arithmetic operations** ({kinds}), so
+the stages unrolled, selects inside `jnp.where` included):
+**{acc['arith_per_lane_step']:,} arithmetic operations** ({kinds}), so
 {flop / 1e6:.1f} Mflop per 20-s simulation of {acc['steps']:,} steps; the longest chain of
 dependent operations through one step is {acc['critical_path']} (sin, cos, div, sqrt counted 20).
 At the H100's 34 TFLOP/s float64 vector peak that is {34e12 / flop:,.0f} simulations/s, so 10⁵/s

@@ -412,7 +412,6 @@ def _stage_residual(chain, stiffness, damping, h, tab, d0, v0, acc, drive_i, i):
     the stage's accelerations are chosen by ``_select`` either way."""
     n, s = chain.n, tab.b.size
     a, a2, c = tab.a, tab.a @ tab.a, tab.c
-    pos, vel, acc_cmd = drive_i
     like = d0[0]
 
     def column(x):  # a column of a tableau matrix, as Python floats
@@ -425,6 +424,15 @@ def _stage_residual(chain, stiffness, damping, h, tab, d0, v0, acc, drive_i, i):
     delta = [add(add(d0[j], mul(hc, v0[j])), total(mul(ha2[k], acc[k][j]) for k in range(s)))
              for j in range(n)]
     rate = [add(v0[j], total(mul(ha[k], acc[k][j]) for k in range(s))) for j in range(n)]
+    return _residual(chain, stiffness, damping, delta, rate, drive_i, acc_i)
+
+
+def _residual(chain, stiffness, damping, delta, rate, drive_i, acc_i):
+    """Eq. (10)'s residual r (list of n) [Nm] and M (n × n) at a stage, from the stage's
+    deflections δ, rates δ̇ and accelerations δ̈ (lists of n) and the drive (θ, θ̇, θ̈) there:
+    r = M(q)(θ̈ − δ̈) − (Kδ + Dδ̇ − bias(q, q̇)), q = θ − δ. Lane scalars of either layout."""
+    n = chain.n
+    pos, vel, acc_cmd = drive_i
     q = [sub(pos[j], delta[j]) for j in range(n)]
     qd = [sub(vel[j], rate[j]) for j in range(n)]
     m_i, bias = chain.terms(q, qd)
@@ -604,7 +612,6 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
     a, a2 = tab.a, tab.a @ tab.a
     ba, b = tab.b @ tab.a, tab.b
     d0, v0, prev, mbar = state
-    pos, vel, acc_cmd = drive
     ax = _StageAxis(s, d0[0].dtype)
     vec, mix, pick = ax.vec, ax.mix, ax.pick
 
@@ -620,14 +627,7 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
         delta = [add(add(d0c[j], mul(hc, v0c[j])), mix(picked[j], h * h * a2))
                  for j in range(n)]
         rate = [add(v0c[j], mix(picked[j], h * a)) for j in range(n)]
-        q = [sub(pos[j], delta[j]) for j in range(n)]
-        qd = [sub(vel[j], rate[j]) for j in range(n)]
-        m_i, bias = chain.terms(q, qd)
-        r = []
-        for j in range(n):
-            inertial = total(mul(m_i[j][m], sub(acc_cmd[m], acc[m])) for m in range(n))
-            spring = add(mul(stiffness[j], delta[j]), mul(damping[j], rate[j]))
-            r.append(sub(inertial, sub(spring, bias[j])))
+        r, m_i = _residual(chain, stiffness, damping, delta, rate, drive, acc)
         res = None
         for x in r:
             x = jnp.max(jnp.where(ax.live, jnp.abs(x), 0.0), axis=1)
@@ -715,7 +715,7 @@ def _step(st: _Setup, k, damping, static, wl, tip_star, index, basis, carry, ful
     """One step of the scan: ``basis(which, i, k)`` is the lane scalar of the θ (which = 0),
     θ̇ (1) or θ̈ (2) basis at stage i for waypoint row k, at this step; in the stages layout
     ``basis(which, k)`` is that row at every stage, (1, S), 0 on the padding."""
-    n, s, P = st.n, st.s, st.P
+    n, P = st.n, st.P
     state, at_t, torque_max, tip_max, res_max = carry
     if st.layout == "stages":
         drive = tuple([total(mul(basis(which, r), _col(wl[r][j])) for r in range(P))

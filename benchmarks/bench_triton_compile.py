@@ -158,7 +158,8 @@ def _sass_count(cubin: bytes, workdir: str, tag: str) -> dict:
         return {"sass_error": (run.stderr.strip().splitlines() or ["no output"])[-1]}
     return {"sass_instructions": len(ops),
             "sass_fp64": sum(1 for o in ops if o.split(".")[0] in ("DFMA", "DADD", "DMUL")),
-            "sass_fp32": sum(1 for o in ops if o.split(".")[0] in ("FFMA", "FADD", "FMUL"))}
+            "sass_fp32": sum(1 for o in ops if o.split(".")[0] in ("FFMA", "FADD", "FMUL")),
+            "sass_local": sum(1 for o in ops if o.split(".")[0] in ("LDL", "STL"))}
 
 
 def _ptxas(ptx: str, workdir: str, tag: str) -> dict:
@@ -281,13 +282,13 @@ def section(out: dict) -> str:
         if "sass_instructions" not in r:
             return ""
         wide = r["sass_fp64"] if r["dtype"] == "float64" else r["sass_fp32"]
-        return f"{r['sass_instructions']:,} ({wide:,})"
+        return f"{r['sass_instructions']:,} ({wide:,}; {r.get('sass_local', '?')})"
 
     kept = out.get("kept_rows_from", {}).get("date", out["date"])
     table = common.md_table(
         ["stages", "dtype", "threads a program", "Triton ops", "tensor loads/stores",
          "lower [s]", "Triton compile [s]", "vs session 4", "registers",
-         "spills (store/load B)", "SASS instructions (FP arithmetic)", "run"],
+         "spills (store/load B)", "SASS instructions (FP arithmetic; local LDL/STL)", "run"],
         [[r["stages"], r["dtype"], r.get("threads_per_program", SETTING["block"]),
           f"{r['ttir_ops']:,}", r["tensor_memory_ops"], f"{r['lower_s']:.1f}",
           f"{r['compile_s']:.1f}", ratio(r), r.get("registers", "?"),
@@ -376,8 +377,9 @@ def main(argv=None) -> int:
         with open(args.rows_from) as f:
             old = json.load(f)
         if variants:  # a re-run: this run's device, versions and date, the old rows kept
-            out["rows"] = old["rows"]
-            out["kept_rows_from"] = {"date": old["date"], "versions": old["versions"]}
+            kept = old.get("kept_rows_from", {}).get("date", old["date"])
+            out["rows"] = [{"date": kept, **r} for r in old["rows"]]  # each row keeps its run's
+            out["kept_rows_from"] = {"date": kept, "versions": old["versions"]}
         else:
             out = old
     out["account"] = step_account()

@@ -548,7 +548,7 @@ class _StageAxis:
     constant stage vectors are made once and reused (each is a handful of selects)."""
 
     def __init__(self, stages: int, dtype):
-        self.s, self.width, self.dtype = stages, _pow2(stages), dtype
+        self.width, self.dtype = _pow2(stages), dtype
         iota = jax.lax.broadcasted_iota(jnp.int32, (1, self.width), 1)
         self.masks = [iota == k for k in range(self.width)]
         self.live = iota < stages
@@ -568,11 +568,11 @@ class _StageAxis:
         return self._vecs[vals]
 
     def spread(self, values, like):
-        """(B, S) (or (1, S)) array with ``values[k]`` (lane scalars) at stage k, 0 on the
-        padding; ``like`` gives the shape."""
+        """(B, S) array with ``values[k]`` (lane scalars) at stage k, 0 on the padding; ``like``
+        a (B, S) array of the shape."""
         out = jnp.zeros_like(like)
         for k, v in enumerate(values):
-            out = jnp.where(self.masks[k], _col(v) if jnp.ndim(v) == 1 else v, out)
+            out = jnp.where(self.masks[k], _col(v), out)
         return out
 
     def pick(self, x, k):
@@ -797,17 +797,19 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
 
     tip_star = _tip_star(st, wl, static)
 
+    tables = (problem.basis_pos, problem.basis_vel, problem.basis_acc)  # (steps, s, P) each
+    if st.layout == "stages":  # (steps, S, P), 0 on the padding stages: padded once, here
+        tables = tuple(jnp.pad(t, ((0, 0), (0, st.width - st.s), (0, 0))) for t in tables)
+
     def body(carry, rows):
-        index, bp, bv, ba = rows
-        tables = (bp, bv, ba)
-        if st.layout == "stages":  # (s, P) → (S, P), 0 on the padding stages
-            tables = [jnp.pad(t, ((0, st.width - st.s), (0, 0))) for t in tables]
-            basis = lambda which, r: tables[which][:, r][None, :]  # noqa: E731
+        index, *step_tables = rows
+        if st.layout == "stages":
+            basis = lambda which, r: step_tables[which][:, r][None, :]  # noqa: E731
         else:
-            basis = lambda which, i, r: tables[which][i, r]  # noqa: E731
+            basis = lambda which, i, r: step_tables[which][i, r]  # noqa: E731
         return _step(st, k, damping, static, wl, tip_star, index, basis, carry, full), None
 
-    rows = (jnp.arange(st.n_total), problem.basis_pos, problem.basis_vel, problem.basis_acc)
+    rows = (jnp.arange(st.n_total), *tables)
     carry, _ = jax.lax.scan(body, _initial_carry(st, wl, start, full), rows)
     _, at_t, torque_max, tip_max, res_max = carry
     return _metrics(problem, w, jnp.stack(at_t[0], axis=-1), jnp.stack(at_t[1], axis=-1),

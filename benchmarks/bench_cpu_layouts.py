@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 import jax
 
@@ -39,9 +40,8 @@ SETTING = {"dt": 0.0125, "integrator": "gl3", "newton": 1}
 
 
 def _problem(robot, w0, dtype):
-    return fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=SETTING["dt"], settle=0.0,
-                           newton_iterations=SETTING["newton"], dtype=dtype,
-                           integrator=SETTING["integrator"])
+    return peers.move_problem(robot, w0, dt=SETTING["dt"], newton=SETTING["newton"],
+                              integrator=SETTING["integrator"], dtype=dtype)
 
 
 def layouts(problem, batch: int, repeats: int, log=print) -> list[dict]:
@@ -55,12 +55,12 @@ def layouts(problem, batch: int, repeats: int, log=print) -> list[dict]:
     }
     compiled, compile_s = {}, {}
     for name, fn in fns.items():
-        compile_s[name] = common.timed(lambda f=fn, n=name: compiled.__setitem__(
-            n, jax.jit(f).lower(x).compile()))
-        jax.block_until_ready(compiled[name](x))  # first run outside the timing
+        t0 = time.perf_counter()
+        compiled[name] = jax.jit(fn).lower(x).compile()
+        compile_s[name] = time.perf_counter() - t0
         log(f"{name}: compiled in {compile_s[name]:.1f} s")
-    times = common.interleaved({n: (lambda c=c: jax.block_until_ready(c(x)))
-                                for n, c in compiled.items()}, repeats, warmup=False)
+    # one untimed run of each, then the repeats in turn
+    times = common.interleaved({n: (lambda c=c: c(x)) for n, c in compiled.items()}, repeats)
     rows = []
     for name in fns:
         t = common.median(times[name])

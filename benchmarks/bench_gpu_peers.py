@@ -148,6 +148,13 @@ def flexjax_section(robot, w0, refs, settings, batches, log):
     return out
 
 
+def block_entry(entry: str) -> tuple[str, int]:
+    """(layout, lanes per program) of a ``--pallas-blocks`` entry: "32" is the lanes layout
+    with 32 lanes a program, "stages:8" the stages layout with 8."""
+    layout, _, size = entry.rpartition(":")
+    return layout or "lanes", int(size)
+
+
 def pallas_section(robot, w0, refs, setting, batches, blocks, log):
     """The lane-major Pallas kernel (``lanes.simulate_batch_pallas``) at the fastest accurate
     setting: accuracy of lanes 0-7 (and agreement with the vmapped scan), then simulations/s
@@ -162,9 +169,8 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
     out = {"setting": list(setting), "throughput": {}}
     x = jnp.asarray(inc_all[:LANES], dtype)
     ref = jax.device_get(jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))(x))
-    for entry in blocks:  # "32": lanes layout, 32 lanes a program; "stages:8": stages layout
-        layout, _, size = entry.rpartition(":")
-        layout, block = layout or "lanes", int(size)
+    for entry in blocks:
+        layout, block = block_entry(entry)
         fn = jax.jit(lambda v, b=block, lo=layout: lanes.simulate_batch_pallas(
             problem, v, tip=False, block=b, layout=lo))
         t0 = time.perf_counter()

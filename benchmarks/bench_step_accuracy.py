@@ -41,11 +41,6 @@ import flexjax as fj  # noqa: E402
 TARGET = peers.ACCURACY
 
 
-def _problem(robot, w0, integrator, dt, k):
-    return fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=dt, settle=0.0,
-                           newton_iterations=k, integrator=integrator)
-
-
 def measure(integrators, dts, newtons, log=print) -> list[dict]:
     """Rows {integrator, dt, steps, newton, accuracy, ok} for every setting."""
     robot, w0, refs = _reference()
@@ -54,7 +49,7 @@ def measure(integrators, dts, newtons, log=print) -> list[dict]:
     for integrator in integrators:
         for dt in dts:
             for k in newtons:
-                problem = _problem(robot, w0, integrator, dt, k)
+                problem = peers.move_problem(robot, w0, dt=dt, newton=k, integrator=integrator)
                 m = jax.device_get(
                     jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))(x))
                 acc = _accuracy(peers.lane_energies(m, len(refs)), refs)
@@ -90,7 +85,8 @@ def throughput(settings, batch, repeats, log=print) -> list[dict]:
     x = jnp.asarray(_swarm([batch])[:batch])
     fns = {}
     for i, r in enumerate(settings):
-        problem = _problem(robot, w0, r["integrator"], r["dt"], r["newton"])
+        problem = peers.move_problem(robot, w0, dt=r["dt"], newton=r["newton"],
+                                       integrator=r["integrator"])
         c = jax.jit(jax.vmap(lambda v, p=problem: fj.simulate(p, v, tip=False))).lower(x).compile()
         fns[i] = lambda c=c: c(x)
     times = common.interleaved(fns, repeats)

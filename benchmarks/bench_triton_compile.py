@@ -64,15 +64,11 @@ def _session4_lanes():
 
 
 def _problem(dtype):
-    """Experiment A's move at SETTING (settle 0: the fitness needs the energies at T only)."""
-    import flexjax as fj
-
+    """Experiment A's move at SETTING."""
     import peers
 
-    robot, w0 = peers.experiment_a()
-    return fj.make_problem(robot, w0, peers.PAPER_DURATION, dt=SETTING["dt"], settle=0.0,
-                           newton_iterations=SETTING["newton"], dtype=dtype,
-                           integrator=SETTING["integrator"])
+    return peers.move_problem(*peers.experiment_a(), dt=SETTING["dt"], newton=SETTING["newton"],
+                              integrator=SETTING["integrator"], dtype=dtype)
 
 
 def _child(stages: str, dtype_name: str, workdir: str) -> dict:
@@ -241,7 +237,8 @@ def step_account() -> dict:
         if layout == "lanes":
             out.update(row, steps=int(scan.params["length"]))
         else:
-            out["stages_layout"] = row
+            out["stages_layout"] = {**row, "stages": problem.stages,
+                                    "width": lanes._pow2(problem.stages)}
     return out
 
 
@@ -284,7 +281,6 @@ def section(out: dict) -> str:
         wide = r["sass_fp64"] if r["dtype"] == "float64" else r["sass_fp32"]
         return f"{r['sass_instructions']:,} ({wide:,}; {r.get('sass_local', '?')})"
 
-    kept = out.get("kept_rows_from", {}).get("date", out["date"])
     table = common.md_table(
         ["stages", "dtype", "threads a program", "Triton ops", "tensor loads/stores",
          "lower [s]", "Triton compile [s]", "vs session 4", "registers",
@@ -293,9 +289,9 @@ def section(out: dict) -> str:
           f"{r['ttir_ops']:,}", r["tensor_memory_ops"], f"{r['lower_s']:.1f}",
           f"{r['compile_s']:.1f}", ratio(r), r.get("registers", "?"),
           f"{r.get('spill_store_bytes', '?')}/{r.get('spill_load_bytes', '?')}", sass(r),
-          r.get("date", kept)[:16].replace("T", " ")]
+          r.get("date", out["date"])[:16].replace("T", " ")]
          if "compile_s" in r else [r["stages"], r["dtype"], "", "", "", "", r["error"], "", "",
-                                   "", "", r.get("date", kept)[:16].replace("T", " ")]
+                                   "", "", r.get("date", out["date"])[:16].replace("T", " ")]
          for r in rows])
     s = SETTING
     acc = out.get("account")
@@ -315,15 +311,16 @@ needs {1e5 * flop / 34e12:.1%} of peak (estimates from counts, not measurements)
         st = acc.get("stages_layout")
         if st:
             account += f"""
-In the stages layout (`layout="stages"`, a thread per lane and stage, gl3's 3 stages padded to
-4) one thread's step is **{st['arith_per_lane_step']:,} operations**
+In the stages layout (`layout="stages"`, a thread per lane and stage, {s['integrator']}'s
+{st['stages']} stages padded to {st['width']}) one thread's step is
+**{st['arith_per_lane_step']:,} operations**
 ({', '.join(f"{k} {v:,}" for k, v in st['ops_per_lane_step'].items())}):
 {acc['arith_per_lane_step'] / st['arith_per_lane_step']:.1f}× fewer in series per thread, for
-{4 * st['arith_per_lane_step'] / acc['arith_per_lane_step']:.1f}× the operations per lane in all
+{st['width'] * st['arith_per_lane_step'] / acc['arith_per_lane_step']:.1f}× the operations per lane in all
 (the padding stage, the solve done by every stage thread). The dependent chain is the same
 ({st['critical_path']}): the stages were independent in the lanes layout too, but one thread issued
 them all. So it is the layout for swarms too small to fill the GPU (experiment A's 64 particles are
-8 programs of one warp), and the lanes layout for throughput.
+{64 // STAGES_BLOCK} programs of {STAGES_BLOCK} lanes), and the lanes layout for throughput.
 """
     return f"""## Pallas kernel: Triton compile time, measured without a GPU (`bench_triton_compile.py`)
 
@@ -376,10 +373,8 @@ def main(argv=None) -> int:
     if args.rows_from:
         with open(args.rows_from) as f:
             old = json.load(f)
-        if variants:  # a re-run: this run's device, versions and date, the old rows kept
-            kept = old.get("kept_rows_from", {}).get("date", old["date"])
-            out["rows"] = [{"date": kept, **r} for r in old["rows"]]  # each row keeps its run's
-            out["kept_rows_from"] = {"date": kept, "versions": old["versions"]}
+        if variants:  # a re-run: this run's device, versions and date; each old row keeps its own
+            out["rows"] = [{"date": old["date"], **r} for r in old["rows"]]
         else:
             out = old
     out["account"] = step_account()

@@ -98,6 +98,14 @@ def experiment_a():
     return robot, np.asarray(w, dtype=np.float64)
 
 
+def move_problem(robot, waypoints, dt: float = 0.0125, newton: int = 1,
+                 integrator: str = "gl3", dtype=None):
+    """``flexjax.make_problem`` of the 20-s move at a step setting, settle 0: what the peers and
+    the fitness compute (energies at T). Defaults: the fastest setting meeting ACCURACY."""
+    return flexjax.make_problem(robot, waypoints, PAPER_DURATION, dt=dt, settle=0.0,
+                                newton_iterations=newton, integrator=integrator, dtype=dtype)
+
+
 def with_increments(waypoints, increments) -> np.ndarray:
     """Waypoints (N+2, n) with increments (N, n) [rad] added to the interior rows."""
     w = np.array(waypoints, dtype=np.float64)

@@ -30,7 +30,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
-from bench_gpu_peers import _best  # noqa: E402
+from bench_gpu_peers import _best, block_entry  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 
@@ -89,10 +89,10 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
     dt, newton, dtype, integrator = sec["setting"]
     setting = f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype}, 20 s, settle 0"
     blocks = {b: v for b, v in sec["throughput"].items() if "rows" in v}
-    def label(b):  # "32": the lanes layout; "stages:8": the stages layout
-        layout, _, size = b.rpartition(":")
-        return (f"Stages layout, {size} lanes per program ({size} × 4 threads)" if layout
-                else f"Block {b} lanes per program")
+    def label(b):
+        layout, size = block_entry(b)
+        return (f"Stages layout, {size} lanes per program (a thread per lane and stage)"
+                if layout == "stages" else f"Block {size} lanes per program")
 
     lines = []
     for b, v in blocks.items():
@@ -133,19 +133,30 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
 EXPA_COMMAND = "bench_gpu.py --skip-throughput --expa-iterations 200 --expa-dts 0.0125"
 
 
+def _expa_runs(pso):
+    """(as shipped, at the fastest accurate step) experiment A rows of a bench_gpu.py JSON,
+    None for one the call did not run."""
+    return ((pso or {}).get("expA_paper_scale"),
+            ((pso or {}).get("expA_paper_scale_dt") or [None])[-1])
+
+
+def _wall_200(r) -> float:
+    """A run's time for all 200 iterations [s] (extrapolated where it ran fewer)."""
+    return r["run_s"] * 200 / r["iterations"]
+
+
 def _wall(pso) -> float:
     """Experiment A's 200-iteration wall time [s] of a bench_gpu.py JSON (the fastest accurate
     step where it ran, else as shipped); inf where neither ran."""
-    r = ((pso or {}).get("expA_paper_scale_dt") or [None])[-1] or (pso or {}).get(
-        "expA_paper_scale")
-    return float("inf") if r is None else r["run_s"] * 200 / r["iterations"]
+    ship, fast = _expa_runs(pso)
+    best = fast or ship
+    return float("inf") if best is None else _wall_200(best)
 
 
 def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
     """(text parts, records) of experiment A at paper scale (as shipped and/or at the fastest
     accurate step, whichever the call ran) and the per-iteration times."""
-    ship = (pso or {}).get("expA_paper_scale")
-    fast = ((pso or {}).get("expA_paper_scale_dt") or [None])[-1]
+    ship, fast = _expa_runs(pso)
     if ship is None and fast is None:
         return [], []
     rows = []
@@ -156,10 +167,10 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
             continue
         how = "measured" if r["iterations"] == 200 else f"from {r['iterations']} iterations"
         rows.append([label, r["iterations"], f"{r['run_s']:.1f}",
-                     f"{r['run_s'] * 200 / r['iterations']:.1f} ({how})",
+                     f"{_wall_200(r):.1f} ({how})",
                      f"{r['compile_s']:.1f}"])
     best = fast or ship
-    wall = best["run_s"] * 200 / best["iterations"]
+    wall = _wall(pso)
     records = [
         common.record("expA_gpu_wall_s", wall, "s", "target 1 s (issue 5)", 1.0, wall,
                       date=date, device=device, compile_s=best["compile_s"],
@@ -171,7 +182,7 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
                       note="the whole CP-PSO program, " + rows[-1][0]),
     ]
     if ship is not None:
-        ship_wall = ship["run_s"] * 200 / ship["iterations"]
+        ship_wall = _wall_200(ship)
         records.insert(1, common.record(
             "expA_gpu_wall_s_paper_a_shipped", ship_wall, "s", "target 1 s (issue 5)", 1.0,
             ship_wall, date=date, device=device, compile_s=ship["compile_s"], kernel=kernel))

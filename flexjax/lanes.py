@@ -618,7 +618,6 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
     if integrate.NEWTON_SOLVER != "eigen":
         raise ValueError("the stages layout solves the Newton system in the eigenbasis "
                          "(integrate.NEWTON_SOLVER = 'eigen')")
-    factors = newton_factor_lanes(tab, h, mbar, stiffness, damping)
     hc = vec(h * tab.c)
     d0c, v0c = [_col(x) for x in d0], [_col(x) for x in v0]
 
@@ -632,6 +631,9 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
         for x in r:
             x = jnp.max(jnp.where(ax.live, jnp.abs(x), 0.0), axis=1)
             res = x if res is None else jnp.maximum(res, x)
+        # Factorised here, after the residual, not before it: M̄'s n² entries stay live across
+        # the stage evaluation instead of the factors' (for gl3, 48 lane scalars).
+        factors = newton_factor_lanes(tab, h, mbar, stiffness, damping)
         corr = newton_solve_lanes(tab, factors, [[pick(r[j], i) for j in range(n)]
                                                  for i in range(s)])
         acc = [add(acc[j], ax.spread([corr[i][j] for i in range(s)], acc[j])) for j in range(n)]
@@ -905,7 +907,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         basis = _pad_to_pow2(basis.reshape(-1))  # index ((step·3 + which)·s + i)·P + r
     params = _pad_to_pow2(jnp.concatenate([problem.stiffness, problem.damping,
                                            problem.target_deflection,
-                                           problem.start_deflection]).astype(dtype))
+                                           problem.start_deflection,
+                                           jnp.zeros(1)]).astype(dtype))
     rows_w = lanes_in.shape[0]
     rows_out = _pow2(2 * n + 3)
 
@@ -914,7 +917,9 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         # whole program once per tensor memory access, so ~40 of them cost minutes of compile.
         rows = [x.reshape(block) for x in jnp.split(w_ref[...], rows_w, axis=0)]
         wl = [[rows[r * n + j] for j in range(n)] for r in range(P)]
-        m0 = [[rows[P * n + j * n + m] for m in range(n)] for j in range(n)]
+        # M̄ is symmetric: both halves read the upper triangle's row, so the step loop carries
+        # n(n+1)/2 distinct values, not n² (each a register, two in float64).
+        m0 = [[rows[P * n + min(j, m) * n + max(j, m)] for m in range(n)] for j in range(n)]
         tip_star = tuple(rows[P * n + n * n + a] for a in range(3)) if tip else None
         k = [params_ref[j] for j in range(n)]
         damping = [params_ref[n + j] for j in range(n)]
@@ -925,7 +930,15 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
             return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
 
         def body(index, carry):
+            wl_step = wl
             if layout == "stages":
+                # The waypoints re-read every step (from cache) instead of held: in float64 their
+                # P·n lane scalars took a third of the registers, and the step spilled
+                # (benchmarks/bench_triton_compile.py). The offset is a zero read from memory,
+                # which the compiler cannot prove constant, so it keeps the load in the loop.
+                off = params_ref[4 * n].astype(jnp.int32) * index
+                w_rows = jnp.split(w_ref[pl.ds(off, rows_w), :], rows_w, axis=0)
+                wl_step = [[w_rows[r * n + j].reshape(block) for j in range(n)] for r in range(P)]
                 block_rows = basis_ref[pl.ds(index * basis_rows, basis_rows), :]
                 rows = jnp.split(block_rows, basis_rows, axis=0)  # (1, S) each
 
@@ -936,7 +949,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
 
                 def basis(which, i, r):
                     return basis_ref[base + (which * s + i) * P + r]
-            return _step(st, k, damping, static, wl, tip_star, index, basis, carry, full)
+            return _step(st, k, damping, static, wl_step, tip_star, index, basis, carry, full)
 
         carry = jax.lax.fori_loop(0, st.n_total, body,
                                   _initial_carry(st, wl, start, full, m0))

@@ -627,10 +627,10 @@ def gauss_step_stages(chain: LaneChain, stiffness, damping, h: float, tab, state
                  for j in range(n)]
         rate = [add(v0c[j], mix(picked[j], h * a)) for j in range(n)]
         r, m_i = _residual(chain, stiffness, damping, delta, rate, drive, acc)
-        res = None
-        for x in r:
-            x = jnp.max(jnp.where(ax.live, jnp.abs(x), 0.0), axis=1)
-            res = x if res is None else jnp.maximum(res, x)
+        res = jnp.abs(r[0])  # max over the joints first: one reduction over the stages
+        for x in r[1:]:
+            res = jnp.maximum(res, jnp.abs(x))
+        res = jnp.max(jnp.where(ax.live, res, 0.0), axis=1)
         # Factorised here, after the residual, not before it: M̄'s n² entries stay live across
         # the stage evaluation instead of the factors' (for gl3, 48 lane scalars).
         factors = newton_factor_lanes(tab, h, mbar, stiffness, damping)

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import baselines, lanes, numba_kernel
+from flexjax import baselines, cpu_kernel, lanes
 from flexjax import objective as obj
 from flexjax import rollout
 from flexjax import trajectory as traj
@@ -286,8 +286,8 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
             # setup (concrete) and the rest of ``prob`` (K, D, the basis: traced) as inputs; the
             # tasks of one batch share the robot (run_optimize_tasks checks it).
             prob = dataclasses.replace(prob, dynamics=problem.dynamics)
-            if kernel == "numba":
-                m = numba_kernel.simulate_batch_numba(prob, inc, tip=False)
+            if kernel == "llvm":
+                m = cpu_kernel.simulate_batch_cpu(prob, inc, tip=False)
             else:
                 m = lanes.simulate_batch_pallas(prob, inc, tip=False, layout=layout)
         else:

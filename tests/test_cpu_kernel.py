@@ -1,15 +1,14 @@
-"""The Numba-compiled lane program (``flexjax.numba_kernel``) against the vmapped reference.
+"""The LLVM-compiled lane program (``flexjax.cpu_kernel``) against the vmapped reference.
 
 ``rollout.simulate`` is tested against SciPy Radau and MuJoCo C (tests/test_reference.py); the
-generated source runs the lane program's operations one for one, so it must give the same
+generated IR runs the lane program's operations one for one, so it must give the same
 numbers to round-off, with and without the tip, in float32, for diverging lanes, under ``jit``
-and ``vmap``, and inside CP-PSO. Two-joint arms and short horizons keep the compiles short.
+and ``vmap``, and inside CP-PSO.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import jax
 import jax.numpy as jnp
@@ -17,23 +16,11 @@ import numpy as np
 import pytest
 
 import flexjax as fj
-from flexjax import numba_kernel as nk
+from flexjax import cpu_kernel as ck
 
 ROUNDOFF = 1e-11
 FIELDS = ("residual_elastic_energy", "residual_vibration_energy", "peak_residual_torque",
           "tip_amplitude")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _cache(tmp_path_factory):
-    """Generated sources in a directory of this module's own, not the user's cache."""
-    old = os.environ.get("FLEXJAX_CACHE")
-    os.environ["FLEXJAX_CACHE"] = str(tmp_path_factory.mktemp("flexjax-cache"))
-    yield
-    if old is None:
-        del os.environ["FLEXJAX_CACHE"]
-    else:
-        os.environ["FLEXJAX_CACHE"] = old
 
 
 def _problem(integrator="gl3", dtype=jnp.float64, dt=0.01, move_deg=(10.0, 20.0), duration=0.5,
@@ -60,96 +47,91 @@ def _assert_same(ref, out, rtol=ROUNDOFF):
 
 
 @pytest.mark.parametrize("integrator", ["gl2", "gl3"])
-def test_numba_kernel_equals_vmapped_simulate(integrator):
+def test_cpu_kernel_equals_vmapped_simulate(integrator):
     p = _problem(integrator)
     x = _increments(p, 5)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
-    out = jax.jit(lambda v: nk.simulate_batch_numba(p, v))(x)
+    out = jax.jit(lambda v: ck.simulate_batch_cpu(p, v))(x)
     _assert_same(ref, out)
     assert np.all(ref.ok) and np.all(np.asarray(ref.tip_amplitude) > 0)
 
 
-def test_numba_kernel_without_tip_other_horizon_and_refusing_a_traced_model():
+def test_cpu_kernel_without_tip_other_horizon_and_refusing_a_traced_model():
     """Without the tip; a longer settle window reuses the compiled source (the step counts are
     inputs); a problem passed as a jit argument (its model traced) is refused."""
     p = _problem()
     x = _increments(p, 4)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v, tip=False)))(x)
-    out = jax.jit(lambda v: nk.simulate_batch_numba(p, v, tip=False))(x)
+    out = jax.jit(lambda v: ck.simulate_batch_cpu(p, v, tip=False))(x)
     _assert_same(ref, out)
     assert np.all(np.asarray(out.tip_amplitude) == 0)
-    compiled = len(nk._COMPILED)
+    compiled = len(ck._COMPILED)
     longer = _problem(settle=0.2)
     assert longer.step == p.step and longer.n_steps == p.n_steps
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(longer, v, tip=False)))(x)
-    _assert_same(ref, jax.jit(lambda v: nk.simulate_batch_numba(longer, v, tip=False))(x))
-    assert len(nk._COMPILED) == compiled
+    _assert_same(ref, jax.jit(lambda v: ck.simulate_batch_cpu(longer, v, tip=False))(x))
+    assert len(ck._COMPILED) == compiled
     with pytest.raises(ValueError, match="concrete robot model"):
-        jax.jit(lambda q, v: nk.simulate_batch_numba(q, v))(p, x)
+        jax.jit(lambda q, v: ck.simulate_batch_cpu(q, v))(p, x)
 
 
-def test_numba_kernel_in_float32():
+def test_cpu_kernel_in_float32():
     p32 = _problem(dtype=jnp.float32)
     p64 = _problem()
     x = _increments(p64, 4)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p64, v)))(x)
-    out = jax.jit(lambda v: nk.simulate_batch_numba(p32, v))(x.astype(jnp.float32))
+    out = jax.jit(lambda v: ck.simulate_batch_cpu(p32, v))(x.astype(jnp.float32))
     assert out.residual_vibration_energy.dtype == jnp.float32
     np.testing.assert_allclose(out.residual_elastic_energy, ref.residual_elastic_energy,
                                rtol=1e-3)
     assert np.all(out.ok)
-    src = nk._source(nk._Program(nk.lanes._Setup(p32, True), jnp.float32))
-    assert "F = np.float32" in src and "F(" in src  # literals typed, no float64 promotion
+    ir = ck._ir(ck._Program(ck.lanes._Setup(p32, True), jnp.float32))
+    assert "double" not in ir  # no float64 promotion anywhere
 
 
-def test_numba_kernel_reports_divergence_as_not_ok():
+def test_cpu_kernel_reports_divergence_as_not_ok():
     """A step far too large for a fast move: every lane's Newton residual is over the
     tolerance, as in simulate; a NaN increment spoils its own lane only (NaN propagates through
-    the kernel's maxima, no ZeroDivisionError)."""
+    the kernel's maxima)."""
     fast = _problem("gl2", dt=0.05, move_deg=(60.0, 60.0), duration=0.3, newton=1)
     x = _increments(fast, 4)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(fast, v)))(x)
-    out = jax.jit(lambda v: nk.simulate_batch_numba(fast, v))(x)
+    out = jax.jit(lambda v: ck.simulate_batch_cpu(fast, v))(x)
     assert not np.any(ref.ok)
     np.testing.assert_array_equal(out.ok, ref.ok)
     np.testing.assert_allclose(out.newton_residual, ref.newton_residual, rtol=1e-9)
     p = _problem("gl2")
     x = _increments(p, 4).at[1, 0, 0].set(jnp.nan)
-    out = jax.jit(lambda v: nk.simulate_batch_numba(p, v))(x)
+    out = jax.jit(lambda v: ck.simulate_batch_cpu(p, v))(x)
     assert not bool(out.ok[1]) and bool(np.all(np.asarray(out.ok)[[0, 2, 3]]))
     assert np.isnan(float(out.newton_residual[1]))
 
 
-def test_numba_kernel_threads_and_vmap_give_the_same_lanes(monkeypatch):
+def test_cpu_kernel_threads_and_vmap_give_the_same_lanes(monkeypatch):
     """The lanes split over 1 or 3 threads, and the kernel under ``vmap`` (``run_pso`` vmaps
     the fitness over seeds), give the reference's numbers."""
     p = _problem()
     x = jnp.stack([_increments(p, 5), _increments(p, 5, 0.01, seed=1)])
     ref = jax.jit(jax.vmap(jax.vmap(lambda v: fj.simulate(p, v))))(x)
     for n_threads in ("1", "3"):
-        monkeypatch.setenv("FLEXJAX_NUMBA_THREADS", n_threads)
-        out = jax.jit(jax.vmap(lambda v: nk.simulate_batch_numba(p, v)))(x)
+        monkeypatch.setenv("FLEXJAX_CPU_THREADS", n_threads)
+        out = jax.jit(jax.vmap(lambda v: ck.simulate_batch_cpu(p, v)))(x)
         _assert_same(ref, out)
 
 
-def test_generated_source_is_cached_on_disk_and_refuses_unknown_primitives():
+def test_compiled_once_per_ir_and_unknown_primitives_refused():
     p = _problem()
-    st = nk.lanes._Setup(p, False)
-    prog = nk._Program(st, jnp.float64)
-    src = nk._source(prog)
-    kernel = nk._kernel(src)
-    assert nk._kernel(src) is kernel
-    files = [f for f in os.listdir(nk.cache_dir()) if f.endswith(".py")]
-    assert any(f.startswith("flexjax_lane_") for f in files)
-
-    closed = jax.make_jaxpr(lambda a: jnp.exp(a))(1.0)
-    prog.jaxpr, prog.n_carry, prog.n_lane, prog.n_params, prog.n_basis = closed, 0, 0, 0, 0
+    prog = ck._Program(ck.lanes._Setup(p, False), jnp.float64)
+    ir = ck._ir(prog)
+    assert ck._kernel(ir) is ck._kernel(ir)
+    prog.jaxpr = jax.make_jaxpr(lambda a: jnp.exp(a))(1.0)
+    prog.n_carry, prog.n_lane, prog.n_params, prog.n_basis = 0, 0, 0, 0
     with pytest.raises(NotImplementedError, match="'exp'"):
-        nk._source(prog)
+        ck._ir(prog)
 
 
-def test_cp_pso_fitness_and_run_with_the_numba_kernel():
-    """``simulation.kernel = "numba"``: the swarm's fitness for a batch of two tasks and a
+def test_cp_pso_fitness_and_run_with_the_cpu_kernel():
+    """``simulation.kernel = "llvm"``: the swarm's fitness for a batch of two tasks and a
     short CP-PSO run from the same seed equal those of the vmapped scan."""
     from flexjax import experiments
     from flexjax.io.config import load_config, with_overrides
@@ -158,7 +140,7 @@ def test_cp_pso_fitness_and_run_with_the_numba_kernel():
             "task.duration_s": 0.5, "simulation.settle_s": 0.1}
     opts = {k: experiments.make_optimisation(experiments.make_setup(
         with_overrides(load_config("quick_a"), {**over, "simulation.kernel": k})))
-        for k in ("scan", "numba")}
+        for k in ("scan", "llvm")}
     d = opts["scan"].params.lower.shape[0]
     x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (2, 4, d)))
     p0 = opts["scan"].problem
@@ -166,8 +148,8 @@ def test_cp_pso_fitness_and_run_with_the_numba_kernel():
     fns = {k: jax.jit(jax.vmap(o.fitness_of)) for k, o in opts.items()}
     f = {k: np.asarray(fn(tasks, x)) for k, fn in fns.items()}
     assert np.sum(np.isfinite(f["scan"])) >= 6
-    np.testing.assert_allclose(f["numba"], f["scan"], rtol=ROUNDOFF)
+    np.testing.assert_allclose(f["llvm"], f["scan"], rtol=ROUNDOFF)
     runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
-    np.testing.assert_allclose(np.asarray(runs["numba"]["state"].global_best_fitness),
+    np.testing.assert_allclose(np.asarray(runs["llvm"]["state"].global_best_fitness),
                                np.asarray(runs["scan"]["state"].global_best_fitness),
                                rtol=ROUNDOFF)

@@ -1,0 +1,374 @@
+"""The lane-major simulation compiled for this CPU by LLVM (``simulation.kernel = "llvm"``).
+
+Why a second compilation of the same step on a CPU: XLA runs the vmapped scan (the CPU default
+before this kernel) as a loop over fused array kernels, each sweeping the batch for a handful of
+operations, so a lane-step of about 6,000 scalar operations costs several microseconds of loads,
+stores and loop overhead (about 2% of the cores' peak, ``benchmarks/RESULTS.md``). Here the lane
+program that the Pallas kernel compiles for GPUs (:func:`flexjax.lanes._step`, lanes layout,
+stages and Newton iterations unrolled) is traced once with scalar lanes to a jaxpr of scalar
+operations and written out as LLVM IR, one instruction per operation (a jaxpr is already in SSA
+form): a function whose loop over the steps carries a lane's state in registers (phi nodes).
+llvmlite (Numba's LLVM binding) compiles it for the host CPU in about half a second; lanes are
+independent, so they are split over threads (a ctypes call releases the GIL), which does not
+change a lane's result.
+
+The arithmetic is the jaxpr's, operation for operation, with no fast-math flags (no
+reassociation, no contraction into FMAs), so a lane agrees with ``rollout.simulate`` to rounding
+(``tests/test_cpu_kernel.py``). The model's constants are folded into the IR; K, D, the
+deflections, the basis tables and the step counts are inputs, so the kernel runs under ``jit``
+with the problem traced, and one compiled function serves every horizon of a setting.
+
+Numerical failure is a value: max and min are LLVM's NaN-propagating ``llvm.maximum`` and
+``llvm.minimum`` (``lax.max``'s semantics), so a NaN reaches ``Metrics.ok`` as in the scan.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import copy
+import ctypes
+import hashlib
+import importlib.util
+import os
+import struct
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.extend import core as jax_core
+
+from flexjax import integrate, lanes, rollout
+
+#: jaxpr primitives → LLVM instructions (float, int).
+_BINARY = {"add": ("fadd", "add"), "sub": ("fsub", "sub"), "mul": ("fmul", "mul"),
+           "div": ("fdiv", None)}
+_COMPARE = {"eq": ("oeq", "eq"), "ne": ("une", "ne"), "ge": ("oge", "sge"), "gt": ("ogt", "sgt"),
+            "le": ("ole", "sle"), "lt": ("olt", "slt")}  # lax's: a NaN compares unequal
+_INTRINSIC = {"abs": ("fabs", 1), "sin": ("sin", 1), "cos": ("cos", 1), "sqrt": ("sqrt", 1),
+              "max": ("maximum", 2), "min": ("minimum", 2)}
+_PASS = ("squeeze", "reshape", "broadcast_in_dim", "copy", "copy_p")
+
+
+class _Program:
+    """The lane program of one setting: its jaxpr, carry structure and input counts."""
+
+    def __init__(self, st: lanes._Setup, dtype):
+        n, P, s = st.n, st.P, st.s
+        self.n_lane = P * n + (3 if st.tip else 0)  # waypoints, then the tip's static target
+        self.n_params = 3 * n  # K, D, static deflections
+        self.n_basis = 3 * s * P
+
+        def full(x):
+            return jnp.asarray(x, dtype)
+
+        zero = jnp.zeros((), dtype)
+        carry0 = lanes._initial_carry(st, [[zero] * n for _ in range(P)], [zero] * n, full)
+        leaves, self.tree = jax.tree_util.tree_flatten(carry0)
+        self.n_carry = len(leaves)
+
+        # The arrival step is an input (one compiled function serves every horizon): _step reads it
+        # from the setup, so the setup is copied with a traced one.
+        st = copy.copy(st)
+        motion = jax.ShapeDtypeStruct((), jnp.int32)
+
+        def step(*a):
+            st.n_motion = a[-1]
+            a = a[:-1]
+            i = self.n_carry
+            carry = jax.tree_util.tree_unflatten(self.tree, a[:i])
+            wl = [[a[i + r * n + j] for j in range(n)] for r in range(P)]
+            tip_star = tuple(a[i + P * n: i + P * n + 3]) if st.tip else None
+            i += self.n_lane
+            k, damping, static = a[i: i + n], a[i + n: i + 2 * n], a[i + 2 * n: i + 3 * n]
+            index, table = a[i + 3 * n], a[i + 3 * n + 1:]
+
+            def basis(which, stage, r):
+                return table[(which * s + stage) * P + r]
+
+            out = lanes._step(st, list(k), list(damping), list(static), wl, tip_star, index,
+                              basis, carry, full)
+            return jax.tree_util.tree_leaves(out)
+
+        args = leaves + [zero] * (self.n_lane + self.n_params) + [jnp.int32(0)]
+        args += [zero] * self.n_basis + [motion]
+        self.jaxpr = jax.make_jaxpr(step)(*args)
+        self.dtype = np.dtype(dtype)
+
+
+def _ir(prog: _Program) -> str:
+    """LLVM IR of ``void kernel(i64 lo, i64 hi, T* carry_in, T* lane_in, T* params, T* basis,
+    i64 n_motion, i64 n_total, T* out)``: lanes lo..hi-1 of carry_in (B, C, row-major) run
+    n_total steps (arriving after n_motion), basis (n_total, 3·s·P); final carries to out."""
+    f32 = prog.dtype == np.float32
+    T, sfx = ("float", "f32") if f32 else ("double", "f64")
+    names, kinds, body, used = {}, {}, [], set()
+    count = [0]
+
+    def fresh():
+        count[0] += 1
+        return f"%t{count[0]}"
+
+    def kind(aval):
+        return {"f": "f", "i": "i", "u": "i", "b": "b"}[np.dtype(aval.dtype).kind]
+
+    def literal(v, k):
+        v = np.asarray(v)
+        if k == "b":
+            return "true" if bool(v) else "false"
+        if k == "i":
+            return str(int(v))
+        x = float(np.float32(v)) if f32 else float(v)  # LLVM writes float constants as doubles
+        return f"0x{struct.unpack('<Q', struct.pack('<d', x))[0]:016X}"
+
+    def ref(v):
+        if isinstance(v, jax_core.Literal):
+            k = kind(v.aval)
+            return literal(v.val, k), k
+        return names[v], kinds[v]
+
+    def bind(v, name, k):
+        names[v], kinds[v] = name, k
+
+    def emit(jaxpr, consts):
+        for cv, c in zip(jaxpr.constvars, consts):
+            bind(cv, literal(c, kind(cv.aval)), kind(cv.aval))
+        for e in jaxpr.eqns:
+            p = e.primitive.name
+            ins = [ref(v) for v in e.invars]
+            if p in ("pjit", "jit", "closed_call"):  # inlined: jnp.where and friends
+                inner = e.params["jaxpr"]
+                for iv, (x, k) in zip(inner.jaxpr.invars, ins):
+                    bind(iv, x, k)
+                emit(inner.jaxpr, inner.consts)
+                for ov, iv in zip(e.outvars, inner.jaxpr.outvars):
+                    bind(ov, *ref(iv))
+                continue
+            [o] = e.outvars
+            if p in _PASS:
+                bind(o, *ins[0])
+                continue
+            (a, ka), r = ins[0], fresh()
+            if p in _BINARY and (ka == "f" or _BINARY[p][1]):
+                op = _BINARY[p][0] if ka == "f" else _BINARY[p][1]
+                line = f"{r} = {op} {T if ka == 'f' else 'i64'} {a}, {ins[1][0]}"
+            elif p in _COMPARE and ka in "fi":
+                line = (f"{r} = fcmp {_COMPARE[p][0]} {T} {a}, {ins[1][0]}" if ka == "f" else
+                        f"{r} = icmp {_COMPARE[p][1]} i64 {a}, {ins[1][0]}")
+            elif p == "neg" and ka == "f":
+                line = f"{r} = fneg {T} {a}"
+            elif p in _INTRINSIC and ka == "f":
+                fn, arity = _INTRINSIC[p]
+                used.add((f"llvm.{fn}.{sfx}", arity))
+                line = f"{r} = call {T} @llvm.{fn}.{sfx}({', '.join(f'{T} {x}' for x, _ in ins)})"
+            elif p == "select_n" and len(ins) == 3 and ka == "b" and ins[1][1] == "f":
+                line = f"{r} = select i1 {a}, {T} {ins[2][0]}, {T} {ins[1][0]}"
+            elif p == "integer_pow" and e.params["y"] > 0 and ka == "f":
+                cur = a
+                for _ in range(e.params["y"] - 1):
+                    nxt = fresh()
+                    body.append(f"  {nxt} = fmul {T} {cur}, {a}")
+                    cur = nxt
+                bind(o, cur, "f")
+                continue
+            else:
+                raise NotImplementedError(f"cpu kernel: no LLVM instruction for primitive {p!r}"
+                                          f" on {kind(e.invars[0].aval)} operands")
+            body.append("  " + line)
+            bind(o, r, kind(o.aval))
+
+    jaxpr = prog.jaxpr.jaxpr
+    inv = jaxpr.invars
+    c, w, q = prog.n_carry, prog.n_lane, prog.n_params
+    lane = []  # per lane: its carry's offsets and initial values, its inputs, the parameters
+
+    def load(ptr, offset, name):
+        lane.append(f"  %{name}.p = getelementptr {T}, ptr %{ptr}, i64 {offset}")
+        lane.append(f"  %{name} = load {T}, ptr %{name}.p")
+
+    for i in range(c):
+        lane.append(f"  %cb{i} = add i64 %cbase, {i}")
+        load("carry_in", f"%cb{i}", f"ci{i}")
+        bind(inv[i], f"%c{i}", "f")
+    for i in range(w):
+        lane.append(f"  %wo{i} = add i64 %wbase, {i}")
+        load("lane_in", f"%wo{i}", f"w{i}")
+        bind(inv[c + i], f"%w{i}", "f")
+    for i in range(q):
+        load("params", str(i), f"k{i}")
+        bind(inv[c + w + i], f"%k{i}", "f")
+    bind(inv[c + w + q], "%index", "i")
+    bind(inv[-1], "%n_motion", "i")
+    step = []
+    for i in range(prog.n_basis):
+        step.append(f"  %xo{i} = add i64 %xbase, {i}")
+        step.append(f"  %x{i}.p = getelementptr {T}, ptr %basis, i64 %xo{i}")
+        step.append(f"  %x{i} = load {T}, ptr %x{i}.p")
+        bind(inv[c + w + q + 1 + i], f"%x{i}", "f")
+    emit(jaxpr, prog.jaxpr.consts)
+    outs = [ref(v)[0] for v in jaxpr.outvars]
+    phis = [f"  %c{i} = phi {T} [%ci{i}, %lane_body], [{outs[i]}, %step_body]" for i in range(c)]
+    store = []
+    for i in range(c):
+        store.append(f"  %o{i}.p = getelementptr {T}, ptr %out, i64 %cb{i}")
+        store.append(f"  store {T} %c{i}, ptr %o{i}.p")
+    decls = [f"declare {T} @{name}({', '.join([T] * arity)})" for name, arity in sorted(used)]
+    args = ("i64 %lo, i64 %hi, ptr noalias %carry_in, ptr noalias %lane_in, ptr noalias %params, "
+            "ptr noalias %basis, i64 %n_motion, i64 %n_total, ptr noalias %out")
+    return "\n".join([
+        *decls, "", f"define void @kernel({args}) {{",
+        "entry:", "  br label %lane_loop",
+        "lane_loop:", "  %b = phi i64 [%lo, %entry], [%b_next, %lane_end]",
+        "  %more_lanes = icmp slt i64 %b, %hi",
+        "  br i1 %more_lanes, label %lane_body, label %exit",
+        "lane_body:", f"  %cbase = mul i64 %b, {c}", f"  %wbase = mul i64 %b, {w}", *lane,
+        "  br label %step_check",
+        "step_check:", "  %index = phi i64 [0, %lane_body], [%index_next, %step_body]", *phis,
+        "  %more_steps = icmp slt i64 %index, %n_total",
+        "  br i1 %more_steps, label %step_body, label %lane_end",
+        "step_body:", f"  %xbase = mul i64 %index, {prog.n_basis}", *step, *body,
+        "  %index_next = add i64 %index, 1", "  br label %step_check",
+        "lane_end:", *store, "  %b_next = add i64 %b, 1", "  br label %lane_loop",
+        "exit:", "  ret void", "}", ""])
+
+
+_COMPILED: dict[str, tuple] = {}
+_LOCK = threading.Lock()
+_SIGNATURE = ctypes.CFUNCTYPE(None, ctypes.c_int64, ctypes.c_int64, *[ctypes.c_void_p] * 4,
+                              ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p)
+
+
+def _kernel(ir: str):
+    """The compiled ``kernel`` of ``ir`` for the host CPU (its name and features), optimised
+    at LLVM's -O2 with IEEE arithmetic, memoised by the IR's hash with its execution engine."""
+    digest = hashlib.sha256(ir.encode()).hexdigest()
+    with _LOCK:
+        if digest not in _COMPILED:
+            import llvmlite.binding as llvm
+
+            llvm.initialize_native_target()
+            llvm.initialize_native_asmprinter()
+            module = llvm.parse_assembly(ir)
+            module.verify()
+            machine = llvm.Target.from_default_triple().create_target_machine(
+                cpu=llvm.get_host_cpu_name(), features=llvm.get_host_cpu_features().flatten(),
+                opt=2)
+            builder = llvm.create_pass_builder(machine,
+                                               llvm.create_pipeline_tuning_options(speed_level=2))
+            builder.getModulePassManager().run(module, builder)
+            engine = llvm.create_mcjit_compiler(module, machine)
+            engine.finalize_object()
+            fn = _SIGNATURE(engine.get_function_address("kernel"))
+            _COMPILED[digest] = (engine, fn)  # the engine owns the code: keep it alive
+        return _COMPILED[digest][1]
+
+
+def threads() -> int:
+    """Threads the lanes are split over: ``FLEXJAX_CPU_THREADS``, else the usable cores."""
+    env = os.environ.get("FLEXJAX_CPU_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:
+        return max(1, os.cpu_count() or 1)
+
+
+_POOL: concurrent.futures.ThreadPoolExecutor | None = None
+
+
+def _run(kernel, n_motion, carry_in, lane_in, params, basis):
+    """Host side of the callback: the lanes in contiguous chunks, one per thread."""
+    global _POOL
+    carry_in, lane_in, params, basis = (np.ascontiguousarray(x)
+                                        for x in (carry_in, lane_in, params, basis))
+    batch = carry_in.shape[0]
+    out = np.empty_like(carry_in)
+    ptrs = [x.ctypes.data for x in (carry_in, lane_in, params, basis)]
+    n_threads = min(threads(), batch)
+    if n_threads <= 1:
+        kernel(0, batch, *ptrs, n_motion, basis.shape[0], out.ctypes.data)
+        return out
+    with _LOCK:
+        if _POOL is None or _POOL._max_workers < n_threads:
+            _POOL = concurrent.futures.ThreadPoolExecutor(n_threads, "flexjax-cpu-kernel")
+        pool = _POOL
+    edges = np.linspace(0, batch, n_threads + 1).astype(int)
+    jobs = [pool.submit(kernel, int(lo), int(hi), *ptrs, n_motion, basis.shape[0],
+                        out.ctypes.data) for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
+    for job in jobs:
+        job.result()
+    return out
+
+
+_PROGRAMS: dict[tuple, tuple] = {}
+
+
+def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype):
+    """(program, kernel) of a setting, memoised on what the IR depends on."""
+    key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
+           integrate.NEWTON_SOLVER, np.dtype(dtype).name)
+    hit = _PROGRAMS.get(key)
+    if hit is None or hit[0] is not problem.dynamics.chain:
+        prog = _Program(st, dtype)
+        hit = (problem.dynamics.chain, prog, _kernel(_ir(prog)))
+        _PROGRAMS[key] = hit
+    return hit[1], hit[2]
+
+
+def available() -> bool:
+    """Whether llvmlite (installed with Numba) can be imported."""
+    return importlib.util.find_spec("llvmlite") is not None
+
+
+def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: bool = True):
+    """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)`` on the CPU through the
+    LLVM-compiled lane program (a ``jax.pure_callback``, so it runs under ``jit``).
+
+    Args:
+      problem: a ``Problem`` with the ``chain`` backend and a concrete robot model (its
+        constants are folded into the IR); K, D, deflections and basis may be traced.
+      increments: (B, N, n) waypoint increments [rad].
+      tip: compute the tip amplitude over the settle window (static).
+
+    Returns:
+      ``Metrics`` with (B,) fields.
+    """
+    if not available():
+        raise ValueError("the cpu kernel needs llvmlite: pip install llvmlite")
+    if not lanes.model_is_concrete(problem):
+        raise ValueError("the cpu kernel needs the chain backend and a concrete robot model "
+                         "(not a jit argument nor batched over problems)")
+    st = lanes._Setup(problem, tip, loop=False, layout="lanes")
+    n, P = st.n, st.P
+    dtype = problem.stiffness.dtype
+    increments = jnp.asarray(increments, dtype)
+    if increments.ndim != 3:
+        raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
+    prog, kernel = _compiled_program(st, problem, dtype)
+    w = rollout.waypoints(problem, increments)  # (B, P, n)
+    batch = w.shape[:1]
+
+    def full(x):
+        return jnp.broadcast_to(jnp.asarray(x, dtype), batch)
+
+    wl = [[w[:, r, j] for j in range(n)] for r in range(P)]
+    static = [problem.target_deflection[j] for j in range(n)]
+    start = [problem.start_deflection[j] for j in range(n)]
+    carry0 = lanes._initial_carry(st, wl, start, full)
+    carry_in = jnp.stack([full(x) for x in jax.tree_util.tree_leaves(carry0)], axis=1)
+    lane_cols = [x for row in wl for x in row]
+    if tip:
+        lane_cols += [full(x) for x in lanes._tip_star(st, wl, static)]
+    lane_in = jnp.stack(lane_cols, axis=1)
+    params = jnp.concatenate([problem.stiffness, problem.damping,
+                              problem.target_deflection]).astype(dtype)
+    basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
+    basis = basis.reshape(st.n_total, prog.n_basis).astype(dtype)
+    out = jax.pure_callback(
+        lambda *a: _run(kernel, st.n_motion, *a), jax.ShapeDtypeStruct(carry_in.shape, dtype),
+        carry_in, lane_in, params, basis, vmap_method="sequential")
+    carry = jax.tree_util.tree_unflatten(prog.tree, [out[:, i] for i in range(prog.n_carry)])
+    _, at_t, torque_max, tip_max, res_max = carry
+    return lanes._metrics(problem, w, jnp.stack(at_t[0], axis=-1), jnp.stack(at_t[1], axis=-1),
+                          torque_max, tip_max, res_max)

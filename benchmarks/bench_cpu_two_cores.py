@@ -1,5 +1,9 @@
 """flexjax on both CPU cores against ``mujoco.rollout`` on both cores (issue 5, target 1).
 
+Two flexjax paths, in the same run: the compiled lane program (``flexjax.cpu_kernel``,
+``simulation.kernel = "llvm"``, CP-PSO's default on a CPU since session 10) with its lanes split
+over two threads and over one, and the vmapped XLA scan as below.
+
 XLA runs one simulation program on one thread (``bench_cpu_peers.py`` measures CPU time / wall
 ≈ 1.1 for flexjax against 1.9 for MuJoCo's two-thread rollout). Here the host is split into two
 XLA CPU devices (``--xla_force_host_platform_device_count=2``, set before JAX starts) and the
@@ -40,6 +44,7 @@ import _common as common  # noqa: E402
 import peers  # noqa: E402
 
 import flexjax as fj  # noqa: E402
+from flexjax import cpu_kernel  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -71,13 +76,18 @@ def main(argv=None) -> int:
     x2 = jax.device_put(x, lanes)
     one = jax.jit(sim).lower(x).compile()
     two = jax.jit(sim, in_shardings=lanes, out_shardings=lanes).lower(x2).compile()
-    m1, m2 = jax.device_get(one(x)), jax.device_get(two(x2))
+    kernel = jax.jit(lambda v: cpu_kernel.simulate_batch_cpu(problem, v, tip=False))
+    m1, m2, mk = jax.device_get(one(x)), jax.device_get(two(x2)), jax.device_get(kernel(x))
     errs = []
-    for m in (m1, m2):
+    for m in (m1, m2, mk):
         e = peers.lane_energies(m, peers.ACCURACY_LANES)
         errs.append(max(peers.relative_error(v, r) for v, r in zip(e, refs)))
     same = float(np.max(np.abs(np.asarray(m2.residual_vibration_energy)
                                / np.asarray(m1.residual_vibration_energy) - 1)))
+    same_k = float(np.max(np.abs(np.asarray(mk.residual_vibration_energy)
+                                 / np.asarray(m1.residual_vibration_energy) - 1)))
+    print(f"accuracy: llvm kernel {errs[2]:.1e}, E_vib vs the scan max rel diff {same_k:.1e}",
+          flush=True)
     print(f"accuracy: one device {errs[0]:.1e}, two devices {errs[1]:.1e} (target "
           f"{peers.ACCURACY:g}); E_vib two vs one device max rel diff {same:.1e}", flush=True)
 
@@ -88,24 +98,42 @@ def main(argv=None) -> int:
         final = mb.run(prepared)
         mj = [mp.energies(lanes_w[i][-1], final[i]) for i in range(peers.ACCURACY_LANES)]
         mj_err = max(peers.relative_error(v, r) for v, r in zip(mj, refs))
-        fns = {"flexjax, 2 devices": lambda: jax.block_until_ready(two(x2)),
+        threads = os.environ.get("FLEXJAX_CPU_THREADS")
+
+        def kernel_on(n):
+            os.environ["FLEXJAX_CPU_THREADS"] = str(n)
+            jax.block_until_ready(kernel(x))
+
+        fns = {"flexjax llvm kernel, 2 threads": lambda: kernel_on(2),
+               "flexjax llvm kernel, 1 thread": lambda: kernel_on(1),
+               "flexjax, 2 devices": lambda: jax.block_until_ready(two(x2)),
                "flexjax, 1 device": lambda: jax.block_until_ready(one(x)),
                "mujoco.rollout, 2 threads": lambda: mb.run(prepared)}
         cores: dict = {}
         times = common.interleaved(fns, args.repeats, cores=cores)
+        if threads is None:
+            os.environ.pop("FLEXJAX_CPU_THREADS", None)
+        else:
+            os.environ["FLEXJAX_CPU_THREADS"] = threads
     rate = {k: B / common.median(v) for k, v in times.items()}
     for k, v in times.items():
         print(f"  {k:26s} {common.spread(v)} per batch → {rate[k]:.3g} sims/s; CPU time / "
               f"wall {cores[k]:.2f}", flush=True)
     ratio = rate["flexjax, 2 devices"] / rate["mujoco.rollout, 2 threads"]
+    k_name = "flexjax llvm kernel, 2 threads"
+    ratio_k = rate[k_name] / rate["mujoco.rollout, 2 threads"]
+    vs_scan = rate[k_name] / rate["flexjax, 2 devices"]
     print(f"MuJoCo accuracy {mj_err:.1e}; flexjax (2 devices) / mujoco.rollout = {ratio:.2f}x "
-          f"(target 2x: {'met' if ratio >= 2 else 'missed'})", flush=True)
+          f"(target 2x: {'met' if ratio >= 2 else 'missed'}); llvm kernel / mujoco.rollout = "
+          f"{ratio_k:.2f}x, / the scan on 2 devices {vs_scan:.2f}x", flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"device": common.device(), "date": common.now(), "batch": B,
                        "sims_per_s": rate, "cpu_time_per_wall": cores, "times_s": times,
-                       "accuracy": {"flexjax_1": errs[0], "flexjax_2": errs[1], "mujoco": mj_err},
-                       "ratio": ratio}, f, indent=2)
+                       "accuracy": {"flexjax_1": errs[0], "flexjax_2": errs[1],
+                                    "llvm_kernel": errs[2], "mujoco": mj_err},
+                       "ratio": ratio, "ratio_llvm_kernel": ratio_k,
+                       "llvm_kernel_vs_scan": vs_scan}, f, indent=2)
     if not args.no_record:
         rec = common.record(
             "cpu_speedup_vs_mujoco_two_cores", rate["flexjax, 2 devices"], "sims/s",
@@ -113,12 +141,22 @@ def main(argv=None) -> int:
             ratio=ratio, accuracy={"flexjax": errs[1], "mujoco": mj_err}, batch=B,
             setting=f"{setting}, settle 0, batch sharded over 2 XLA CPU devices",
             one_device_sims_per_s=rate["flexjax, 1 device"], load_average=common.load_average())
-        common.update_results_json([rec])
+        rec_k = common.record(
+            "cpu_speedup_vs_mujoco_llvm_kernel", rate[k_name], "sims/s", mj_name,
+            rate["mujoco.rollout, 2 threads"], ratio=ratio_k,
+            accuracy={"flexjax": errs[2], "mujoco": mj_err}, batch=B,
+            setting=f"{setting}, settle 0, simulation.kernel = llvm, lanes over 2 threads",
+            scan_two_devices_sims_per_s=rate["flexjax, 2 devices"], vs_scan=vs_scan,
+            one_thread_sims_per_s=rate["flexjax llvm kernel, 1 thread"],
+            load_average=common.load_average())
+        common.update_results_json([rec, rec_k])
         text = (f"## CPU: flexjax on both cores vs `mujoco.rollout` (`bench_cpu_two_cores.py`)\n\n"
                 f"{common.device()}, {common.now()[:10]}, batch {B}, experiment A (20 s); "
                 f"interleaved, median of {args.repeats}. Accuracy: worst relative error of V_d "
                 f"and E_vib over lanes 0-{peers.ACCURACY_LANES - 1} (target 0.5 %).\n\n"
                 "| | sims/s | CPU time / wall | accuracy |\n|---|---|---|---|\n"
+                + "".join(f"| {k} ({setting}) | {rate[k]:.1f} | {cores[k]:.2f} | {errs[2]:.1e} |\n"
+                          for k in (k_name, "flexjax llvm kernel, 1 thread")) +
                 f"| flexjax, batch sharded over 2 XLA CPU devices ({setting}) | "
                 f"{rate['flexjax, 2 devices']:.1f} | {cores['flexjax, 2 devices']:.2f} | "
                 f"{errs[1]:.1e} |\n"
@@ -127,7 +165,10 @@ def main(argv=None) -> int:
                 f"| {mj_name} | "
                 f"{rate['mujoco.rollout, 2 threads']:.1f} | "
                 f"{cores['mujoco.rollout, 2 threads']:.2f} | {mj_err:.1e} |\n\n"
-                f"Ratio **{ratio:.2f}×** (target 2×: {'met' if ratio >= 2 else 'missed'}). "
+                f"Ratio, the llvm kernel (CP-PSO's CPU default): **{ratio_k:.2f}×** "
+                f"({vs_scan:.2f}× the scan on two devices; E_vib equal to the scan's to "
+                f"{same_k:.0e} relative). The scan on two devices: "
+                f"**{ratio:.2f}×** (target 2×: {'met' if ratio >= 2 else 'missed'}). "
                 f"Two devices vs one: E_vib equal to {same:.0e} relative.")
         common.update_results_md("bench_cpu_two_cores", text)
     return 0

@@ -45,7 +45,12 @@ import _common as common  # noqa: E402
 import peers  # noqa: E402
 
 from flexjax import load_config  # noqa: E402
-from flexjax.experiments import make_optimisation, make_setup, run_pso  # noqa: E402
+from flexjax.experiments import (  # noqa: E402
+    make_optimisation,
+    make_setup,
+    resolve_kernel,
+    run_pso,
+)
 from flexjax.optim import pso  # noqa: E402
 
 PAPER_ITERATIONS = 200
@@ -94,7 +99,8 @@ def flexjax_experiment_a(iterations: int, chunk: int, full: bool,
         "best_fitness": float(np.min(np.asarray(run["state"].global_best_fitness))),
         "setting": (f"{cfg.simulation.integrator} dt {cfg.simulation.dt * 1e3:g} ms, "
                     f"{cfg.simulation.newton_iterations} "
-                    f"Newton, {cfg.simulation.dtype}, settle {cfg.simulation.settle_s:g} s"),
+                    f"Newton, {cfg.simulation.dtype}, settle {cfg.simulation.settle_s:g} s, "
+                    f"kernel {resolve_kernel(cfg.simulation.kernel, opt.problem)}"),
         "opt": opt,
     }
 
@@ -263,6 +269,8 @@ def main(argv=None) -> int:
     p.add_argument("--newton", type=int, help="override simulation.newton_iterations")
     p.add_argument("--dtype", choices=common.DTYPES, help="override simulation.dtype")
     p.add_argument("--integrator", choices=("gl2", "gl3"), help="override simulation.integrator")
+    p.add_argument("--kernel", choices=("auto", "scan", "llvm"),
+                   help="override simulation.kernel (default: the config's, auto)")
     p.add_argument("--no-record", action="store_true", help="do not touch results.json / .md")
     args = p.parse_args(argv)
     iterations = args.iterations or (2 if args.quick else 4)
@@ -273,7 +281,8 @@ def main(argv=None) -> int:
           flush=True)
 
     overrides = {k: v for k, v in (("dt", args.dt), ("newton_iterations", args.newton),
-                                   ("dtype", args.dtype), ("integrator", args.integrator))
+                                   ("dtype", args.dtype), ("integrator", args.integrator),
+                                   ("kernel", args.kernel))
                  if v is not None}
     ps_before = pyswarms_experiment_a(1) if radau_evals > 1 else None
     flex = flexjax_experiment_a(iterations, args.chunk, args.full, overrides or None)

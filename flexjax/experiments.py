@@ -228,6 +228,19 @@ def _endpoint_fn(setup: Setup):
     return errors
 
 
+def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
+    """``simulation.kernel`` as run: ``"auto"`` is ``"llvm"`` (the compiled lane program, several
+    times the vmapped scan's speed on a CPU: benchmarks/RESULTS.md) where JAX runs on the CPU
+    and the dynamics are the chain's with a concrete model, else ``"scan"`` (on a GPU the
+    Pallas kernels stay opt-in until measured there)."""
+    if kernel != "auto":
+        return kernel
+    if (jax.default_backend() == "cpu" and problem.dynamics.backend == "chain"
+            and lanes.model_is_concrete(problem) and cpu_kernel.available()):
+        return "llvm"
+    return "scan"
+
+
 def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> Optimisation:
     """Fitness F = f + K_penalty Σ min(0, g_j)² (paper eq. 15) of a whole swarm, vmapped."""
     cfg = setup.cfg
@@ -272,7 +285,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
 
     at_arrival = energy_field in rollout.AT_ARRIVAL
 
-    kernel = cfg.simulation.kernel
+    kernel = resolve_kernel(cfg.simulation.kernel, problem)
     if kernel != "scan" and problem.dynamics.backend != "chain":
         raise ConfigError("simulation.kernel", f"{kernel!r} needs the 'chain' dynamics backend")
     layout = "stages" if kernel == "pallas-stages" else "lanes"
@@ -524,12 +537,14 @@ def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) 
     shapes = {(p.n_steps, p.n_settle, p.step, p.basis_pos.shape) for p in problems}
     if len(shapes) != 1:
         raise ConfigError("batch.tasks", "all tasks of one batch need the same duration_s")
-    if cfg.simulation.kernel != "scan" and not all(
-            np.array_equal(x, y) for p in problems[1:] for x, y in zip(
-                jax.tree_util.tree_leaves(p.dynamics),
-                jax.tree_util.tree_leaves(problems[0].dynamics))):
+    one_model = all(np.array_equal(x, y) for p in problems[1:] for x, y in zip(
+        jax.tree_util.tree_leaves(p.dynamics), jax.tree_util.tree_leaves(problems[0].dynamics)))
+    if cfg.simulation.kernel == "auto" and not one_model:  # the kernels fold one model in
+        setups[0] = dataclasses.replace(setups[0], cfg=cfgmod.with_overrides(
+            cfg, {"simulation.kernel": "scan"}))
+    elif cfg.simulation.kernel not in ("scan", "auto") and not one_model:
         raise ConfigError("simulation.kernel", f"{cfg.simulation.kernel!r} needs one robot model "
-                          "for all tasks of a batch; use 'scan'")
+                          "for all tasks of a batch; use 'scan' or 'auto'")
     opt = make_optimisation(setups[0], problems[0])
     stacked = stack_problems(problems)
     seeds = [cfg.optimizer.seed] * len(tasks)

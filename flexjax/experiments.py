@@ -585,6 +585,7 @@ def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) 
             "wall_time_s": run["wall_time_s"],
             "compile_time_s": run["compile_time_s"],
             "dt_s": opt.problem.step,
+            "kernel": resolve_kernel(opt.setup.cfg.simulation.kernel, opt.problem),
             "joint_names": list(setups[0].robot.joint_names),
             "versions": res.versions(),
             "config": cfgmod.config_to_dict(cfg),
@@ -642,6 +643,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
         "resumed_from_iteration": run["resumed_from_iteration"],
         "method": setup.cfg.optimizer.method,
         "dt_s": opt.problem.step,
+        "kernel": resolve_kernel(setup.cfg.simulation.kernel, opt.problem),  # as run
         "joint_names": list(setup.robot.joint_names),
         "seed": run["seeds"][best_index],
         "versions": res.versions(),

@@ -150,6 +150,7 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
     p = _run_optimize(full)
     assert p.returncode == 0, p.stderr
     reference = json.loads((full / "result.json").read_text())
+    assert reference["kernel"] == "llvm"  # "auto" on a CPU: the compiled lane program
 
     killed = tmp_path / "killed"
     proc = _run_optimize(killed, wait=False)

@@ -96,12 +96,18 @@ class _Program:
         self.dtype = np.dtype(dtype)
 
 
-def _ir(prog: _Program) -> str:
-    """LLVM IR of ``void kernel(i64 lo, i64 hi, T* carry_in, T* lane_in, T* params, T* basis,
-    i64 n_motion, i64 n_total, T* out)``: lanes lo..hi-1 of carry_in (B, C, row-major) run
-    n_total steps (arriving after n_motion), basis (n_total, 3·s·P); final carries to out."""
+def _ir(prog: _Program, width: int = 1) -> str:
+    """LLVM IR of ``void kernel(i64 lo, i64 hi, i64 nb, T* carry_in, T* lane_in, T* params,
+    T* basis, i64 n_motion, i64 n_total, T* out)``: lanes lo..hi-1 (a multiple of ``width``
+    apart) of carry_in (C, nb) run n_total steps (arriving after n_motion), basis (n_total,
+    3·s·P); the final carries go to out (C, nb). With ``width`` > 1 each operation acts on
+    ``width`` adjacent lanes at once (LLVM vectors: one SIMD instruction where the CPU has it);
+    the step counter and its comparisons stay scalar, shared by the lanes."""
     f32 = prog.dtype == np.float32
-    T, sfx = ("float", "f32") if f32 else ("double", "f64")
+    S, sfx = ("float", "f32") if f32 else ("double", "f64")
+    V = S if width == 1 else f"<{width} x {S}>"  # a lane value
+    VB = "i1" if width == 1 else f"<{width} x i1>"
+    vsfx = sfx if width == 1 else f"v{width}{sfx}"
     names, kinds, body, used = {}, {}, [], set()
     count = [0]
 
@@ -109,8 +115,12 @@ def _ir(prog: _Program) -> str:
         count[0] += 1
         return f"%t{count[0]}"
 
-    def kind(aval):
+    def kind(aval):  # f: lane float; i, b: scalar int, bool; v: lane bool (from fcmp)
         return {"f": "f", "i": "i", "u": "i", "b": "b"}[np.dtype(aval.dtype).kind]
+
+    def scalar_literal(v):
+        x = float(np.float32(v)) if f32 else float(v)  # LLVM writes float constants as doubles
+        return f"0x{struct.unpack('<Q', struct.pack('<d', x))[0]:016X}"
 
     def literal(v, k):
         v = np.asarray(v)
@@ -118,8 +128,8 @@ def _ir(prog: _Program) -> str:
             return "true" if bool(v) else "false"
         if k == "i":
             return str(int(v))
-        x = float(np.float32(v)) if f32 else float(v)  # LLVM writes float constants as doubles
-        return f"0x{struct.unpack('<Q', struct.pack('<d', x))[0]:016X}"
+        x = scalar_literal(v)
+        return x if width == 1 else "<" + ", ".join([f"{S} {x}"] * width) + ">"
 
     def ref(v):
         if isinstance(v, jax_core.Literal):
@@ -148,26 +158,29 @@ def _ir(prog: _Program) -> str:
             if p in _PASS:
                 bind(o, *ins[0])
                 continue
-            (a, ka), r = ins[0], fresh()
+            (a, ka), r, ko = ins[0], fresh(), kind(o.aval)
             if p in _BINARY and (ka == "f" or _BINARY[p][1]):
                 op = _BINARY[p][0] if ka == "f" else _BINARY[p][1]
-                line = f"{r} = {op} {T if ka == 'f' else 'i64'} {a}, {ins[1][0]}"
+                line = f"{r} = {op} {V if ka == 'f' else 'i64'} {a}, {ins[1][0]}"
             elif p in _COMPARE and ka in "fi":
-                line = (f"{r} = fcmp {_COMPARE[p][0]} {T} {a}, {ins[1][0]}" if ka == "f" else
-                        f"{r} = icmp {_COMPARE[p][1]} i64 {a}, {ins[1][0]}")
+                if ka == "f":
+                    line, ko = f"{r} = fcmp {_COMPARE[p][0]} {V} {a}, {ins[1][0]}", "v"
+                else:
+                    line = f"{r} = icmp {_COMPARE[p][1]} i64 {a}, {ins[1][0]}"
             elif p == "neg" and ka == "f":
-                line = f"{r} = fneg {T} {a}"
+                line = f"{r} = fneg {V} {a}"
             elif p in _INTRINSIC and ka == "f":
                 fn, arity = _INTRINSIC[p]
-                used.add((f"llvm.{fn}.{sfx}", arity))
-                line = f"{r} = call {T} @llvm.{fn}.{sfx}({', '.join(f'{T} {x}' for x, _ in ins)})"
-            elif p == "select_n" and len(ins) == 3 and ka == "b" and ins[1][1] == "f":
-                line = f"{r} = select i1 {a}, {T} {ins[2][0]}, {T} {ins[1][0]}"
+                used.add((f"llvm.{fn}.{vsfx}", arity))
+                line = f"{r} = call {V} @llvm.{fn}.{vsfx}({', '.join(f'{V} {x}' for x, _ in ins)})"
+            elif p == "select_n" and len(ins) == 3 and ka in "bv" and ins[1][1] == "f":
+                cond = "i1" if ka == "b" else VB
+                line = f"{r} = select {cond} {a}, {V} {ins[2][0]}, {V} {ins[1][0]}"
             elif p == "integer_pow" and e.params["y"] > 0 and ka == "f":
                 cur = a
                 for _ in range(e.params["y"] - 1):
                     nxt = fresh()
-                    body.append(f"  {nxt} = fmul {T} {cur}, {a}")
+                    body.append(f"  {nxt} = fmul {V} {cur}, {a}")
                     cur = nxt
                 bind(o, cur, "f")
                 continue
@@ -175,67 +188,78 @@ def _ir(prog: _Program) -> str:
                 raise NotImplementedError(f"cpu kernel: no LLVM instruction for primitive {p!r}"
                                           f" on {kind(e.invars[0].aval)} operands")
             body.append("  " + line)
-            bind(o, r, kind(o.aval))
+            bind(o, r, ko)
 
     jaxpr = prog.jaxpr.jaxpr
     inv = jaxpr.invars
     c, w, q = prog.n_carry, prog.n_lane, prog.n_params
-    lane = []  # per lane: its carry's offsets and initial values, its inputs, the parameters
+    lane = []  # per lane group: its carry's initial values, its inputs, the parameters
 
-    def load(ptr, offset, name):
-        lane.append(f"  %{name}.p = getelementptr {T}, ptr %{ptr}, i64 {offset}")
-        lane.append(f"  %{name} = load {T}, ptr %{name}.p")
+    def load_lanes(ptr, row, name, out):  # row `row` of a (rows, nb) array at lanes b..
+        out.append(f"  %{name}.r = mul i64 {row}, %nb")
+        out.append(f"  %{name}.o = add i64 %{name}.r, %b")
+        out.append(f"  %{name}.p = getelementptr {S}, ptr %{ptr}, i64 %{name}.o")
+        out.append(f"  %{name} = load {V}, ptr %{name}.p, align {4 if f32 else 8}")
+
+    def load_splat(ptr, offset, name, out):  # one value for all lanes
+        out.append(f"  %{name}.p = getelementptr {S}, ptr %{ptr}, i64 {offset}")
+        if width == 1:
+            out.append(f"  %{name} = load {S}, ptr %{name}.p")
+            return
+        out.append(f"  %{name}.s = load {S}, ptr %{name}.p")
+        out.append(f"  %{name}.i = insertelement {V} poison, {S} %{name}.s, i64 0")
+        out.append(f"  %{name} = shufflevector {V} %{name}.i, {V} poison, "
+                   f"<{width} x i32> zeroinitializer")
 
     for i in range(c):
-        lane.append(f"  %cb{i} = add i64 %cbase, {i}")
-        load("carry_in", f"%cb{i}", f"ci{i}")
+        load_lanes("carry_in", i, f"ci{i}", lane)
         bind(inv[i], f"%c{i}", "f")
     for i in range(w):
-        lane.append(f"  %wo{i} = add i64 %wbase, {i}")
-        load("lane_in", f"%wo{i}", f"w{i}")
+        load_lanes("lane_in", i, f"w{i}", lane)
         bind(inv[c + i], f"%w{i}", "f")
     for i in range(q):
-        load("params", str(i), f"k{i}")
+        load_splat("params", str(i), f"k{i}", lane)
         bind(inv[c + w + i], f"%k{i}", "f")
     bind(inv[c + w + q], "%index", "i")
     bind(inv[-1], "%n_motion", "i")
     step = []
     for i in range(prog.n_basis):
         step.append(f"  %xo{i} = add i64 %xbase, {i}")
-        step.append(f"  %x{i}.p = getelementptr {T}, ptr %basis, i64 %xo{i}")
-        step.append(f"  %x{i} = load {T}, ptr %x{i}.p")
+        load_splat("basis", f"%xo{i}", f"x{i}", step)
         bind(inv[c + w + q + 1 + i], f"%x{i}", "f")
     emit(jaxpr, prog.jaxpr.consts)
     outs = [ref(v)[0] for v in jaxpr.outvars]
-    phis = [f"  %c{i} = phi {T} [%ci{i}, %lane_body], [{outs[i]}, %step_body]" for i in range(c)]
+    phis = [f"  %c{i} = phi {V} [%ci{i}, %lane_body], [{outs[i]}, %step_body]" for i in range(c)]
     store = []
     for i in range(c):
-        store.append(f"  %o{i}.p = getelementptr {T}, ptr %out, i64 %cb{i}")
-        store.append(f"  store {T} %c{i}, ptr %o{i}.p")
-    decls = [f"declare {T} @{name}({', '.join([T] * arity)})" for name, arity in sorted(used)]
-    args = ("i64 %lo, i64 %hi, ptr noalias %carry_in, ptr noalias %lane_in, ptr noalias %params, "
-            "ptr noalias %basis, i64 %n_motion, i64 %n_total, ptr noalias %out")
+        store.append(f"  %o{i}.p = getelementptr {S}, ptr %out, i64 %ci{i}.o")
+        store.append(f"  store {V} %c{i}, ptr %o{i}.p, align {4 if f32 else 8}")
+    decls = [f"declare {V} @{name}({', '.join([V] * arity)})" for name, arity in sorted(used)]
+    args = ("i64 %lo, i64 %hi, i64 %nb, ptr noalias %carry_in, ptr noalias %lane_in, "
+            "ptr noalias %params, ptr noalias %basis, i64 %n_motion, i64 %n_total, "
+            "ptr noalias %out")
     return "\n".join([
         *decls, "", f"define void @kernel({args}) {{",
         "entry:", "  br label %lane_loop",
         "lane_loop:", "  %b = phi i64 [%lo, %entry], [%b_next, %lane_end]",
         "  %more_lanes = icmp slt i64 %b, %hi",
         "  br i1 %more_lanes, label %lane_body, label %exit",
-        "lane_body:", f"  %cbase = mul i64 %b, {c}", f"  %wbase = mul i64 %b, {w}", *lane,
+        "lane_body:", *lane,
         "  br label %step_check",
         "step_check:", "  %index = phi i64 [0, %lane_body], [%index_next, %step_body]", *phis,
         "  %more_steps = icmp slt i64 %index, %n_total",
         "  br i1 %more_steps, label %step_body, label %lane_end",
         "step_body:", f"  %xbase = mul i64 %index, {prog.n_basis}", *step, *body,
         "  %index_next = add i64 %index, 1", "  br label %step_check",
-        "lane_end:", *store, "  %b_next = add i64 %b, 1", "  br label %lane_loop",
+        "lane_end:", *store, f"  %b_next = add i64 %b, {width}", "  br label %lane_loop",
         "exit:", "  ret void", "}", ""])
 
 
 _COMPILED: dict[str, tuple] = {}
 _LOCK = threading.Lock()
-_SIGNATURE = ctypes.CFUNCTYPE(None, ctypes.c_int64, ctypes.c_int64, *[ctypes.c_void_p] * 4,
-                              ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p)
+_SIGNATURE = ctypes.CFUNCTYPE(None, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
+                              *[ctypes.c_void_p] * 4, ctypes.c_int64, ctypes.c_int64,
+                              ctypes.c_void_p)
 
 
 def _kernel(ir: str):
@@ -277,24 +301,26 @@ def threads() -> int:
 _POOL: concurrent.futures.ThreadPoolExecutor | None = None
 
 
-def _run(kernel, n_motion, carry_in, lane_in, params, basis):
-    """Host side of the callback: the lanes in contiguous chunks, one per thread."""
+def _run(kernel, width, n_motion, carry_in, lane_in, params, basis):
+    """Host side of the callback: carry_in (C, B) and lane_in (·, B), B a multiple of
+    ``width``, the lanes in contiguous chunks of whole vectors, one chunk per thread."""
     global _POOL
     carry_in, lane_in, params, basis = (np.ascontiguousarray(x)
                                         for x in (carry_in, lane_in, params, basis))
-    batch = carry_in.shape[0]
+    batch = carry_in.shape[1]
     out = np.empty_like(carry_in)
     ptrs = [x.ctypes.data for x in (carry_in, lane_in, params, basis)]
-    n_threads = min(threads(), batch)
+    groups = batch // width
+    n_threads = min(threads(), groups)
     if n_threads <= 1:
-        kernel(0, batch, *ptrs, n_motion, basis.shape[0], out.ctypes.data)
+        kernel(0, batch, batch, *ptrs, n_motion, basis.shape[0], out.ctypes.data)
         return out
     with _LOCK:
         if _POOL is None or _POOL._max_workers < n_threads:
             _POOL = concurrent.futures.ThreadPoolExecutor(n_threads, "flexjax-cpu-kernel")
         pool = _POOL
-    edges = np.linspace(0, batch, n_threads + 1).astype(int)
-    jobs = [pool.submit(kernel, int(lo), int(hi), *ptrs, n_motion, basis.shape[0],
+    edges = width * np.linspace(0, groups, n_threads + 1).astype(int)
+    jobs = [pool.submit(kernel, int(lo), int(hi), batch, *ptrs, n_motion, basis.shape[0],
                         out.ctypes.data) for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
     for job in jobs:
         job.result()
@@ -302,16 +328,19 @@ def _run(kernel, n_motion, carry_in, lane_in, params, basis):
 
 
 _PROGRAMS: dict[tuple, tuple] = {}
+#: Bytes of lanes per vector instruction by default (1, 2, 4, 8 float64 lanes: 545, 1,066,
+#: 1,338, 1,267 sims/s on this 2-core AMD EPYC, the experiment A move, benchmarks/RESULTS.md).
+VECTOR_BYTES = 32
 
 
-def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype):
+def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, width: int):
     """(program, kernel) of a setting, memoised on what the IR depends on."""
     key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
-           integrate.NEWTON_SOLVER, np.dtype(dtype).name)
+           integrate.NEWTON_SOLVER, np.dtype(dtype).name, width)
     hit = _PROGRAMS.get(key)
     if hit is None or hit[0] is not problem.dynamics.chain:
         prog = _Program(st, dtype)
-        hit = (problem.dynamics.chain, prog, _kernel(_ir(prog)))
+        hit = (problem.dynamics.chain, prog, _kernel(_ir(prog, width)))
         _PROGRAMS[key] = hit
     return hit[1], hit[2]
 
@@ -321,7 +350,15 @@ def available() -> bool:
     return importlib.util.find_spec("llvmlite") is not None
 
 
-def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: bool = True):
+def default_width(dtype) -> int:
+    """Lanes per vector instruction: ``FLEXJAX_CPU_WIDTH``, else 32 bytes' worth (AVX2's
+    register: 4 float64 or 8 float32 lanes; LLVM splits or scalarises wider or narrower)."""
+    env = os.environ.get("FLEXJAX_CPU_WIDTH")
+    return max(1, int(env)) if env else VECTOR_BYTES // np.dtype(dtype).itemsize
+
+
+def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
+                       width: int | None = None):
     """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)`` on the CPU through the
     LLVM-compiled lane program (a ``jax.pure_callback``, so it runs under ``jit``).
 
@@ -330,10 +367,15 @@ def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: boo
         constants are folded into the IR); K, D, deflections and basis may be traced.
       increments: (B, N, n) waypoint increments [rad].
       tip: compute the tip amplitude over the settle window (static).
+      width: lanes per vector instruction (a power of two; default :func:`default_width`); B
+        is padded to a multiple of it with copies of the last lane, whose results are dropped.
 
     Returns:
       ``Metrics`` with (B,) fields.
     """
+    width = default_width(problem.stiffness.dtype) if width is None else width
+    if width < 1 or width & (width - 1):
+        raise ValueError(f"width must be a power of two, got {width}")
     if not available():
         raise ValueError("the cpu kernel needs llvmlite: pip install llvmlite")
     if not lanes.model_is_concrete(problem):
@@ -345,30 +387,34 @@ def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: boo
     increments = jnp.asarray(increments, dtype)
     if increments.ndim != 3:
         raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
-    prog, kernel = _compiled_program(st, problem, dtype)
+    prog, kernel = _compiled_program(st, problem, dtype, width)
     w = rollout.waypoints(problem, increments)  # (B, P, n)
-    batch = w.shape[:1]
+    size = w.shape[0]
+    padded = -(-size // width) * width
+    w_in = jnp.pad(w, ((0, padded - size), (0, 0), (0, 0)), mode="edge")  # copies of a lane
+    batch = (padded,)
 
     def full(x):
         return jnp.broadcast_to(jnp.asarray(x, dtype), batch)
 
-    wl = [[w[:, r, j] for j in range(n)] for r in range(P)]
+    wl = [[w_in[:, r, j] for j in range(n)] for r in range(P)]
     static = [problem.target_deflection[j] for j in range(n)]
     start = [problem.start_deflection[j] for j in range(n)]
     carry0 = lanes._initial_carry(st, wl, start, full)
-    carry_in = jnp.stack([full(x) for x in jax.tree_util.tree_leaves(carry0)], axis=1)
-    lane_cols = [x for row in wl for x in row]
+    carry_in = jnp.stack([full(x) for x in jax.tree_util.tree_leaves(carry0)])  # (C, B)
+    lane_rows = [x for row in wl for x in row]
     if tip:
-        lane_cols += [full(x) for x in lanes._tip_star(st, wl, static)]
-    lane_in = jnp.stack(lane_cols, axis=1)
+        lane_rows += [full(x) for x in lanes._tip_star(st, wl, static)]
+    lane_in = jnp.stack(lane_rows)  # (P·n [+ 3], B)
     params = jnp.concatenate([problem.stiffness, problem.damping,
                               problem.target_deflection]).astype(dtype)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
     basis = basis.reshape(st.n_total, prog.n_basis).astype(dtype)
     out = jax.pure_callback(
-        lambda *a: _run(kernel, st.n_motion, *a), jax.ShapeDtypeStruct(carry_in.shape, dtype),
-        carry_in, lane_in, params, basis, vmap_method="sequential")
-    carry = jax.tree_util.tree_unflatten(prog.tree, [out[:, i] for i in range(prog.n_carry)])
+        lambda *a: _run(kernel, width, st.n_motion, *a),
+        jax.ShapeDtypeStruct(carry_in.shape, dtype),
+        carry_in, lane_in, params, basis, vmap_method="sequential")[:, :size]
+    carry = jax.tree_util.tree_unflatten(prog.tree, list(out))
     _, at_t, torque_max, tip_max, res_max = carry
     return lanes._metrics(problem, w, jnp.stack(at_t[0], axis=-1), jnp.stack(at_t[1], axis=-1),
                           torque_max, tip_max, res_max)

@@ -51,9 +51,12 @@ def test_cpu_kernel_equals_vmapped_simulate(integrator):
     p = _problem(integrator)
     x = _increments(p, 5)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
-    out = jax.jit(lambda v: ck.simulate_batch_cpu(p, v))(x)
-    _assert_same(ref, out)
+    for width in (1, 2, 4):  # 5 lanes: padded to whole vectors, the copies dropped
+        out = jax.jit(lambda v, wd=width: ck.simulate_batch_cpu(p, v, width=wd))(x)
+        _assert_same(ref, out)
     assert np.all(ref.ok) and np.all(np.asarray(ref.tip_amplitude) > 0)
+    with pytest.raises(ValueError, match="power of two"):
+        ck.simulate_batch_cpu(p, x, width=3)
 
 
 def test_cpu_kernel_without_tip_other_horizon_and_refusing_a_traced_model():
@@ -85,8 +88,9 @@ def test_cpu_kernel_in_float32():
     np.testing.assert_allclose(out.residual_elastic_energy, ref.residual_elastic_energy,
                                rtol=1e-3)
     assert np.all(out.ok)
-    ir = ck._ir(ck._Program(ck.lanes._Setup(p32, True), jnp.float32))
-    assert "double" not in ir  # no float64 promotion anywhere
+    for width in (1, 8):
+        ir = ck._ir(ck._Program(ck.lanes._Setup(p32, True), jnp.float32), width)
+        assert "double" not in ir  # no float64 promotion anywhere
 
 
 def test_cpu_kernel_reports_divergence_as_not_ok():
@@ -108,15 +112,16 @@ def test_cpu_kernel_reports_divergence_as_not_ok():
 
 
 def test_cpu_kernel_threads_and_vmap_give_the_same_lanes(monkeypatch):
-    """The lanes split over 1 or 3 threads, and the kernel under ``vmap`` (``run_pso`` vmaps
-    the fitness over seeds), give the reference's numbers."""
+    """The lanes split over 1 or 3 threads (in whole vectors), and the kernel under ``vmap``
+    (``run_pso`` vmaps the fitness over seeds), give the reference's numbers."""
     p = _problem()
     x = jnp.stack([_increments(p, 5), _increments(p, 5, 0.01, seed=1)])
     ref = jax.jit(jax.vmap(jax.vmap(lambda v: fj.simulate(p, v))))(x)
     for n_threads in ("1", "3"):
         monkeypatch.setenv("FLEXJAX_CPU_THREADS", n_threads)
-        out = jax.jit(jax.vmap(lambda v: ck.simulate_batch_cpu(p, v)))(x)
-        _assert_same(ref, out)
+        for width in (1, 2):
+            out = jax.jit(jax.vmap(lambda v, wd=width: ck.simulate_batch_cpu(p, v, width=wd)))(x)
+            _assert_same(ref, out)
 
 
 def test_compiled_once_per_ir_and_unknown_primitives_refused():

@@ -2,7 +2,8 @@
 
 Two flexjax paths, in the same run: the compiled lane program (``flexjax.cpu_kernel``,
 ``simulation.kernel = "llvm"``, CP-PSO's default on a CPU since session 10) with its lanes split
-over two threads and over one, and the vmapped XLA scan as below.
+over two threads and over one (and, on two threads, one lane per instruction instead of a
+vector of them), and the vmapped XLA scan as below.
 
 XLA runs one simulation program on one thread (``bench_cpu_peers.py`` measures CPU time / wall
 ≈ 1.1 for flexjax against 1.9 for MuJoCo's two-thread rollout). Here the host is split into two
@@ -77,6 +78,9 @@ def main(argv=None) -> int:
     one = jax.jit(sim).lower(x).compile()
     two = jax.jit(sim, in_shardings=lanes, out_shardings=lanes).lower(x2).compile()
     kernel = jax.jit(lambda v: cpu_kernel.simulate_batch_cpu(problem, v, tip=False))
+    width = cpu_kernel.default_width(jnp.float64)
+    scalar = jax.jit(lambda v: cpu_kernel.simulate_batch_cpu(problem, v, tip=False, width=1))
+    jax.block_until_ready(scalar(x))
     m1, m2, mk = jax.device_get(one(x)), jax.device_get(two(x2)), jax.device_get(kernel(x))
     errs = []
     for m in (m1, m2, mk):
@@ -100,12 +104,13 @@ def main(argv=None) -> int:
         mj_err = max(peers.relative_error(v, r) for v, r in zip(mj, refs))
         threads = os.environ.get("FLEXJAX_CPU_THREADS")
 
-        def kernel_on(n):
+        def kernel_on(n, fn=kernel):
             os.environ["FLEXJAX_CPU_THREADS"] = str(n)
-            jax.block_until_ready(kernel(x))
+            jax.block_until_ready(fn(x))
 
         fns = {"flexjax llvm kernel, 2 threads": lambda: kernel_on(2),
                "flexjax llvm kernel, 1 thread": lambda: kernel_on(1),
+               "flexjax llvm kernel, scalar, 2 threads": lambda: kernel_on(2, scalar),
                "flexjax, 2 devices": lambda: jax.block_until_ready(two(x2)),
                "flexjax, 1 device": lambda: jax.block_until_ready(one(x)),
                "mujoco.rollout, 2 threads": lambda: mb.run(prepared)}
@@ -145,7 +150,9 @@ def main(argv=None) -> int:
             "cpu_speedup_vs_mujoco_llvm_kernel", rate[k_name], "sims/s", mj_name,
             rate["mujoco.rollout, 2 threads"], ratio=ratio_k,
             accuracy={"flexjax": errs[2], "mujoco": mj_err}, batch=B,
-            setting=f"{setting}, settle 0, simulation.kernel = llvm, lanes over 2 threads",
+            setting=f"{setting}, settle 0, simulation.kernel = llvm, lanes over 2 threads, "
+                    f"{width} lanes per vector",
+            scalar_sims_per_s=rate["flexjax llvm kernel, scalar, 2 threads"],
             scan_two_devices_sims_per_s=rate["flexjax, 2 devices"], vs_scan=vs_scan,
             one_thread_sims_per_s=rate["flexjax llvm kernel, 1 thread"],
             load_average=common.load_average())
@@ -156,7 +163,8 @@ def main(argv=None) -> int:
                 f"and E_vib over lanes 0-{peers.ACCURACY_LANES - 1} (target 0.5 %).\n\n"
                 "| | sims/s | CPU time / wall | accuracy |\n|---|---|---|---|\n"
                 + "".join(f"| {k} ({setting}) | {rate[k]:.1f} | {cores[k]:.2f} | {errs[2]:.1e} |\n"
-                          for k in (k_name, "flexjax llvm kernel, 1 thread")) +
+                          for k in (k_name, "flexjax llvm kernel, 1 thread",
+                                    "flexjax llvm kernel, scalar, 2 threads")) +
                 f"| flexjax, batch sharded over 2 XLA CPU devices ({setting}) | "
                 f"{rate['flexjax, 2 devices']:.1f} | {cores['flexjax, 2 devices']:.2f} | "
                 f"{errs[1]:.1e} |\n"
@@ -165,6 +173,7 @@ def main(argv=None) -> int:
                 f"| {mj_name} | "
                 f"{rate['mujoco.rollout, 2 threads']:.1f} | "
                 f"{cores['mujoco.rollout, 2 threads']:.2f} | {mj_err:.1e} |\n\n"
+                f"The llvm kernel runs {width} lanes per vector instruction (`scalar`: one). "
                 f"Ratio, the llvm kernel (CP-PSO's CPU default): **{ratio_k:.2f}×** "
                 f"({vs_scan:.2f}× the scan on two devices; E_vib equal to the scan's to "
                 f"{same_k:.0e} relative). The scan on two devices: "

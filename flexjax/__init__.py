@@ -7,6 +7,7 @@ needs is importable from ``flexjax``.
 
 __version__ = "0.1.0"
 
+from flexjax.cpu_kernel import simulate_batch_cpu as simulate_batch_cpu
 from flexjax.dynamics import Dynamics as Dynamics
 from flexjax.dynamics import make_dynamics as make_dynamics
 from flexjax.energy import elastic_energy as elastic_energy

@@ -65,7 +65,7 @@ def test_cpu_kernel_without_tip_other_horizon_and_refusing_a_traced_model():
     p = _problem()
     x = _increments(p, 4)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v, tip=False)))(x)
-    out = jax.jit(lambda v: ck.simulate_batch_cpu(p, v, tip=False))(x)
+    out = jax.jit(lambda v: fj.simulate_batch_cpu(p, v, tip=False))(x)  # the public name
     _assert_same(ref, out)
     assert np.all(np.asarray(out.tip_amplitude) == 0)
     compiled = len(ck._COMPILED)

@@ -328,8 +328,10 @@ def _run(kernel, width, n_motion, carry_in, lane_in, params, basis):
 
 
 _PROGRAMS: dict[tuple, tuple] = {}
-#: Bytes of lanes per vector instruction by default (1, 2, 4, 8 float64 lanes: 545, 1,066,
-#: 1,338, 1,267 sims/s on this 2-core AMD EPYC, the experiment A move, benchmarks/RESULTS.md).
+#: Bytes of lanes per vector instruction by default: 1, 2, 4, 8 float64 lanes ran 901, 1,561,
+#: 2,483, 2,121 sims/s on a 2-core AMD EPYC (Zen 3, AVX2), experiment A's move at batch 61, one
+#: run; 32 bytes is also AVX2's register. (Fused multiply-adds, LLVM's "contract" flag, gained
+#: 3-8% there and would round differently from the scan: not used.)
 VECTOR_BYTES = 32
 
 

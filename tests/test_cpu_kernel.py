@@ -14,36 +14,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from test_lanes import ROUNDOFF, _assert_same, _increments  # noqa: E402  (the same checks)
+from test_lanes import _problem as _lanes_problem  # noqa: E402
 
 import flexjax as fj
 from flexjax import cpu_kernel as ck
 
-ROUNDOFF = 1e-11
-FIELDS = ("residual_elastic_energy", "residual_vibration_energy", "peak_residual_torque",
-          "tip_amplitude")
 
-
-def _problem(integrator="gl3", dtype=jnp.float64, dt=0.01, move_deg=(10.0, 20.0), duration=0.5,
-             newton=2, settle=0.05):
-    robot = fj.load_robot("lbr4", joints=("joint1", "joint2"))
-    n = robot.n_joints
-    w = fj.initial_waypoints(np.zeros(n), np.radians(np.linspace(*move_deg, n)), 3)
-    return fj.make_problem(robot, w, duration, dt=dt, settle=settle, newton_iterations=newton,
-                           integrator=integrator, dtype=dtype)
-
-
-def _increments(problem, batch, scale=0.03, seed=0):
-    rng = np.random.default_rng(seed)
-    return jnp.asarray(rng.uniform(-scale, scale, (batch, problem.n_waypoints,
-                                                   problem.n_joints)),
-                       problem.stiffness.dtype)
-
-
-def _assert_same(ref, out, rtol=ROUNDOFF):
-    for f in FIELDS:
-        np.testing.assert_allclose(getattr(out, f), getattr(ref, f), rtol=rtol, err_msg=f)
-    np.testing.assert_allclose(out.newton_residual, ref.newton_residual, rtol=1e-6, atol=1e-9)
-    np.testing.assert_array_equal(out.ok, ref.ok)
+def _problem(integrator="gl3", **kw):
+    return _lanes_problem(integrator, **kw)
 
 
 @pytest.mark.parametrize("integrator", ["gl2", "gl3"])

@@ -86,16 +86,16 @@ def test_eigenbasis_lane_solve_solves_the_newton_matrix(tab, stiff):
 
 
 def _problem(integrator, joints=("joint1", "joint2"), dtype=jnp.float64, dt=0.01,
-             move_deg=(10.0, 20.0), duration=0.5, newton=2):
+             move_deg=(10.0, 20.0), duration=0.5, newton=2, settle=0.05):
     robot = fj.load_robot("lbr4", joints=joints)
     n = robot.n_joints
     w = fj.initial_waypoints(np.zeros(n), np.radians(np.linspace(*move_deg, n)), 3)
-    return fj.make_problem(robot, w, duration, dt=dt, settle=0.05, newton_iterations=newton,
+    return fj.make_problem(robot, w, duration, dt=dt, settle=settle, newton_iterations=newton,
                            integrator=integrator, dtype=dtype)
 
 
-def _increments(problem, batch, scale=0.03):
-    rng = np.random.default_rng(0)
+def _increments(problem, batch, scale=0.03, seed=0):
+    rng = np.random.default_rng(seed)
     return jnp.asarray(rng.uniform(-scale, scale, (batch, problem.n_waypoints,
                                                    problem.n_joints)),
                        problem.stiffness.dtype)

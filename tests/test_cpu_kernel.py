@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_lanes import ROUNDOFF, _assert_same, _increments  # noqa: E402  (the same checks)
-from test_lanes import _problem as _lanes_problem  # noqa: E402
+from test_lanes import ROUNDOFF, _assert_same, _increments  # the same checks as the Pallas kernel
+from test_lanes import _problem as _lanes_problem
 
 import flexjax as fj
 from flexjax import cpu_kernel as ck

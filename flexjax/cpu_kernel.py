@@ -3,14 +3,17 @@
 Why a second compilation of the same step on a CPU: XLA runs the vmapped scan (the CPU default
 before this kernel) as a loop over fused array kernels, each sweeping the batch for a handful of
 operations, so a lane-step of about 6,000 scalar operations costs several microseconds of loads,
-stores and loop overhead (about 2% of the cores' peak, ``benchmarks/RESULTS.md``). Here the lane
+stores and loop overhead: 143 simulations/s of experiment A's 20-s move on one core of a Zen 3
+CPU, about 1.4·10⁹ of the step's operations per second, a few percent of the core's float64
+peak (``benchmarks/bench_cpu_two_cores.py``). Here the lane
 program that the Pallas kernel compiles for GPUs (:func:`flexjax.lanes._step`, lanes layout,
 stages and Newton iterations unrolled) is traced once with scalar lanes to a jaxpr of scalar
 operations and written out as LLVM IR, one instruction per operation (a jaxpr is already in SSA
-form): a function whose loop over the steps carries a lane's state in registers (phi nodes).
-llvmlite (Numba's LLVM binding) compiles it for the host CPU in about half a second; lanes are
-independent, so they are split over threads (a ctypes call releases the GIL), which does not
-change a lane's result.
+form): a function whose loop over the steps carries a lane's state in registers (phi nodes),
+each instruction acting on a vector of adjacent lanes (4 float64 by default, one SIMD
+instruction with AVX2). llvmlite (Numba's LLVM binding) compiles it for the host CPU in about
+half a second; lanes are independent, so they are split over threads (a ctypes call releases
+the GIL), which does not change a lane's result.
 
 The arithmetic is the jaxpr's, operation for operation, with no fast-math flags (no
 reassociation, no contraction into FMAs), so a lane agrees with ``rollout.simulate`` to rounding

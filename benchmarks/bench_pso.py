@@ -45,12 +45,7 @@ import _common as common  # noqa: E402
 import peers  # noqa: E402
 
 from flexjax import load_config  # noqa: E402
-from flexjax.experiments import (  # noqa: E402
-    make_optimisation,
-    make_setup,
-    resolve_kernel,
-    run_pso,
-)
+from flexjax.experiments import make_optimisation, make_setup, run_pso  # noqa: E402
 from flexjax.optim import pso  # noqa: E402
 
 PAPER_ITERATIONS = 200
@@ -100,7 +95,7 @@ def flexjax_experiment_a(iterations: int, chunk: int, full: bool,
         "setting": (f"{cfg.simulation.integrator} dt {cfg.simulation.dt * 1e3:g} ms, "
                     f"{cfg.simulation.newton_iterations} "
                     f"Newton, {cfg.simulation.dtype}, settle {cfg.simulation.settle_s:g} s, "
-                    f"kernel {resolve_kernel(cfg.simulation.kernel, opt.problem)}"),
+                    f"kernel {opt.kernel}"),
         "opt": opt,
     }
 

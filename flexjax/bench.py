@@ -11,7 +11,8 @@ Sets (``--only`` picks a subset by name):
 
 * CPU: ``simulate`` (throughput vs SciPy Radau), ``cpu_peers`` (MuJoCo C, diffrax, pyswarms),
   ``two_cores`` (flexjax's CPU kernel and scan on both cores vs ``mujoco.rollout`` on both),
-  ``pso`` (experiment A with CP-PSO's CPU default, the CPU kernel, vs pyswarms + Radau, evosax), ``online`` (DKA / monitor latency vs Ruckig);
+  ``pso`` (experiment A with CP-PSO's CPU default, the CPU kernel, vs pyswarms + Radau,
+  evosax), ``online`` (DKA / monitor latency vs Ruckig);
 * GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs
   swarm), ``gpu_peers`` (flexjax vs MJX and diffrax at the accuracy target).
 """

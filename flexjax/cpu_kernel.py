@@ -31,7 +31,6 @@ import concurrent.futures
 import copy
 import ctypes
 import hashlib
-import importlib.util
 import os
 import struct
 import threading
@@ -302,12 +301,13 @@ def threads() -> int:
 
 
 _POOL: concurrent.futures.ThreadPoolExecutor | None = None
+_POOL_SIZE = 0
 
 
 def _run(kernel, width, n_motion, carry_in, lane_in, params, basis):
     """Host side of the callback: carry_in (C, B) and lane_in (·, B), B a multiple of
     ``width``, the lanes in contiguous chunks of whole vectors, one chunk per thread."""
-    global _POOL
+    global _POOL, _POOL_SIZE
     carry_in, lane_in, params, basis = (np.ascontiguousarray(x)
                                         for x in (carry_in, lane_in, params, basis))
     batch = carry_in.shape[1]
@@ -319,8 +319,9 @@ def _run(kernel, width, n_motion, carry_in, lane_in, params, basis):
         kernel(0, batch, batch, *ptrs, n_motion, basis.shape[0], out.ctypes.data)
         return out
     with _LOCK:
-        if _POOL is None or _POOL._max_workers < n_threads:
+        if _POOL_SIZE < n_threads:
             _POOL = concurrent.futures.ThreadPoolExecutor(n_threads, "flexjax-cpu-kernel")
+            _POOL_SIZE = n_threads
         pool = _POOL
     edges = width * np.linspace(0, groups, n_threads + 1).astype(int)
     jobs = [pool.submit(kernel, int(lo), int(hi), batch, *ptrs, n_motion, basis.shape[0],
@@ -350,11 +351,6 @@ def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, width: 
     return hit[1], hit[2]
 
 
-def available() -> bool:
-    """Whether llvmlite (installed with Numba) can be imported."""
-    return importlib.util.find_spec("llvmlite") is not None
-
-
 def default_width(dtype) -> int:
     """Lanes per vector instruction: ``FLEXJAX_CPU_WIDTH``, else 32 bytes' worth (AVX2's
     register: 4 float64 or 8 float32 lanes; LLVM splits or scalarises wider or narrower)."""
@@ -381,23 +377,15 @@ def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: boo
     width = default_width(problem.stiffness.dtype) if width is None else width
     if width < 1 or width & (width - 1):
         raise ValueError(f"width must be a power of two, got {width}")
-    if not available():
-        raise ValueError("the cpu kernel needs llvmlite: pip install llvmlite")
     if not lanes.model_is_concrete(problem):
         raise ValueError("the cpu kernel needs the chain backend and a concrete robot model "
                          "(not a jit argument nor batched over problems)")
     st = lanes._Setup(problem, tip, loop=False, layout="lanes")
     n, P = st.n, st.P
     dtype = problem.stiffness.dtype
-    increments = jnp.asarray(increments, dtype)
-    if increments.ndim != 3:
-        raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
+    w, w_in = lanes.lane_waypoints(problem, increments, width)  # (B, P, n), (padded, P, n)
     prog, kernel = _compiled_program(st, problem, dtype, width)
-    w = rollout.waypoints(problem, increments)  # (B, P, n)
-    size = w.shape[0]
-    padded = -(-size // width) * width
-    w_in = jnp.pad(w, ((0, padded - size), (0, 0), (0, 0)), mode="edge")  # copies of a lane
-    batch = (padded,)
+    size, batch = w.shape[0], w_in.shape[:1]
 
     def full(x):
         return jnp.broadcast_to(jnp.asarray(x, dtype), batch)

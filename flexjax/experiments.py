@@ -17,9 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import baselines, cpu_kernel, lanes
+from flexjax import baselines, cpu_kernel, lanes, rollout
 from flexjax import objective as obj
-from flexjax import rollout
 from flexjax import trajectory as traj
 from flexjax.errors import ConfigError
 from flexjax.io import config as cfgmod
@@ -214,6 +213,7 @@ class Optimisation:
     fitness_of: Any  # (problem, (S, D)) -> (S,): the same for another task of equal shapes
     margins: Any  # (..., N, n) increments -> (..., m) constraint margins (≥ 0 satisfied)
     n_increment_constraints: int
+    kernel: str = "scan"  # the simulation.kernel the fitness runs ("auto" resolved)
 
 
 def _endpoint_fn(setup: Setup):
@@ -236,7 +236,7 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
     if kernel != "auto":
         return kernel
     if (jax.default_backend() == "cpu" and problem.dynamics.backend == "chain"
-            and lanes.model_is_concrete(problem) and cpu_kernel.available()):
+            and lanes.model_is_concrete(problem)):
         return "llvm"
     return "scan"
 
@@ -320,7 +320,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     )
     return Optimisation(
         setup, problem, params, fitness, fitness_of, margins,
-        N * len(joint_idx) if max_inc is not None else 0,
+        N * len(joint_idx) if max_inc is not None else 0, kernel,
     )
 
 
@@ -585,7 +585,7 @@ def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) 
             "wall_time_s": run["wall_time_s"],
             "compile_time_s": run["compile_time_s"],
             "dt_s": opt.problem.step,
-            "kernel": resolve_kernel(opt.setup.cfg.simulation.kernel, opt.problem),
+            "kernel": opt.kernel,
             "joint_names": list(setups[0].robot.joint_names),
             "versions": res.versions(),
             "config": cfgmod.config_to_dict(cfg),
@@ -643,7 +643,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
         "resumed_from_iteration": run["resumed_from_iteration"],
         "method": setup.cfg.optimizer.method,
         "dt_s": opt.problem.step,
-        "kernel": resolve_kernel(setup.cfg.simulation.kernel, opt.problem),  # as run
+        "kernel": opt.kernel,
         "joint_names": list(setup.robot.joint_names),
         "seed": run["seeds"][best_index],
         "versions": res.versions(),

@@ -764,6 +764,19 @@ def _metrics(problem, w, d_t, v_t, torque_max, tip_max, newton_residual):
         w[:, -1, :], d_t, v_t, torque_max, tip_max, newton_residual)
 
 
+def lane_waypoints(problem: rollout.Problem, increments, multiple: int = 1):
+    """The waypoints of a batch of increments (B, N, n) [rad], checked: (w (B, P, n), w_in
+    (B', P, n)), B' = B rounded up to a multiple of ``multiple`` with copies of the last lane
+    (padding that a kernel's programs or vectors compute and the caller drops)."""
+    increments = jnp.asarray(increments, problem.stiffness.dtype)
+    if increments.ndim != 3:
+        raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
+    w = rollout.waypoints(problem, increments)
+    batch = w.shape[0]
+    padded = -(-batch // multiple) * multiple
+    return w, jnp.pad(w, ((0, padded - batch), (0, 0), (0, 0)), mode="edge")
+
+
 def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
                    loop: bool = False, layout: str = "lanes"):
     """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)``, lane-major, as an XLA
@@ -782,10 +795,7 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
     """
     st = _Setup(problem, tip, loop, layout)
     dtype = problem.stiffness.dtype
-    increments = jnp.asarray(increments, dtype)
-    if increments.ndim != 3:
-        raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
-    w = rollout.waypoints(problem, increments)  # (B, P, n)
+    w, _ = lane_waypoints(problem, increments)  # (B, P, n)
     batch = w.shape[:1]
     n = st.n
     wl = [[w[:, r, j] for j in range(n)] for r in range(st.P)]
@@ -875,13 +885,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     st = _Setup(problem, tip, loop, layout)
     n, P, s = st.n, st.P, st.s
     dtype = problem.stiffness.dtype
-    increments = jnp.asarray(increments, dtype)
-    if increments.ndim != 3:
-        raise ValueError(f"increments must be (B, N, n), got {increments.shape}")
-    w = rollout.waypoints(problem, increments)  # (B, P, n)
-    batch = w.shape[0]
-    padded = -(-batch // block) * block
-    w_in = jnp.pad(w, ((0, padded - batch), (0, 0), (0, 0)), mode="edge")  # copies of a lane
+    w, w_in = lane_waypoints(problem, increments, block)  # (B, P, n), (padded, P, n)
+    batch, padded = w.shape[0], w_in.shape[0]
     # What the lanes need once, computed here as ordinary JAX so that the kernel holds the step
     # alone: the waypoints (P·n rows), M̄ of the first step (n·n) and the tip's static target
     # (3), all in one (rows, padded) array that each program reads with a single load.

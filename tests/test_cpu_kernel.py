@@ -8,13 +8,16 @@ and ``vmap``, and inside CP-PSO.
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_lanes import ROUNDOFF, _assert_same, _increments  # the same checks as the Pallas kernel
+from test_lanes import (  # the same checks as the Pallas kernel's
+    ROUNDOFF,
+    _assert_same,
+    _fitness_and_runs,
+    _increments,
+)
 from test_lanes import _problem as _lanes_problem
 
 import flexjax as fj
@@ -117,23 +120,9 @@ def test_compiled_once_per_ir_and_unknown_primitives_refused():
 def test_cp_pso_fitness_and_run_with_the_cpu_kernel():
     """``simulation.kernel = "llvm"``: the swarm's fitness for a batch of two tasks and a
     short CP-PSO run from the same seed equal those of the vmapped scan."""
-    from flexjax import experiments
-    from flexjax.io.config import load_config, with_overrides
-
-    over = {"optimizer.swarm": 8, "optimizer.iterations": 2, "optimizer.chunk": 2,
-            "task.duration_s": 0.5, "simulation.settle_s": 0.1}
-    opts = {k: experiments.make_optimisation(experiments.make_setup(
-        with_overrides(load_config("quick_a"), {**over, "simulation.kernel": k})))
-        for k in ("scan", "llvm")}
-    d = opts["scan"].params.lower.shape[0]
-    x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (2, 4, d)))
-    p0 = opts["scan"].problem
-    tasks = experiments.stack_problems([p0, dataclasses.replace(p0, stiffness=1.3 * p0.stiffness)])
-    fns = {k: jax.jit(jax.vmap(o.fitness_of)) for k, o in opts.items()}
-    f = {k: np.asarray(fn(tasks, x)) for k, fn in fns.items()}
+    f, _, _, _, runs = _fitness_and_runs("llvm")
     assert np.sum(np.isfinite(f["scan"])) >= 6
     np.testing.assert_allclose(f["llvm"], f["scan"], rtol=ROUNDOFF)
-    runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
     np.testing.assert_allclose(np.asarray(runs["llvm"]["state"].global_best_fitness),
                                np.asarray(runs["scan"]["state"].global_best_fitness),
                                rtol=ROUNDOFF)

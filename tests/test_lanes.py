@@ -216,10 +216,11 @@ def test_pallas_kernel_under_vmap_over_seeds():
     _assert_same(ref, out)
 
 
-def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
-    """``simulation.kernel = "pallas"``: the swarm's fitness for a batch of tasks, and a short
-    CP-PSO run from the same seed, equal those of the vmapped scan (the kernel interpreted on
-    this CPU)."""
+def _fitness_and_runs(kernel):
+    """CP-PSO on quick_a (8 particles, 2 iterations, 0.5 s) with ``simulation.kernel`` =
+    ``kernel`` and = "scan": the swarm fitness of a batch of two tasks (two stiffnesses, as
+    run_optimize_tasks vmaps fitness_of over them) at the same points, and a run of each from
+    seed 0. Returns (fitness {kernel: (2, 4)}, jitted fitness fns, tasks, points, runs)."""
     from flexjax import experiments
     from flexjax.io.config import load_config, with_overrides
 
@@ -227,19 +228,26 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
             "task.duration_s": 0.5, "simulation.settle_s": 0.1}
     opts = {k: experiments.make_optimisation(experiments.make_setup(
         with_overrides(load_config("quick_a"), {**over, "simulation.kernel": k})))
-        for k in ("scan", "pallas")}
+        for k in ("scan", kernel)}
     d = opts["scan"].params.lower.shape[0]
     x = jnp.asarray(np.random.default_rng(4).uniform(-0.01, 0.01, (2, 4, d)))
-    # a batch of two tasks (two stiffnesses), as run_optimize_tasks vmaps fitness_of over them
     p0 = opts["scan"].problem
     tasks = experiments.stack_problems([p0, dataclasses.replace(p0, stiffness=1.3 * p0.stiffness)])
     fns = {k: jax.jit(jax.vmap(o.fitness_of)) for k, o in opts.items()}
     f = {k: np.asarray(fn(tasks, x)) for k, fn in fns.items()}
+    runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
+    return f, fns, tasks, x, runs
+
+
+def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
+    """``simulation.kernel = "pallas"``: the swarm's fitness for a batch of tasks, and a short
+    CP-PSO run from the same seed, equal those of the vmapped scan (the kernel interpreted on
+    this CPU)."""
+    f, fns, tasks, x, runs = _fitness_and_runs("pallas")
     assert np.sum(np.isfinite(f["scan"])) >= 6  # (a diverged lane scores +inf in both)
     np.testing.assert_allclose(f["pallas"], f["scan"], rtol=ROUNDOFF)
     same_x = np.asarray(fns["scan"](tasks, x[:1].repeat(2, 0)))
     assert not np.allclose(same_x[0], same_x[1])  # the second task's K was used
-    runs = {k: experiments.run_pso(o, [0], None, progress=False) for k, o in opts.items()}
     np.testing.assert_allclose(np.asarray(runs["pallas"]["state"].global_best_fitness),
                                np.asarray(runs["scan"]["state"].global_best_fitness),
                                rtol=ROUNDOFF)

@@ -169,17 +169,20 @@ DTYPES = {"float64": jnp.float64, "float32": jnp.float32}
 class FlexjaxBatch:
     """``jax.jit(jax.vmap(simulate))`` of experiment A at one (dt, Newton, dtype) setting.
 
-    The problem (basis matrices, equilibria) is an argument, not a closure constant, so the
-    compiled program does not embed the (S, s, N+2) basis arrays.
+    With ``kernel="scan"`` the problem (basis matrices, equilibria) is an argument, not a closure
+    constant, so the compiled program does not embed the (S, s, N+2) basis arrays. With
+    ``kernel="llvm"`` the batch runs through ``cpu_kernel.simulate_batch_cpu`` (the robot model
+    must be concrete, so the problem is closed over).
 
     Args:
       dt: requested step [s] (flexjax uses T / round(T / dt)).
       settle: window after T [s]; 0 for the simulation alone (what the peers compute).
       integrator: ``gl2`` or ``gl3`` (``rollout.make_problem``).
+      kernel: ``"scan"`` (the vmapped XLA scan) or ``"llvm"`` (the CPU lane kernel).
     """
 
     def __init__(self, robot, waypoints, duration: float, dt: float, newton: int, dtype: str,
-                 settle: float = 0.0, integrator: str = "gl2"):
+                 settle: float = 0.0, integrator: str = "gl2", kernel: str = "scan"):
         self.dtype_name = dtype
         self.dtype = DTYPES[dtype]
         self.integrator = integrator
@@ -188,9 +191,19 @@ class FlexjaxBatch:
             dtype=self.dtype, integrator=integrator,
         )
         self.newton = newton
-        self._fn = jax.jit(
-            jax.vmap(lambda p, x: rollout.simulate(p, x, tip=False), in_axes=(None, 0))
-        )
+        self.kernel = kernel
+        if kernel == "scan":
+            self._fn = jax.jit(
+                jax.vmap(lambda p, x: rollout.simulate(p, x, tip=False), in_axes=(None, 0))
+            )
+        elif kernel == "llvm":
+            from flexjax import cpu_kernel
+
+            problem = self.problem
+            self._fn = jax.jit(
+                lambda _p, x: cpu_kernel.simulate_batch_cpu(problem, x, tip=False))
+        else:
+            raise ValueError(f"kernel must be 'scan' or 'llvm', got {kernel!r}")
         self.compiled = None
         self.compile_s = None
 

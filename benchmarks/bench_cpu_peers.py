@@ -118,7 +118,13 @@ def main(argv=None) -> int:
     p.add_argument("--no-expa", action="store_true", help="skip experiment A vs pyswarms")
     p.add_argument("--fresh-reference", action="store_true", help="ignore the reference cache")
     p.add_argument("--no-record", action="store_true", help="do not touch results.json / .md")
+    p.add_argument("--kernel", choices=("auto", "scan", "llvm"), default="auto",
+                   help="flexjax's simulation kernel (auto: llvm where JAX runs on the CPU, as "
+                        "simulation.kernel = 'auto' resolves)")
     args = p.parse_args(argv)
+    kernel = args.kernel
+    if kernel == "auto":
+        kernel = "llvm" if jax.default_backend() == "cpu" else "scan"
     B = args.batch or (16 if args.quick else 64)
     Bd = args.diffrax_batch or (2 if args.quick else 8)
     repeats = 1 if args.quick else 2
@@ -129,8 +135,9 @@ def main(argv=None) -> int:
     increments = peers.swarm_increments(max(B, Bd))
     lanes_w = np.stack([peers.with_increments(waypoints, i) for i in increments])
     energetics = peers._Energetics(robot)
-    out: dict = {"batch": B, "diffrax_batch": Bd, "duration_s": _T}
-    print(f"bench_cpu_peers: lbr4, experiment A, T = {_T:g} s, batch {B}; {common.device()}; "
+    out: dict = {"batch": B, "diffrax_batch": Bd, "duration_s": _T, "kernel": kernel}
+    print(f"bench_cpu_peers: lbr4, experiment A, T = {_T:g} s, batch {B}, kernel {kernel}; "
+          f"{common.device()}; "
           f"load average {loads[0]}", flush=True)
 
     refs = [peers.tight_reference(robot, lanes_w[i], _T, use_cache=not args.fresh_reference)
@@ -169,7 +176,8 @@ def main(argv=None) -> int:
     print(f"\n[2] flexjax settings at batch {B}", flush=True)
     sims, fx_rows, fx_sweep = {}, [], []
     for label, dt, k, dtype, integrator in settings(args.quick):
-        sim = common.FlexjaxBatch(robot, waypoints, _T, dt, k, dtype, integrator=integrator)
+        sim = common.FlexjaxBatch(robot, waypoints, _T, dt, k, dtype, integrator=integrator,
+                                  kernel=kernel)
         name = (_label(dt, k, dtype, integrator, sim.step)
                 + (" [default]" if label == "default" else ""))
         inc = sim.increments(increments[:B])
@@ -253,12 +261,14 @@ def main(argv=None) -> int:
     if not args.no_expa:
         print("\n[5] experiment A at paper scale: flexjax run_pso vs pyswarms + SciPy Radau",
               flush=True)
-        runs = [lambda: bench_pso.flexjax_experiment_a(iterations=2, chunk=2, full=False)]
+        runs = [lambda: bench_pso.flexjax_experiment_a(iterations=2, chunk=2, full=False,
+                                                       simulation={"kernel": kernel})]
         if not best["default"]:  # the same run at the fastest accurate setting
             runs.append(lambda: bench_pso.flexjax_experiment_a(
                 iterations=2, chunk=2, full=False,
                 simulation={"dt": best["step_s"], "newton_iterations": best["newton"],
-                            "dtype": best["dtype"], "integrator": best["integrator"]}))
+                            "dtype": best["dtype"], "integrator": best["integrator"],
+                            "kernel": kernel}))
         # Radau evaluations before, between and after the flexjax runs.
         results, ps = bench_pso.expa_interleaved(1 if args.quick else 3, runs)
         flex = results[0]
@@ -341,7 +351,7 @@ def main(argv=None) -> int:
         return 0
 
     extra = {"load_average": loads, "versions": common.versions(), "quick": args.quick,
-             "batch": B}
+             "batch": B, "kernel": kernel}
     acc_best = dict(accuracy(best["errors"]), reference="scipy Radau rtol 1e-11")
     records = [
         common.record("cpu_speedup_vs_mujoco", head_rate["flexjax best"], "simulations/s",
@@ -390,7 +400,8 @@ def main(argv=None) -> int:
     md = [f"## CPU: flexjax against its peers (`bench_cpu_peers.py`"
           f"{' --quick' if args.quick else ''})",
           "",
-          f"Experiment A's move, lbr4, T = {_T:g} s; batch {B} = the initial trajectory (lane 0) "
+          f"Experiment A's move, lbr4, T = {_T:g} s; flexjax kernel `{kernel}`; batch {B} = the "
+          "initial trajectory (lane 0) "
           "and random increments in ±4° (lanes 1…). Accuracy = max relative error of V_d and "
           f"E_vib against SciPy Radau at rtol 1e-11, worst of lanes 0–{peers.ACCURACY_LANES - 1} "
           "(diffrax: of its batch); target 0.5 %.",

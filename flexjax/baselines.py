@@ -18,6 +18,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from flexjax import rollout
@@ -26,16 +28,22 @@ from flexjax.online import shaping
 SHAPED_MODES = ("first", "all")
 
 
+@jax.jit
+def _mass_and_curvature(dyn, q):
+    """M(q) and G(q) = ∂g/∂q, (n, n) each, in one compiled call (op by op, the Hessian's
+    dispatch alone took seconds)."""
+    return dyn.terms(q, jnp.zeros_like(q))[0], dyn.gravity_curvature(q)
+
+
 def mode_frequencies(problem: rollout.Problem, q=None) -> tuple[np.ndarray, np.ndarray]:
     """Natural frequencies [Hz] and damping ratios of the link modes about the static
     equilibrium at the target (or at motor angle ``q``), ascending; shapes (n,), (n,)."""
-    dyn = problem.dynamics
     theta = np.asarray(problem.target if q is None else q, dtype=np.float64)
     q_eq = theta - np.asarray(problem.target_deflection, dtype=np.float64)
-    m, _ = dyn.terms(q_eq, np.zeros_like(q_eq))
+    m, curvature = _mass_and_curvature(problem.dynamics, q_eq)
     m = np.asarray(m, dtype=np.float64)
     stiff = np.diag(np.asarray(problem.stiffness, np.float64)) + np.asarray(
-        dyn.gravity_curvature(q_eq), dtype=np.float64)
+        curvature, dtype=np.float64)
     # Symmetric-definite generalised eigenproblem via the Cholesky factor of M.
     chol = np.linalg.cholesky(m)
     inv = np.linalg.inv(chol)

@@ -3,14 +3,16 @@
 One process, one run, on experiment A's move (lbr4, T = 20 s, 10 interior waypoints); a batch is
 the initial trajectory (lane 0) plus CP-PSO-like random increments in ±4° (lane 1 onwards). The
 accuracy target: V_d and E_vib of each of lanes 0-7 (``peers.ACCURACY_LANES``) within 0.5 % of
-SciPy Radau at rtol 1e-11 (cached by exact key). Every figure below is measured in this run unless labelled extrapolated.
+SciPy Radau at rtol 1e-11 (cached by exact key). Every figure below is measured in this run
+unless labelled extrapolated. flexjax runs its ``--kernel`` (default: what ``simulation.kernel
+= "auto"`` picks, the LLVM lane kernel on a CPU).
 
 1. MuJoCo C (``export_mjcf``: position actuators kp = K, ctrl = θ at each step's midpoint, RK4):
    accuracy at steps 0.5, 1, 2, 3, 4 ms (serial ``mj_step``, lanes 0-7); the largest step
    meeting the target is the peer.
 2. flexjax at several (integrator, dt, Newton iterations, dtype) settings, batch ``--batch``:
-   accuracy of lanes 0-7, simulations per second (median of repeats, AOT-compiled first); the fastest
-   setting meeting the target is reported (it informs the library's default).
+   accuracy of lanes 0-7, simulations per second (median of repeats, AOT-compiled first); the
+   fastest setting meeting the target is reported (it informs the library's default).
 3. Headline, interleaved repeats in one block: flexjax at its fastest accurate setting and at the
    shipped default against ``mujoco.rollout`` with a thread pool of 2 (both cores), the same batch,
    MuJoCo at its accuracy-meeting step, controls precomputed.

@@ -21,6 +21,10 @@ reassociation, no contraction into FMAs), so a lane agrees with ``rollout.simula
 deflections, the basis tables and the step counts are inputs, so the kernel runs under ``jit``
 with the problem traced, and one compiled function serves every horizon of a setting.
 
+sin and cos (the joints' rotations, 24 of a gl3 step's 6,147 operations) call glibc's libmvec
+vector functions where the host has them (:func:`vector_math`), all lanes at once; LLVM's own
+intrinsics would scalarise them into one libm call per lane, 35% of the kernel's time.
+
 Numerical failure is a value: max and min are LLVM's NaN-propagating ``llvm.maximum`` and
 ``llvm.minimum`` (``lax.max``'s semantics), so a NaN reaches ``Metrics.ok`` as in the scan.
 """
@@ -98,13 +102,53 @@ class _Program:
         self.dtype = np.dtype(dtype)
 
 
-def _ir(prog: _Program, width: int = 1) -> str:
+#: glibc libmvec's vector sin and cos by (float32, lanes): the x86-64 vector ABI's ISA letters
+#: it may use, widest first (b SSE4, c AVX, d AVX2, e AVX-512) and the host feature each needs.
+_LIBMVEC_ISA = {(False, 2): (("b", "sse4.1"),), (False, 4): (("d", "avx2"), ("c", "avx")),
+                (False, 8): (("e", "avx512f"),), (True, 4): (("b", "sse4.1"),),
+                (True, 8): (("d", "avx2"), ("c", "avx")), (True, 16): (("e", "avx512f"),)}
+
+
+def vector_math(width: int, dtype) -> dict[str, str]:
+    """{"sin": symbol, "cos": symbol} of glibc's libmvec for a ``width``-lane vector of
+    ``dtype`` on this host, or {} where there is none (not glibc, no such ISA, or
+    ``FLEXJAX_CPU_LIBMVEC=0``), and LLVM's ``llvm.sin``/``llvm.cos`` stay, which it scalarises
+    into ``width`` libm calls. Why: those calls were 35% of experiment A's kernel time with 4
+    float64 lanes (24 of a gl3 step's 6,147 operations); libmvec computes all lanes at once,
+    within 4 ulp (glibc's documented bound; libm's are within 1)."""
+    f32 = np.dtype(dtype) == np.float32
+    if os.environ.get("FLEXJAX_CPU_LIBMVEC", "1") == "0" or (f32, width) not in _LIBMVEC_ISA:
+        return {}
+    import ctypes.util
+
+    import llvmlite.binding as llvm
+
+    path = ctypes.util.find_library("mvec")
+    if path is None:
+        return {}
+    try:
+        llvm.load_library_permanently(path)
+    except RuntimeError:
+        return {}
+    features = llvm.get_host_cpu_features()
+    for letter, feature in _LIBMVEC_ISA[f32, width]:
+        if not features.get(feature, False):
+            continue
+        names = {fn: f"_ZGV{letter}N{width}v_{fn}{'f' if f32 else ''}" for fn in ("sin", "cos")}
+        if all(llvm.address_of_symbol(x) for x in names.values()):
+            return names
+    return {}
+
+
+def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None) -> str:
     """LLVM IR of ``void kernel(i64 lo, i64 hi, i64 nb, T* carry_in, T* lane_in, T* params,
     T* basis, i64 n_motion, i64 n_total, T* out)``: lanes lo..hi-1 (a multiple of ``width``
     apart) of carry_in (C, nb) run n_total steps (arriving after n_motion), basis (n_total,
     3·s·P); the final carries go to out (C, nb). With ``width`` > 1 each operation acts on
     ``width`` adjacent lanes at once (LLVM vectors: one SIMD instruction where the CPU has it);
-    the step counter and its comparisons stay scalar, shared by the lanes."""
+    the step counter and its comparisons stay scalar, shared by the lanes. ``math`` maps sin
+    and cos to vector functions to call instead of LLVM's intrinsics (:func:`vector_math`)."""
+    math = math or {}
     f32 = prog.dtype == np.float32
     S, sfx = ("float", "f32") if f32 else ("double", "f64")
     V = S if width == 1 else f"<{width} x {S}>"  # a lane value
@@ -171,6 +215,9 @@ def _ir(prog: _Program, width: int = 1) -> str:
                     line = f"{r} = icmp {_COMPARE[p][1]} i64 {a}, {ins[1][0]}"
             elif p == "neg" and ka == "f":
                 line = f"{r} = fneg {V} {a}"
+            elif p in math and ka == "f":
+                used.add((math[p], 1))
+                line = f"{r} = call {V} @{math[p]}({V} {a})"
             elif p in _INTRINSIC and ka == "f":
                 fn, arity = _INTRINSIC[p]
                 used.add((f"llvm.{fn}.{vsfx}", arity))
@@ -341,12 +388,13 @@ VECTOR_BYTES = 32
 
 def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, width: int):
     """(program, kernel) of a setting, memoised on what the IR depends on."""
+    math = vector_math(width, dtype) if width > 1 else {}
     key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
-           integrate.NEWTON_SOLVER, np.dtype(dtype).name, width)
+           integrate.NEWTON_SOLVER, np.dtype(dtype).name, width, tuple(sorted(math.items())))
     hit = _PROGRAMS.get(key)
     if hit is None or hit[0] is not problem.dynamics.chain:
         prog = _Program(st, dtype)
-        hit = (problem.dynamics.chain, prog, _kernel(_ir(prog, width)))
+        hit = (problem.dynamics.chain, prog, _kernel(_ir(prog, width, math)))
         _PROGRAMS[key] = hit
     return hit[1], hit[2]
 

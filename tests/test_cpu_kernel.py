@@ -60,6 +60,28 @@ def test_cpu_kernel_without_tip_other_horizon_and_refusing_a_traced_model():
         jax.jit(lambda q, v: ck.simulate_batch_cpu(q, v))(p, x)
 
 
+def test_vector_sin_cos_and_their_fallback_agree(monkeypatch):
+    """sin and cos of a lane vector through glibc's libmvec where the host has it, else (and
+    with FLEXJAX_CPU_LIBMVEC=0) LLVM's scalarised intrinsics: the two kernels agree to
+    round-off, and the IR calls what vector_math names."""
+    p = _problem()
+    x = _increments(p, 4)
+    st = ck.lanes._Setup(p, True)
+    prog = ck._Program(st, jnp.float64)
+    math = ck.vector_math(4, jnp.float64)
+    ir = ck._ir(prog, 4, math)
+    for fn in ("sin", "cos"):
+        assert (f"@{math[fn]}(" in ir) if math else (f"@llvm.{fn}.v4f64(" in ir)
+    if math:
+        assert "@llvm.sin." not in ir and "@llvm.cos." not in ir
+    vec = jax.jit(lambda v: ck.simulate_batch_cpu(p, v, width=4))(x)
+    monkeypatch.setenv("FLEXJAX_CPU_LIBMVEC", "0")
+    assert ck.vector_math(4, jnp.float64) == {}
+    scalar = jax.jit(lambda v: ck.simulate_batch_cpu(p, v, width=4))(x)
+    _assert_same(scalar, vec)
+    assert ck.vector_math(3, jnp.float64) == {}  # no such vector function: the intrinsics
+
+
 def test_cpu_kernel_in_float32():
     p32 = _problem(dtype=jnp.float32)
     p64 = _problem()

@@ -3,7 +3,8 @@
 Two flexjax paths, in the same run: the compiled lane program (``flexjax.cpu_kernel``,
 ``simulation.kernel = "llvm"``, CP-PSO's default on a CPU since session 10) with its lanes split
 over two threads and over one (and, on two threads, one lane per instruction instead of a
-vector of them), and the vmapped XLA scan as below.
+vector of them, and the vector kernel with LLVM's sin/cos, a libm call per lane, instead of
+libmvec's vector functions), and the vmapped XLA scan as below.
 
 XLA runs one simulation program on one thread (``bench_cpu_peers.py`` measures CPU time / wall
 ≈ 1.1 for flexjax against 1.9 for MuJoCo's two-thread rollout). Here the host is split into two
@@ -81,6 +82,20 @@ def main(argv=None) -> int:
     width = cpu_kernel.default_width(jnp.float64)
     scalar = jax.jit(lambda v: cpu_kernel.simulate_batch_cpu(problem, v, tip=False, width=1))
     jax.block_until_ready(scalar(x))
+    libmvec = cpu_kernel.vector_math(width, jnp.float64)
+    # the same vector kernel with LLVM's sin/cos intrinsics (one libm call per lane) instead
+    # of libmvec's; the switch is read when the kernel compiles, so compile it here
+    saved = os.environ.get("FLEXJAX_CPU_LIBMVEC")
+    os.environ["FLEXJAX_CPU_LIBMVEC"] = "0"
+    libm = jax.jit(lambda v: cpu_kernel.simulate_batch_cpu(problem, v, tip=False)).lower(
+        x).compile()
+    jax.block_until_ready(libm(x))
+    if saved is None:
+        os.environ.pop("FLEXJAX_CPU_LIBMVEC")
+    else:
+        os.environ["FLEXJAX_CPU_LIBMVEC"] = saved
+    print(f"vector sin/cos: {libmvec or 'none on this host (both variants the same)'}",
+          flush=True)
     m1, m2, mk = jax.device_get(one(x)), jax.device_get(two(x2)), jax.device_get(kernel(x))
     errs = []
     for m in (m1, m2, mk):
@@ -111,6 +126,7 @@ def main(argv=None) -> int:
         fns = {"flexjax llvm kernel, 2 threads": lambda: kernel_on(2),
                "flexjax llvm kernel, 1 thread": lambda: kernel_on(1),
                "flexjax llvm kernel, scalar, 2 threads": lambda: kernel_on(2, scalar),
+               "flexjax llvm kernel, libm sin/cos, 2 threads": lambda: kernel_on(2, libm),
                "flexjax, 2 devices": lambda: jax.block_until_ready(two(x2)),
                "flexjax, 1 device": lambda: jax.block_until_ready(one(x)),
                "mujoco.rollout, 2 threads": lambda: mb.run(prepared)}
@@ -122,7 +138,7 @@ def main(argv=None) -> int:
             os.environ["FLEXJAX_CPU_THREADS"] = threads
     rate = {k: B / common.median(v) for k, v in times.items()}
     for k, v in times.items():
-        print(f"  {k:26s} {common.spread(v)} per batch → {rate[k]:.3g} sims/s; CPU time / "
+        print(f"  {k:44s} {common.spread(v)} per batch → {rate[k]:.3g} sims/s; CPU time / "
               f"wall {cores[k]:.2f}", flush=True)
     ratio = rate["flexjax, 2 devices"] / rate["mujoco.rollout, 2 threads"]
     k_name = "flexjax llvm kernel, 2 threads"
@@ -155,7 +171,8 @@ def main(argv=None) -> int:
             scalar_sims_per_s=rate["flexjax llvm kernel, scalar, 2 threads"],
             scan_two_devices_sims_per_s=rate["flexjax, 2 devices"], vs_scan=vs_scan,
             one_thread_sims_per_s=rate["flexjax llvm kernel, 1 thread"],
-            load_average=common.load_average())
+            libm_sin_cos_sims_per_s=rate["flexjax llvm kernel, libm sin/cos, 2 threads"],
+            vector_math=libmvec, load_average=common.load_average())
         common.update_results_json([rec, rec_k])
         text = (f"## CPU: flexjax on both cores vs `mujoco.rollout` (`bench_cpu_two_cores.py`)\n\n"
                 f"{common.device()}, {common.now()[:10]}, batch {B}, experiment A (20 s); "
@@ -164,7 +181,8 @@ def main(argv=None) -> int:
                 "| | sims/s | CPU time / wall | accuracy |\n|---|---|---|---|\n"
                 + "".join(f"| {k} ({setting}) | {rate[k]:.1f} | {cores[k]:.2f} | {errs[2]:.1e} |\n"
                           for k in (k_name, "flexjax llvm kernel, 1 thread",
-                                    "flexjax llvm kernel, scalar, 2 threads")) +
+                                    "flexjax llvm kernel, scalar, 2 threads",
+                                    "flexjax llvm kernel, libm sin/cos, 2 threads")) +
                 f"| flexjax, batch sharded over 2 XLA CPU devices ({setting}) | "
                 f"{rate['flexjax, 2 devices']:.1f} | {cores['flexjax, 2 devices']:.2f} | "
                 f"{errs[1]:.1e} |\n"
@@ -173,7 +191,9 @@ def main(argv=None) -> int:
                 f"| {mj_name} | "
                 f"{rate['mujoco.rollout, 2 threads']:.1f} | "
                 f"{cores['mujoco.rollout, 2 threads']:.2f} | {mj_err:.1e} |\n\n"
-                f"The llvm kernel runs {width} lanes per vector instruction (`scalar`: one). "
+                f"The llvm kernel runs {width} lanes per vector instruction (`scalar`: one), "
+                f"sin and cos through {', '.join(sorted(libmvec.values())) or 'libm'} "
+                "(`libm sin/cos`: LLVM's intrinsics, one libm call per lane). "
                 f"Ratio, the llvm kernel (CP-PSO's CPU default): **{ratio_k:.2f}×** "
                 f"({vs_scan:.2f}× the scan on two devices; E_vib equal to the scan's to "
                 f"{same_k:.0e} relative). The scan on two devices: "

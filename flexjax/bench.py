@@ -12,7 +12,8 @@ Sets (``--only`` picks a subset by name):
 * CPU: ``simulate`` (throughput vs SciPy Radau), ``cpu_peers`` (MuJoCo C, diffrax, pyswarms),
   ``two_cores`` (flexjax's CPU kernel and scan on both cores vs ``mujoco.rollout`` on both),
   ``pso`` (experiment A with CP-PSO's CPU default, the CPU kernel, vs pyswarms + Radau,
-  evosax), ``online`` (DKA / monitor latency vs Ruckig);
+  evosax), ``online`` (DKA / monitor latency vs Ruckig), ``roofline`` (the CPU kernel's
+  vector instruction rate against this core's measured peak, trigonometry's share);
 * GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs
   swarm), ``gpu_peers`` (flexjax vs MJX and diffrax at the accuracy target).
 """
@@ -35,10 +36,12 @@ SCRIPTS = {
     "two_cores": ("bench_cpu_two_cores.py", ["--batch", "16", "--repeats", "2"], None, True),
     "pso": ("bench_pso.py", ["--quick"], None, True),
     "online": ("bench_online.py", ["--calls", "2000", "--repeats", "2"], "online_cpu.json", True),
+    "roofline": ("bench_cpu_roofline.py", ["--batch", "16", "--repeats", "3"],
+                 "cpu_roofline_cpu.json", True),
     "gpu": ("bench_gpu.py", ["--max-batch", "4096", "--swarms", "1,64"], "gpu.json", False),
     "gpu_peers": ("bench_gpu_peers.py", ["--quick"], "gpu_peers.json", False),
 }
-CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online")
+CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online", "roofline")
 GPU_SET = ("gpu", "gpu_peers")
 
 

@@ -56,7 +56,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="benchmarks (record into results.json / RESULTS.md) or a directory for "
                         "one JSON per script")
     b.add_argument("--only", help="comma-separated: simulate, cpu_peers, two_cores, pso, online, "
-                                  "gpu, gpu_peers (default: the CPU set, or the GPU set on a GPU)")
+                                  "roofline, gpu, gpu_peers (default: the CPU set, or the GPU "
+                                  "set on a GPU)")
     return p
 
 

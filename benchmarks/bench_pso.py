@@ -260,6 +260,10 @@ def main(argv=None) -> int:
     p.add_argument("--chunk", type=int, default=2, help="flexjax iterations per device call")
     p.add_argument("--radau-evals", type=int, help="Radau evaluations timed (default 3; quick 1)")
     p.add_argument("--no-evosax", action="store_true")
+    p.add_argument("--overhead-iterations", type=int, default=10,
+                   help="iterations per timed call in the optimiser-overhead comparison "
+                        "(enough that a call's fixed cost is small against the CPU kernel's "
+                        "fitness)")
     p.add_argument("--dt", type=float, help="override paper_a's simulation.dt [s]")
     p.add_argument("--newton", type=int, help="override simulation.newton_iterations")
     p.add_argument("--dtype", choices=common.DTYPES, help="override simulation.dtype")
@@ -290,9 +294,10 @@ def main(argv=None) -> int:
     evo = None
     if not args.no_evosax:
         try:
-            evo = optimiser_overhead(flex["opt"], iterations=1, repeats=2 if args.quick else 3)
+            evo = optimiser_overhead(flex["opt"], iterations=args.overhead_iterations,
+                                     repeats=2 if args.quick else 3)
             for k, v in evo["per_iteration_s"].items():
-                print(f"  {k:28s} {v:.3f} s per iteration", flush=True)
+                print(f"  {k:28s} {v * 1e3:.2f} ms per iteration", flush=True)
         except Exception as err:  # noqa: BLE001 - the peer is optional; say why it is missing
             evo = {"error": f"{type(err).__name__}: {err}"}
             print(f"  evosax PSO: not measured ({evo['error']})", flush=True)
@@ -384,10 +389,12 @@ def main(argv=None) -> int:
         fe = evo["per_iteration_s"]
         flex_it, evo_it, bare = (fe["flexjax CP-PSO (pso.run)"], fe["evosax PSO"],
                                  fe["fitness alone"])
-        md.append(f"Optimiser overhead, per iteration: flexjax CP-PSO {flex_it:.3f} s, evosax "
-                  f"PSO {evo_it:.3f} s, the bare 64-particle fitness {bare:.3f} s (so the "
-                  f"optimisers' own share is {flex_it - bare:+.3f} s and {evo_it - bare:+.3f} s, "
-                  "within the noise of this shared machine when smaller than a few per cent).")
+        md.append(f"Optimiser overhead, per iteration ({evo['iterations_per_call']} iterations "
+                  f"per timed call): flexjax CP-PSO {flex_it * 1e3:.2f} ms, evosax "
+                  f"PSO {evo_it * 1e3:.2f} ms, the bare 64-particle fitness {bare * 1e3:.2f} ms "
+                  f"(so the optimisers' own share is {(flex_it - bare) * 1e3:+.2f} ms and "
+                  f"{(evo_it - bare) * 1e3:+.2f} ms, within the noise of this shared machine "
+                  "when smaller than a few per cent).")
         md.append("")
     elif evo:
         md.append(f"evosax PSO not measured: {evo['error']}")

@@ -34,6 +34,7 @@ from __future__ import annotations
 import concurrent.futures
 import copy
 import ctypes
+import functools
 import hashlib
 import os
 import struct
@@ -119,25 +120,31 @@ def vector_math(width: int, dtype) -> dict[str, str]:
     f32 = np.dtype(dtype) == np.float32
     if os.environ.get("FLEXJAX_CPU_LIBMVEC", "1") == "0" or (f32, width) not in _LIBMVEC_ISA:
         return {}
+    return dict(_libmvec(f32, width))
+
+
+@functools.cache
+def _libmvec(f32: bool, width: int) -> tuple[tuple[str, str], ...]:
+    """:func:`vector_math`'s lookup, once per process (``find_library`` runs ``ldconfig``)."""
     import ctypes.util
 
     import llvmlite.binding as llvm
 
     path = ctypes.util.find_library("mvec")
     if path is None:
-        return {}
+        return ()
     try:
         llvm.load_library_permanently(path)
+        features = llvm.get_host_cpu_features()
     except RuntimeError:
-        return {}
-    features = llvm.get_host_cpu_features()
+        return ()
     for letter, feature in _LIBMVEC_ISA[f32, width]:
         if not features.get(feature, False):
             continue
         names = {fn: f"_ZGV{letter}N{width}v_{fn}{'f' if f32 else ''}" for fn in ("sin", "cos")}
         if all(llvm.address_of_symbol(x) for x in names.values()):
-            return names
-    return {}
+            return tuple(names.items())
+    return ()
 
 
 def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None) -> str:

@@ -9,12 +9,14 @@ in ±1° (CP-PSO-like particles). Every point is AOT-compiled first, blocked unt
 of 3 repeats. Float64, 1 Newton iteration, settle 0 (energies at T only); by default the
 3-stage integrator at 12.5 ms (steps on the knots), the fastest setting meeting 0.5 % on
 experiment A (benchmarks/RESULTS.md). ``--kernel pallas`` times the lane-major Pallas kernel
-(``flexjax.lanes``) instead of the vmapped scan (on a GPU; interpreted, so slow, elsewhere).
+(``flexjax.lanes``) instead of the vmapped scan (on a GPU; interpreted, so slow, elsewhere);
+``--kernel llvm`` the CPU kernel (``flexjax.cpu_kernel``, CP-PSO's default on a CPU; its
+memory column is XLA's part only, the kernel's own buffers being the lanes' carries).
 
 Usage::
 
     python benchmarks/bench_scaling.py [--json PATH] [--png PATH] [--batch 64] [--quick]
-        [--integrator gl3] [--dt 0.0125] [--kernel vmap|pallas]
+        [--integrator gl3] [--dt 0.0125] [--kernel vmap|pallas|llvm]
 """
 
 from __future__ import annotations
@@ -59,6 +61,11 @@ def _point(robot_name, waypoints, duration, batch, repeats=3):
                               integrator=SETTING["integrator"])
     if SETTING["kernel"] == "pallas":
         fn = jax.jit(lambda x: lanes.simulate_batch_pallas(problem, x, tip=False)
+                     .residual_vibration_energy)
+    elif SETTING["kernel"] == "llvm":
+        from flexjax import cpu_kernel
+
+        fn = jax.jit(lambda x: cpu_kernel.simulate_batch_cpu(problem, x, tip=False)
                      .residual_vibration_energy)
     else:
         fn = jax.jit(jax.vmap(lambda x: fj.simulate(problem, x, tip=False)
@@ -130,9 +137,10 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--dt", type=float, default=SETTING["dt"])
     p.add_argument("--integrator", default=SETTING["integrator"], choices=("gl2", "gl3"))
-    p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas"))
+    p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas", "llvm"))
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
-    p.add_argument("--from-json", metavar="PATH", help="plot and record a saved run, measure nothing")
+    p.add_argument("--from-json", metavar="PATH",
+                   help="plot and record a saved run, measure nothing")
     args = p.parse_args(argv)
     SETTING.update(dt=args.dt, integrator=args.integrator, kernel=args.kernel)
     dev = jax.devices()[0]

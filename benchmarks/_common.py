@@ -178,7 +178,8 @@ class FlexjaxBatch:
       dt: requested step [s] (flexjax uses T / round(T / dt)).
       settle: window after T [s]; 0 for the simulation alone (what the peers compute).
       integrator: ``gl2`` or ``gl3`` (``rollout.make_problem``).
-      kernel: ``"scan"`` (the vmapped XLA scan) or ``"llvm"`` (the CPU lane kernel).
+      kernel: ``"scan"`` (the vmapped XLA scan), ``"llvm"`` (the CPU lane kernel) or ``"auto"``
+        (resolved as ``simulation.kernel``: ``experiments.resolve_kernel``).
     """
 
     def __init__(self, robot, waypoints, duration: float, dt: float, newton: int, dtype: str,
@@ -191,7 +192,9 @@ class FlexjaxBatch:
             dtype=self.dtype, integrator=integrator,
         )
         self.newton = newton
-        self.kernel = kernel
+        from flexjax import experiments
+
+        self.kernel = kernel = experiments.resolve_kernel(kernel, self.problem)
         if kernel == "scan":
             self._fn = jax.jit(
                 jax.vmap(lambda p, x: rollout.simulate(p, x, tip=False), in_axes=(None, 0))

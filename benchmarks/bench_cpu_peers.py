@@ -124,9 +124,7 @@ def main(argv=None) -> int:
                    help="flexjax's simulation kernel (auto: llvm where JAX runs on the CPU, as "
                         "simulation.kernel = 'auto' resolves)")
     args = p.parse_args(argv)
-    kernel = args.kernel
-    if kernel == "auto":
-        kernel = "llvm" if jax.default_backend() == "cpu" else "scan"
+    kernel = args.kernel  # resolved by the first FlexjaxBatch, as simulation.kernel = "auto" is
     B = args.batch or (16 if args.quick else 64)
     Bd = args.diffrax_batch or (2 if args.quick else 8)
     repeats = 1 if args.quick else 2
@@ -179,7 +177,8 @@ def main(argv=None) -> int:
     sims, fx_rows, fx_sweep = {}, [], []
     for label, dt, k, dtype, integrator in settings(args.quick):
         sim = common.FlexjaxBatch(robot, waypoints, _T, dt, k, dtype, integrator=integrator,
-                                  kernel=kernel)
+                                  kernel=args.kernel)
+        kernel = out["kernel"] = sim.kernel
         name = (_label(dt, k, dtype, integrator, sim.step)
                 + (" [default]" if label == "default" else ""))
         inc = sim.increments(increments[:B])

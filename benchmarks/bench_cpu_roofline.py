@@ -97,16 +97,7 @@ def peak_ir(width: int) -> str:
 
 def measure_peak(width: int, iterations: int, repeats: int) -> dict:
     """Vector fadd + fmul instructions per second on one thread (median of repeats)."""
-    import llvmlite.binding as llvm
-
-    llvm.initialize_native_target()
-    llvm.initialize_native_asmprinter()
-    module = llvm.parse_assembly(peak_ir(width))
-    module.verify()
-    machine = llvm.Target.from_default_triple().create_target_machine(
-        cpu=llvm.get_host_cpu_name(), features=llvm.get_host_cpu_features().flatten(), opt=2)
-    engine = llvm.create_mcjit_compiler(module, machine)
-    engine.finalize_object()
+    engine = cpu_kernel.compile_ir(peak_ir(width))  # as the kernel is compiled
     fn = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_int64, ctypes.c_double, ctypes.c_double)(
         engine.get_function_address("peak"))
     fn(1000, 1e-300, 1.0)
@@ -117,7 +108,7 @@ def measure_peak(width: int, iterations: int, repeats: int) -> dict:
         walls.append(time.perf_counter() - t0)
     per_s = 2 * CHAINS * iterations / common.median(walls)
     return {"vector_ops_per_s": per_s, "walls_s": walls, "iterations": iterations,
-            "chains": CHAINS, "width": width, "engine": engine}
+            "chains": CHAINS, "width": width}
 
 
 def main(argv=None) -> int:

@@ -311,16 +311,18 @@ def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None) -> s
         "exit:", "  ret void", "}", ""])
 
 
-_COMPILED: dict[str, tuple] = {}
+_COMPILED: dict[str, object] = {}  # IR hash → llvmlite execution engine
 _LOCK = threading.Lock()
 _SIGNATURE = ctypes.CFUNCTYPE(None, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64,
                               *[ctypes.c_void_p] * 4, ctypes.c_int64, ctypes.c_int64,
                               ctypes.c_void_p)
 
 
-def _kernel(ir: str):
-    """The compiled ``kernel`` of ``ir`` for the host CPU (its name and features), optimised
-    at LLVM's -O2 with IEEE arithmetic, memoised by the IR's hash with its execution engine."""
+def compile_ir(ir: str):
+    """An LLVM execution engine holding ``ir`` compiled for the host CPU (its name and
+    features), optimised at LLVM's -O2 with IEEE arithmetic; memoised by the IR's hash (the
+    engine owns the code: it stays alive here). ``engine.get_function_address(name)`` gives a
+    function's address."""
     digest = hashlib.sha256(ir.encode()).hexdigest()
     with _LOCK:
         if digest not in _COMPILED:
@@ -338,9 +340,15 @@ def _kernel(ir: str):
             builder.getModulePassManager().run(module, builder)
             engine = llvm.create_mcjit_compiler(module, machine)
             engine.finalize_object()
-            fn = _SIGNATURE(engine.get_function_address("kernel"))
-            _COMPILED[digest] = (engine, fn)  # the engine owns the code: keep it alive
-        return _COMPILED[digest][1]
+            _COMPILED[digest] = engine
+        return _COMPILED[digest]
+
+
+@functools.cache
+def _kernel(ir: str):
+    """The compiled ``kernel`` function of ``ir`` (:func:`compile_ir`), callable via ctypes;
+    one per IR (its engine stays alive in ``_COMPILED``)."""
+    return _SIGNATURE(compile_ir(ir).get_function_address("kernel"))
 
 
 def threads() -> int:
@@ -374,6 +382,8 @@ def _run(kernel, width, n_motion, carry_in, lane_in, params, basis):
         return out
     with _LOCK:
         if _POOL_SIZE < n_threads:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)  # its threads end once idle
             _POOL = concurrent.futures.ThreadPoolExecutor(n_threads, "flexjax-cpu-kernel")
             _POOL_SIZE = n_threads
         pool = _POOL
@@ -404,6 +414,21 @@ def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, width: 
         hit = (problem.dynamics.chain, prog, _kernel(_ir(prog, width, math)))
         _PROGRAMS[key] = hit
     return hit[1], hit[2]
+
+
+def supports(problem: rollout.Problem, tip: bool = False) -> bool:
+    """Whether this kernel can run ``problem`` (chain dynamics, a concrete model, and a lane
+    program of primitives it has instructions for); compiles and memoises the program, so a
+    later :func:`simulate_batch_cpu` of the setting reuses it."""
+    if not lanes.model_is_concrete(problem):
+        return False
+    st = lanes._Setup(problem, tip, loop=False, layout="lanes")
+    dtype = problem.stiffness.dtype
+    try:
+        _compiled_program(st, problem, dtype, default_width(dtype))
+    except NotImplementedError:
+        return False
+    return True
 
 
 def default_width(dtype) -> int:

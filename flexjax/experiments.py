@@ -231,12 +231,13 @@ def _endpoint_fn(setup: Setup):
 def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
     """``simulation.kernel`` as run: ``"auto"`` is ``"llvm"`` (the compiled lane program, several
     times the vmapped scan's speed on a CPU: benchmarks/RESULTS.md) where JAX runs on the CPU
-    and the dynamics are the chain's with a concrete model, else ``"scan"`` (on a GPU the
-    Pallas kernels stay opt-in until measured there)."""
+    and the kernel supports the problem (chain dynamics, a concrete model, every primitive of
+    its lane program: ``cpu_kernel.supports``), else ``"scan"`` (on a GPU the Pallas kernels
+    stay opt-in until measured there)."""
     if kernel != "auto":
         return kernel
     if (jax.default_backend() == "cpu" and problem.dynamics.backend == "chain"
-            and lanes.model_is_concrete(problem)):
+            and cpu_kernel.supports(problem)):
         return "llvm"
     return "scan"
 

@@ -82,6 +82,22 @@ def test_vector_sin_cos_and_their_fallback_agree(monkeypatch):
     assert ck.vector_math(3, jnp.float64) == {}  # no such vector function: the intrinsics
 
 
+def test_auto_kernel_falls_back_to_the_scan_where_a_primitive_has_no_instruction(monkeypatch):
+    """simulation.kernel = "auto" picks the CPU kernel only where it can compile the lane
+    program: a primitive it has no instruction for makes it the scan, not an error."""
+    from flexjax import experiments
+
+    p = _problem()
+    assert experiments.resolve_kernel("auto", p) == "llvm"
+    assert experiments.resolve_kernel("scan", p) == "scan"
+    monkeypatch.setattr(ck, "_PROGRAMS", {})
+    monkeypatch.setattr(ck, "_BINARY", {k: v for k, v in ck._BINARY.items() if k != "div"})
+    with pytest.raises(NotImplementedError, match="'div'"):
+        ck.simulate_batch_cpu(p, _increments(p, 4))
+    assert not ck.supports(p)
+    assert experiments.resolve_kernel("auto", p) == "scan"
+
+
 def test_cpu_kernel_in_float32():
     p32 = _problem(dtype=jnp.float32)
     p64 = _problem()

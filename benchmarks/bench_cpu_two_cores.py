@@ -32,6 +32,7 @@ os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
+from unittest import mock  # noqa: E402
 
 import jax  # noqa: E402
 
@@ -85,15 +86,10 @@ def main(argv=None) -> int:
     libmvec = cpu_kernel.vector_math(width, jnp.float64)
     # the same vector kernel with LLVM's sin/cos intrinsics (one libm call per lane) instead
     # of libmvec's; the switch is read when the kernel compiles, so compile it here
-    saved = os.environ.get("FLEXJAX_CPU_LIBMVEC")
-    os.environ["FLEXJAX_CPU_LIBMVEC"] = "0"
-    libm = jax.jit(lambda v: cpu_kernel.simulate_batch_cpu(problem, v, tip=False)).lower(
-        x).compile()
+    with mock.patch.dict(os.environ, FLEXJAX_CPU_LIBMVEC="0"):
+        libm = jax.jit(lambda v: cpu_kernel.simulate_batch_cpu(problem, v, tip=False)).lower(
+            x).compile()
     jax.block_until_ready(libm(x))
-    if saved is None:
-        os.environ.pop("FLEXJAX_CPU_LIBMVEC")
-    else:
-        os.environ["FLEXJAX_CPU_LIBMVEC"] = saved
     print(f"vector sin/cos: {libmvec or 'none on this host (both variants the same)'}",
           flush=True)
     m1, m2, mk = jax.device_get(one(x)), jax.device_get(two(x2)), jax.device_get(kernel(x))
@@ -117,8 +113,6 @@ def main(argv=None) -> int:
         final = mb.run(prepared)
         mj = [mp.energies(lanes_w[i][-1], final[i]) for i in range(peers.ACCURACY_LANES)]
         mj_err = max(peers.relative_error(v, r) for v, r in zip(mj, refs))
-        threads = os.environ.get("FLEXJAX_CPU_THREADS")
-
         def kernel_on(n, fn=kernel):
             os.environ["FLEXJAX_CPU_THREADS"] = str(n)
             jax.block_until_ready(fn(x))
@@ -131,11 +125,8 @@ def main(argv=None) -> int:
                "flexjax, 1 device": lambda: jax.block_until_ready(one(x)),
                "mujoco.rollout, 2 threads": lambda: mb.run(prepared)}
         cores: dict = {}
-        times = common.interleaved(fns, args.repeats, cores=cores)
-        if threads is None:
-            os.environ.pop("FLEXJAX_CPU_THREADS", None)
-        else:
-            os.environ["FLEXJAX_CPU_THREADS"] = threads
+        with mock.patch.dict(os.environ):  # kernel_on's thread counts undone after
+            times = common.interleaved(fns, args.repeats, cores=cores)
     rate = {k: B / common.median(v) for k, v in times.items()}
     for k, v in times.items():
         print(f"  {k:44s} {common.spread(v)} per batch → {rate[k]:.3g} sims/s; CPU time / "

@@ -83,7 +83,7 @@ def _enable_x64():
                            os.path.join(os.path.expanduser("~"), ".cache", "flexjax", "jax"))
     if cache:
         jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -366,20 +366,17 @@ _POOL: concurrent.futures.ThreadPoolExecutor | None = None
 _POOL_SIZE = 0
 
 
-def _run(kernel, width, n_motion, carry_in, lane_in, params, basis):
-    """Host side of the callback: carry_in (C, B) and lane_in (·, B), B a multiple of
-    ``width``, the lanes in contiguous chunks of whole vectors, one chunk per thread."""
+def _launch(kernel, width, n_motion, batch, n_total, ptrs, out):
+    """Runs ``kernel`` over ``batch`` lanes (a multiple of ``width``) of the row-major arrays at
+    ``ptrs`` (carry_in (C, batch), lane_in (·, batch), params, basis (n_total, ·)), writing the
+    final carries to ``out`` (C, batch): the lanes in contiguous chunks of whole vectors, one
+    chunk per thread (each ctypes call releases the GIL)."""
     global _POOL, _POOL_SIZE
-    carry_in, lane_in, params, basis = (np.ascontiguousarray(x)
-                                        for x in (carry_in, lane_in, params, basis))
-    batch = carry_in.shape[1]
-    out = np.empty_like(carry_in)
-    ptrs = [x.ctypes.data for x in (carry_in, lane_in, params, basis)]
     groups = batch // width
     n_threads = min(threads(), groups)
     if n_threads <= 1:
-        kernel(0, batch, batch, *ptrs, n_motion, basis.shape[0], out.ctypes.data)
-        return out
+        kernel(0, batch, batch, *ptrs, n_motion, n_total, out)
+        return
     with _LOCK:
         if _POOL_SIZE < n_threads:
             if _POOL is not None:
@@ -388,11 +385,117 @@ def _run(kernel, width, n_motion, carry_in, lane_in, params, basis):
             _POOL_SIZE = n_threads
         pool = _POOL
     edges = width * np.linspace(0, groups, n_threads + 1).astype(int)
-    jobs = [pool.submit(kernel, int(lo), int(hi), batch, *ptrs, n_motion, basis.shape[0],
-                        out.ctypes.data) for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
+    jobs = [pool.submit(kernel, int(lo), int(hi), batch, *ptrs, n_motion, n_total, out)
+            for lo, hi in zip(edges[:-1], edges[1:]) if hi > lo]
     for job in jobs:
         job.result()
-    return out
+
+
+# XLA's typed FFI (xla/ffi/api/c_api.h, API 0.x): the kernel is called from the compiled
+# program as a custom call, not a host callback, because JAX does not write programs with host
+# callbacks to its persistent compilation cache (the whole CP-PSO program would recompile in
+# every process), and a callback copies its arguments through NumPy. The handler is a ctypes
+# function that reads the call frame: these are the frame's leading fields, which minor
+# versions only append to.
+class _Extension(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("type", ctypes.c_int),
+                ("next", ctypes.c_void_p)]
+
+
+class _ApiVersion(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("major", ctypes.c_int), ("minor", ctypes.c_int)]
+
+
+class _Metadata(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("api_version", _ApiVersion),
+                ("traits", ctypes.c_uint32), ("state_type_id", ctypes.c_int64)]
+
+
+class _MetadataExtension(ctypes.Structure):
+    _fields_ = [("base", _Extension), ("metadata", ctypes.POINTER(_Metadata))]
+
+
+class _Buffer(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("dtype", ctypes.c_int), ("data", ctypes.c_void_p), ("rank", ctypes.c_int64),
+                ("dims", ctypes.POINTER(ctypes.c_int64))]
+
+
+class _Buffers(ctypes.Structure):  # XLA_FFI_Args and XLA_FFI_Rets
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("size", ctypes.c_int64), ("types", ctypes.c_void_p),
+                ("items", ctypes.POINTER(ctypes.POINTER(_Buffer)))]
+
+
+class _Api(ctypes.Structure):  # XLA_FFI_Api up to XLA_FFI_Error_Create
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("api_version", _ApiVersion), ("internal_api", ctypes.c_void_p),
+                ("error_create", ctypes.c_void_p)]
+
+
+class _ErrorArgs(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("message", ctypes.c_char_p), ("errc", ctypes.c_int)]
+
+
+class _CallFrame(ctypes.Structure):
+    _fields_ = [("struct_size", ctypes.c_size_t),
+                ("extension_start", ctypes.POINTER(_Extension)),
+                ("api", ctypes.POINTER(_Api)), ("ctx", ctypes.c_void_p), ("stage", ctypes.c_int),
+                ("args", _Buffers), ("rets", _Buffers)]
+
+
+_HANDLER = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.POINTER(_CallFrame))
+_ERROR_CREATE = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.POINTER(_ErrorArgs))
+_EXTENSION_METADATA, _STAGE_EXECUTE, _ERROR_INTERNAL = 1, 3, 13
+_TARGETS: dict[str, object] = {}  # FFI target name → its handler (kept alive here)
+
+
+def _handler(kernel, width):
+    """The FFI handler of ``kernel``: args carry_in (C, B), lane_in (·, B), params, basis
+    (n_total, ·), steps (1,) int32 = the arrival step; ret (C, B), the final carries."""
+
+    def handle(frame_ptr):
+        frame = frame_ptr.contents
+        if frame.extension_start:  # XLA asking which FFI version the handler speaks
+            ext = frame.extension_start.contents
+            if ext.type == _EXTENSION_METADATA:
+                meta = ctypes.cast(frame.extension_start,
+                                   ctypes.POINTER(_MetadataExtension)).contents.metadata.contents
+                meta.api_version.major, meta.api_version.minor = 0, 1
+                meta.traits = 0
+            return None
+        if frame.stage != _STAGE_EXECUTE:
+            return None
+        try:
+            args = [frame.args.items[i].contents for i in range(frame.args.size)]
+            out = frame.rets.items[0].contents
+            carry_in, lane_in, params, basis, steps = args
+            n_motion = ctypes.cast(steps.data, ctypes.POINTER(ctypes.c_int32))[0]
+            _launch(kernel, width, int(n_motion), int(carry_in.dims[1]), int(basis.dims[0]),
+                    [carry_in.data, lane_in.data, params.data, basis.data], out.data)
+        except Exception as err:  # reported through XLA as the call's error, not swallowed
+            message = ctypes.create_string_buffer(f"flexjax cpu kernel: {err!r}".encode())
+            error = _ErrorArgs(ctypes.sizeof(_ErrorArgs), None,
+                               ctypes.cast(message, ctypes.c_char_p), _ERROR_INTERNAL)
+            return _ERROR_CREATE(frame.api.contents.error_create)(ctypes.byref(error))
+        return None
+
+    return _HANDLER(handle)
+
+
+def _target(ir: str, width: int) -> str:
+    """The FFI target running :func:`_kernel` of ``ir``, registered once per process; its name
+    is the IR's hash, so a program read back from JAX's persistent cache calls the same code."""
+    name = f"flexjax_cpu_kernel_{hashlib.sha256(ir.encode()).hexdigest()[:32]}_w{width}"
+    kernel = _kernel(ir)  # compiles under _LOCK, so not inside it here
+    with _LOCK:
+        if name not in _TARGETS:
+            handler = _handler(kernel, width)
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="cpu")
+            _TARGETS[name] = handler
+    return name
 
 
 _PROGRAMS: dict[tuple, tuple] = {}
@@ -404,14 +507,14 @@ VECTOR_BYTES = 32
 
 
 def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, width: int):
-    """(program, kernel) of a setting, memoised on what the IR depends on."""
+    """(program, FFI target name) of a setting, memoised on what the IR depends on."""
     math = vector_math(width, dtype) if width > 1 else {}
     key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
            integrate.NEWTON_SOLVER, np.dtype(dtype).name, width, tuple(sorted(math.items())))
     hit = _PROGRAMS.get(key)
     if hit is None or hit[0] is not problem.dynamics.chain:
         prog = _Program(st, dtype)
-        hit = (problem.dynamics.chain, prog, _kernel(_ir(prog, width, math)))
+        hit = (problem.dynamics.chain, prog, _target(_ir(prog, width, math), width))
         _PROGRAMS[key] = hit
     return hit[1], hit[2]
 
@@ -441,7 +544,8 @@ def default_width(dtype) -> int:
 def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
                        width: int | None = None):
     """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)`` on the CPU through the
-    LLVM-compiled lane program (a ``jax.pure_callback``, so it runs under ``jit``).
+    LLVM-compiled lane program (an XLA FFI custom call, so it runs under ``jit`` and the
+    program that calls it can be read back from JAX's persistent compilation cache).
 
     Args:
       problem: a ``Problem`` with the ``chain`` backend and a concrete robot model (its
@@ -464,7 +568,7 @@ def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: boo
     n, P = st.n, st.P
     dtype = problem.stiffness.dtype
     w, w_in = lanes.lane_waypoints(problem, increments, width)  # (B, P, n), (padded, P, n)
-    prog, kernel = _compiled_program(st, problem, dtype, width)
+    prog, target = _compiled_program(st, problem, dtype, width)
     size, batch = w.shape[0], w_in.shape[:1]
 
     def full(x):
@@ -483,10 +587,10 @@ def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: boo
                               problem.target_deflection]).astype(dtype)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
     basis = basis.reshape(st.n_total, prog.n_basis).astype(dtype)
-    out = jax.pure_callback(
-        lambda *a: _run(kernel, width, st.n_motion, *a),
-        jax.ShapeDtypeStruct(carry_in.shape, dtype),
-        carry_in, lane_in, params, basis, vmap_method="sequential")[:, :size]
+    steps = jnp.asarray([st.n_motion], jnp.int32)
+    out = jax.ffi.ffi_call(target, jax.ShapeDtypeStruct(carry_in.shape, dtype),
+                           vmap_method="sequential")(
+        carry_in, lane_in, params, basis, steps)[:, :size]
     carry = jax.tree_util.tree_unflatten(prog.tree, list(out))
     _, at_t, torque_max, tip_max, res_max = carry
     return lanes._metrics(problem, w, jnp.stack(at_t[0], axis=-1), jnp.stack(at_t[1], axis=-1),

@@ -696,9 +696,10 @@ def _shaped_baselines(shaped: baselines.ShapedBaselines) -> dict:
            "mode_damping_ratios": shaped.damping_ratio.tolist(),
            "shaper_duration_s": shaped.delay_s}
     for name, p in shaped.problems.items():
-        zero = jnp.zeros((p.n_waypoints, p.n_joints), p.basis_pos.dtype)
-        out[name] = {**metrics_dict(jax.device_get(_simulate(p, zero))),
-                     "arrival_time_s": p.duration}
+        # The recorded program: the shaped moves have the quintic's and cycloid's step count,
+        # so the program compiled for those serves them too (one XLA compile fewer, 4 s).
+        m, _ = recorded_run(p, jnp.zeros((p.n_waypoints, p.n_joints), p.basis_pos.dtype))
+        out[name] = {**metrics_dict(m), "arrival_time_s": p.duration}
     return out
 
 

@@ -164,3 +164,54 @@ def test_cp_pso_fitness_and_run_with_the_cpu_kernel():
     np.testing.assert_allclose(np.asarray(runs["llvm"]["state"].global_best_fitness),
                                np.asarray(runs["scan"]["state"].global_best_fitness),
                                rtol=ROUNDOFF)
+
+
+def test_kernel_is_an_ffi_call_and_its_errors_reach_the_caller(monkeypatch):
+    """The kernel enters the program as an XLA FFI custom call (no host callback, which would
+    keep the program out of JAX's persistent cache), and an exception on the host side is
+    raised to the caller, not turned into numbers."""
+    p = _problem()
+    x = _increments(p, 4)
+    text = jax.jit(lambda v: ck.simulate_batch_cpu(p, v, tip=False)).lower(x).as_text()
+    assert "flexjax_cpu_kernel_" in text and "callback" not in text
+
+    def broken(*args):
+        raise RuntimeError("lanes lost")
+
+    monkeypatch.setattr(ck, "_launch", broken)
+    with pytest.raises(Exception, match="flexjax cpu kernel: RuntimeError.*lanes lost"):
+        jax.block_until_ready(jax.jit(lambda v: ck.simulate_batch_cpu(p, v))(x + 1e-3))
+
+
+_CACHED_RUN = """
+import sys, jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_compilation_cache_dir", sys.argv[1])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+from test_lanes import _increments, _problem
+from flexjax import cpu_kernel as ck
+p = _problem("gl3")
+x = _increments(p, 4)
+out = jax.jit(lambda v: ck.simulate_batch_cpu(p, v, tip=False))(x)
+print(repr(out.residual_vibration_energy.tolist()))
+"""
+
+
+def test_a_program_with_the_kernel_is_read_back_from_the_persistent_cache(tmp_path):
+    """A second process finds the first one's compiled program in the cache (JAX's log says
+    so) and computes the same numbers with it."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_LOG_COMPILES="1", JAX_PLATFORMS="cpu",
+               PYTHONPATH=os.pathsep.join([os.path.dirname(__file__),
+                                           os.environ.get("PYTHONPATH", "")]))
+    runs = [subprocess.run([sys.executable, "-c", _CACHED_RUN, str(tmp_path / "cache")],
+                           env=env, capture_output=True, text=True, timeout=600)
+            for _ in range(2)]
+    for run in runs:
+        assert run.returncode == 0, run.stderr[-2000:]
+    hit = "Persistent compilation cache hit for 'jit__lambda'"
+    assert hit not in runs[0].stderr and hit in runs[1].stderr
+    assert runs[0].stdout == runs[1].stdout

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -28,11 +27,13 @@ from flexjax.online import shaping
 SHAPED_MODES = ("first", "all")
 
 
-@jax.jit
-def _mass_and_curvature(dyn, q):
+def _mass_and_curvature_of(dyn, q):
     """M(q) and G(q) = ∂g/∂q, (n, n) each, in one compiled call (op by op, the Hessian's
     dispatch alone took seconds)."""
     return dyn.terms(q, jnp.zeros_like(q))[0], dyn.gravity_curvature(q)
+
+
+_mass_and_curvature = rollout.one_shot_jit(_mass_and_curvature_of)
 
 
 def mode_frequencies(problem: rollout.Problem, q=None) -> tuple[np.ndarray, np.ndarray]:

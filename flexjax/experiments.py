@@ -121,8 +121,7 @@ def metrics_dict(m: rollout.Metrics) -> dict[str, Any]:
     return out
 
 
-_simulate_recorded = jax.jit(lambda p, inc: rollout.simulate(p, inc, record=True))
-_simulate = jax.jit(rollout.simulate)
+_simulate_recorded = rollout.one_shot_jit(lambda p, inc: rollout.simulate(p, inc, record=True))
 
 
 def _zero_increments(problem: rollout.Problem) -> jax.Array:

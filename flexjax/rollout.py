@@ -172,7 +172,25 @@ def _basis(kind: str, times: np.ndarray, duration: float, n_waypoints: int) -> t
     return traj.Basis(embed(ptp.pos), embed(ptp.vel), embed(ptp.acc))
 
 
-_static_deflection = jax.jit(static_deflection, static_argnames="iterations")
+def one_shot_jit(fn, **jit_kw):
+    """``jax.jit(fn)`` for a program that a command runs once or a few times (an evaluation,
+    not the optimiser's loop), compiled on a CPU with XLA's loop emitters instead of its fusion
+    emitters (``xla_cpu_use_fusion_emitters = False``): 30-45% less compile time for a run
+    that is mostly compile (experiment A's recorded simulation 3.8 → 2.6 s, the static
+    deflection 2.8 → 1.9 s; results equal to 3e-16). The backend is read at the first call."""
+    jitted = []
+
+    def call(*args, **kwargs):
+        if not jitted:
+            cpu = jax.default_backend() == "cpu"
+            opts = {"xla_cpu_use_fusion_emitters": False} if cpu else None
+            jitted.append(jax.jit(fn, compiler_options=opts, **jit_kw))
+        return jitted[0](*args, **kwargs)
+
+    return call
+
+
+_static_deflection = one_shot_jit(static_deflection, static_argnames="iterations")
 
 
 #: A step whose Newton force residual exceeds this fraction of max(K)·1 rad counts as diverged.

@@ -288,6 +288,9 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     kernel = resolve_kernel(cfg.simulation.kernel, problem)
     if kernel != "scan" and problem.dynamics.backend != "chain":
         raise ConfigError("simulation.kernel", f"{kernel!r} needs the 'chain' dynamics backend")
+    if kernel == "llvm" and jax.default_backend() != "cpu":
+        raise ConfigError("simulation.kernel", f"'llvm' runs where JAX runs on the CPU, not on "
+                          f"{jax.default_backend()!r}: use 'auto' or 'scan' (or JAX_PLATFORMS=cpu)")
     layout = "stages" if kernel == "pallas-stages" else "lanes"
 
     def fitness_of(prob, x):

@@ -98,6 +98,20 @@ def test_auto_kernel_falls_back_to_the_scan_where_a_primitive_has_no_instruction
     assert experiments.resolve_kernel("auto", p) == "scan"
 
 
+def test_llvm_kernel_by_name_off_the_cpu_is_a_config_error(monkeypatch):
+    """The kernel's FFI target is registered for the CPU only: asking for it by name where JAX
+    runs on a GPU names the field and what to use instead, before anything compiles."""
+    from flexjax import experiments
+    from flexjax.errors import ConfigError
+    from flexjax.io.config import load_config, with_overrides
+
+    setup = experiments.make_setup(with_overrides(load_config("quick_a"),
+                                                  {"simulation.kernel": "llvm"}))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    with pytest.raises(ConfigError, match="simulation.kernel.*'llvm' runs where JAX runs on"):
+        experiments.make_optimisation(setup)
+
+
 def test_cpu_kernel_in_float32():
     p32 = _problem(dtype=jnp.float32)
     p64 = _problem()

@@ -13,7 +13,9 @@ Sets (``--only`` picks a subset by name):
   ``two_cores`` (flexjax's CPU kernel and scan on both cores vs ``mujoco.rollout`` on both),
   ``pso`` (experiment A with CP-PSO's CPU default, the CPU kernel, vs pyswarms + Radau,
   evosax), ``online`` (DKA / monitor latency vs Ruckig), ``roofline`` (the CPU kernel's
-  vector instruction rate against this core's measured peak, trigonometry's share);
+  vector instruction rate against this core's measured peak, trigonometry's share), ``ffi``
+  (the kernel's cost per call as an FFI call vs a host callback, ``flexjax optimize`` with an
+  empty and a filled compilation cache);
 * GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs
   swarm), ``gpu_peers`` (flexjax vs MJX and diffrax at the accuracy target).
 """
@@ -38,10 +40,11 @@ SCRIPTS = {
     "online": ("bench_online.py", ["--calls", "2000", "--repeats", "2"], "online_cpu.json", True),
     "roofline": ("bench_cpu_roofline.py", ["--batch", "16", "--repeats", "3"],
                  "cpu_roofline_cpu.json", True),
+    "ffi": ("bench_cpu_ffi.py", ["--repeats", "3", "--calls", "20"], "cpu_ffi_cpu.json", True),
     "gpu": ("bench_gpu.py", ["--max-batch", "4096", "--swarms", "1,64"], "gpu.json", False),
     "gpu_peers": ("bench_gpu_peers.py", ["--quick"], "gpu_peers.json", False),
 }
-CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online", "roofline")
+CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online", "roofline", "ffi")
 GPU_SET = ("gpu", "gpu_peers")
 
 

@@ -10,6 +10,7 @@ References: Cao et al. 2019, section II.C–D and IV.A; flexjax DESIGN §2–5.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import jax
@@ -178,16 +179,13 @@ def one_shot_jit(fn, **jit_kw):
     emitters (``xla_cpu_use_fusion_emitters = False``): 30-45% less compile time for a run
     that is mostly compile (experiment A's recorded simulation 3.8 → 2.6 s, the static
     deflection 2.8 → 1.9 s; results equal to 3e-16). The backend is read at the first call."""
-    jitted = []
+    @functools.cache
+    def jitted():
+        cpu = jax.default_backend() == "cpu"
+        opts = {"xla_cpu_use_fusion_emitters": False} if cpu else None
+        return jax.jit(fn, compiler_options=opts, **jit_kw)
 
-    def call(*args, **kwargs):
-        if not jitted:
-            cpu = jax.default_backend() == "cpu"
-            opts = {"xla_cpu_use_fusion_emitters": False} if cpu else None
-            jitted.append(jax.jit(fn, compiler_options=opts, **jit_kw))
-        return jitted[0](*args, **kwargs)
-
-    return call
+    return lambda *args, **kwargs: jitted()(*args, **kwargs)
 
 
 _static_deflection = one_shot_jit(static_deflection, static_argnames="iterations")

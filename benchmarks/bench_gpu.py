@@ -105,7 +105,7 @@ def main():
                         "0.0125, the fastest setting meeting the accuracy target")
     p.add_argument("--small-dots", default=None, choices=("dot", "elementwise", "auto"),
                    help="flexjax._small.SMALL_DOTS for every run of this process")
-    p.add_argument("--kernel", default="scan", choices=("scan", "pallas", "pallas-stages"),
+    p.add_argument("--kernel", default="scan", choices=("scan", "pallas", "pallas-stages", "llvm"),
                    help="simulation.kernel of the experiment A runs: the vmapped scan or the "
                         "lane-major Pallas kernel")
     args = p.parse_args()

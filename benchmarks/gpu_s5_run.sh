@@ -12,6 +12,9 @@
 #   expa_pallas  bench_gpu.py's experiment A and per-iteration time vs swarm with the kernel
 #            (simulation.kernel = "pallas"); compare with expa / expa_ew of the same call
 #   expa_stages  the same with the kernel's stages layout (simulation.kernel = "pallas-stages")
+#   llvm     bench_gpu_peers.py: the NVPTX-compiled lane program (flexjax.gpu_kernel, session 13),
+#            threads per block LLVM_BLOCKS, against the vmapped scan at the largest batch
+#   expa_llvm  bench_gpu.py's experiment A with it (simulation.kernel = "llvm")
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -51,6 +54,11 @@ for stage in ${STAGES:-solver scaling expa}; do
               --skip flexjax,mjx,diffrax --pallas-batches ${PALLAS_BATCHES:-4096,65536} \
               --pallas-blocks ${PALLAS_BLOCKS:-32,stages:8} --pallas-dtypes ${PALLAS_DTYPES:-float64} \
               2>&1 | log gpu_pallas.log ;;
+    llvm) timeout ${T_LLVM:-200} python3 benchmarks/bench_gpu_peers.py --json $OUT/gpu_llvm.json \
+              --skip flexjax,mjx,diffrax --pallas-batches ${LLVM_BATCHES:-1024,4096,16384,65536} \
+              --pallas-blocks ${LLVM_BLOCKS:-llvm:64,llvm:128} --pallas-dtypes ${LLVM_DTYPES:-float64,float32} \
+              2>&1 | log gpu_llvm.log ;;
+    expa_llvm) expa dot pso_llvm --kernel llvm ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \
               --json $OUT/compile.json 2>&1 | log compile.log ;;
   esac

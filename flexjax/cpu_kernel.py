@@ -147,15 +147,24 @@ def _libmvec(f32: bool, width: int) -> tuple[tuple[str, str], ...]:
     return ()
 
 
-def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None) -> str:
+def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None,
+        gpu: bool = False) -> str:
     """LLVM IR of ``void kernel(i64 lo, i64 hi, i64 nb, T* carry_in, T* lane_in, T* params,
     T* basis, i64 n_motion, i64 n_total, T* out)``: lanes lo..hi-1 (a multiple of ``width``
     apart) of carry_in (C, nb) run n_total steps (arriving after n_motion), basis (n_total,
     3·s·P); the final carries go to out (C, nb). With ``width`` > 1 each operation acts on
     ``width`` adjacent lanes at once (LLVM vectors: one SIMD instruction where the CPU has it);
     the step counter and its comparisons stay scalar, shared by the lanes. ``math`` maps sin
-    and cos to vector functions to call instead of LLVM's intrinsics (:func:`vector_math`)."""
+    and cos to vector functions to call instead of LLVM's intrinsics (:func:`vector_math`).
+
+    With ``gpu`` (NVPTX, ``width`` 1) the function is a CUDA kernel ``kernel(i64 nb,
+    T* carry_in, T* lane_in, T* params, T* basis, i32* steps, i64 n_total, T* out)``: thread
+    ``blockIdx.x·blockDim.x + threadIdx.x`` runs that lane (none past ``nb``) and the arrival
+    step is read from device memory (``steps[0]``), so launching it needs no copy to the host.
+    The step body is the same text as the CPU's."""
     math = math or {}
+    if gpu and width != 1:
+        raise ValueError(f"the gpu kernel runs one lane per thread (width 1), got {width}")
     f32 = prog.dtype == np.float32
     S, sfx = ("float", "f32") if f32 else ("double", "f64")
     V = S if width == 1 else f"<{width} x {S}>"  # a lane value
@@ -291,6 +300,17 @@ def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None) -> s
         store.append(f"  %o{i}.p = getelementptr {S}, ptr %out, i64 %ci{i}.o")
         store.append(f"  store {V} %c{i}, ptr %o{i}.p, align {4 if f32 else 8}")
     decls = [f"declare {V} @{name}({', '.join([V] * arity)})" for name, arity in sorted(used)]
+    if gpu:
+        return "\n".join([*decls, *_GPU_DECLS, "", f"define void @kernel({_GPU_ARGS}) {{",
+                          *_GPU_ENTRY, "lane_body:", *lane, "  br label %step_check",
+                          "step_check:",
+                          "  %index = phi i64 [0, %lane_body], [%index_next, %step_body]", *phis,
+                          "  %more_steps = icmp slt i64 %index, %n_total",
+                          "  br i1 %more_steps, label %step_body, label %lane_end",
+                          "step_body:", f"  %xbase = mul i64 %index, {prog.n_basis}", *step,
+                          *body, "  %index_next = add i64 %index, 1", "  br label %step_check",
+                          "lane_end:", *store, "  br label %exit", "exit:", "  ret void", "}",
+                          *_GPU_METADATA, ""])
     args = ("i64 %lo, i64 %hi, i64 %nb, ptr noalias %carry_in, ptr noalias %lane_in, "
             "ptr noalias %params, ptr noalias %basis, i64 %n_motion, i64 %n_total, "
             "ptr noalias %out")
@@ -309,6 +329,27 @@ def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None) -> s
         "  %index_next = add i64 %index, 1", "  br label %step_check",
         "lane_end:", *store, f"  %b_next = add i64 %b, {width}", "  br label %lane_loop",
         "exit:", "  ret void", "}", ""])
+
+
+#: The CUDA kernel's frame (:func:`_ir` with ``gpu``): the lane is the thread's global index,
+#: the inputs are only read (``readonly``: NVPTX may load them through the read-only cache),
+#: and the metadata marks ``kernel`` as an entry point (LLVM before 20 reads only this; later
+#: versions turn it into the ``ptx_kernel`` calling convention).
+_GPU_ARGS = ("i64 %nb, ptr noalias readonly %carry_in, ptr noalias readonly %lane_in, "
+             "ptr noalias readonly %params, ptr noalias readonly %basis, "
+             "ptr noalias readonly %steps, i64 %n_total, ptr noalias %out")
+_GPU_DECLS = ("declare i32 @llvm.nvvm.read.ptx.sreg.tid.x()",
+              "declare i32 @llvm.nvvm.read.ptx.sreg.ctaid.x()",
+              "declare i32 @llvm.nvvm.read.ptx.sreg.ntid.x()")
+_GPU_ENTRY = ("entry:", "  %tid32 = call i32 @llvm.nvvm.read.ptx.sreg.tid.x()",
+              "  %ctaid32 = call i32 @llvm.nvvm.read.ptx.sreg.ctaid.x()",
+              "  %ntid32 = call i32 @llvm.nvvm.read.ptx.sreg.ntid.x()",
+              "  %tid = zext i32 %tid32 to i64", "  %ctaid = zext i32 %ctaid32 to i64",
+              "  %ntid = zext i32 %ntid32 to i64", "  %first = mul i64 %ctaid, %ntid",
+              "  %b = add i64 %first, %tid", "  %n_motion32 = load i32, ptr %steps, align 4",
+              "  %n_motion = sext i32 %n_motion32 to i64", "  %in_range = icmp slt i64 %b, %nb",
+              "  br i1 %in_range, label %lane_body, label %exit")
+_GPU_METADATA = ("!nvvm.annotations = !{!0}", '!0 = !{ptr @kernel, !"kernel", i32 1}')
 
 
 _COMPILED: dict[str, object] = {}  # IR hash → llvmlite execution engine
@@ -565,10 +606,17 @@ def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: boo
         raise ValueError("the cpu kernel needs the chain backend and a concrete robot model "
                          "(not a jit argument nor batched over problems)")
     st = lanes._Setup(problem, tip, loop=False, layout="lanes")
+    prog, target = _compiled_program(st, problem, problem.stiffness.dtype, width)
+    return run_program(problem, increments, tip, st, prog, target, width)
+
+
+def run_program(problem: rollout.Problem, increments: jax.Array, tip: bool, st: lanes._Setup,
+                prog: _Program, target: str, width: int):
+    """The FFI call of a compiled lane program (``target``, CPU or GPU: the same arguments) on
+    (B, N, n) ``increments``, B padded to a multiple of ``width``; ``Metrics`` with (B,) fields."""
     n, P = st.n, st.P
     dtype = problem.stiffness.dtype
     w, w_in = lanes.lane_waypoints(problem, increments, width)  # (B, P, n), (padded, P, n)
-    prog, target = _compiled_program(st, problem, dtype, width)
     size, batch = w.shape[0], w_in.shape[:1]
 
     def full(x):

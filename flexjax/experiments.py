@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import baselines, cpu_kernel, lanes, rollout
+from flexjax import baselines, cpu_kernel, gpu_kernel, lanes, rollout
 from flexjax import objective as obj
 from flexjax import trajectory as traj
 from flexjax.errors import ConfigError
@@ -288,9 +288,11 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     kernel = resolve_kernel(cfg.simulation.kernel, problem)
     if kernel != "scan" and problem.dynamics.backend != "chain":
         raise ConfigError("simulation.kernel", f"{kernel!r} needs the 'chain' dynamics backend")
-    if kernel == "llvm" and jax.default_backend() != "cpu":
-        raise ConfigError("simulation.kernel", f"'llvm' runs where JAX runs on the CPU, not on "
-                          f"{jax.default_backend()!r}: use 'auto' or 'scan' (or JAX_PLATFORMS=cpu)")
+    if kernel == "llvm" and jax.default_backend() not in ("cpu", "gpu"):
+        raise ConfigError("simulation.kernel", f"'llvm' runs where JAX runs on the CPU or an "
+                          f"NVIDIA GPU, not on {jax.default_backend()!r}: use 'auto' or 'scan'")
+    llvm_batch = (gpu_kernel.simulate_batch_gpu if jax.default_backend() == "gpu"
+                  else cpu_kernel.simulate_batch_cpu)
     layout = "stages" if kernel == "pallas-stages" else "lanes"
 
     def fitness_of(prob, x):
@@ -303,7 +305,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
             # tasks of one batch share the robot (run_optimize_tasks checks it).
             prob = dataclasses.replace(prob, dynamics=problem.dynamics)
             if kernel == "llvm":
-                m = cpu_kernel.simulate_batch_cpu(prob, inc, tip=False)
+                m = llvm_batch(prob, inc, tip=False)
             else:
                 m = lanes.simulate_batch_pallas(prob, inc, tip=False, layout=layout)
         else:

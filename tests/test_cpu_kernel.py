@@ -98,16 +98,17 @@ def test_auto_kernel_falls_back_to_the_scan_where_a_primitive_has_no_instruction
     assert experiments.resolve_kernel("auto", p) == "scan"
 
 
-def test_llvm_kernel_by_name_off_the_cpu_is_a_config_error(monkeypatch):
-    """The kernel's FFI target is registered for the CPU only: asking for it by name where JAX
-    runs on a GPU names the field and what to use instead, before anything compiles."""
+def test_llvm_kernel_by_name_off_cpu_and_cuda_is_a_config_error(monkeypatch):
+    """The kernel's FFI targets are registered for the CPU and CUDA only: asking for it by name
+    where JAX runs elsewhere names the field and what to use instead, before anything
+    compiles."""
     from flexjax import experiments
     from flexjax.errors import ConfigError
     from flexjax.io.config import load_config, with_overrides
 
     setup = experiments.make_setup(with_overrides(load_config("quick_a"),
                                                   {"simulation.kernel": "llvm"}))
-    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(jax, "default_backend", lambda: "tpu")
     with pytest.raises(ConfigError, match="simulation.kernel.*'llvm' runs where JAX runs on"):
         experiments.make_optimisation(setup)
 

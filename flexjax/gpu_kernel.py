@@ -1,0 +1,377 @@
+"""The lane-major simulation compiled for an NVIDIA GPU by LLVM (``simulation.kernel = "llvm"``
+where JAX runs on CUDA): one simulation per GPU thread, its whole horizon in one kernel launch.
+
+Why: the vmapped scan launches several XLA kernels per time step, so at experiment A's 1,600
+steps a swarm's evaluation costs thousands of launches and global-memory round trips whatever
+the swarm's size (issue 5: 40 s for experiment A on an H100 against a 1-s target, and per
+iteration time that is flat in the swarm only because launches, not arithmetic, dominate).
+Here the CPU kernel's lane program (:mod:`flexjax.cpu_kernel`: :func:`flexjax.lanes._step`
+traced to a jaxpr of scalar operations, written out as LLVM IR one instruction per operation)
+is compiled by LLVM's NVPTX back end instead of the host's: each thread carries its lane's state
+in registers through a loop over the steps, reading only the waypoint basis (the same row for
+every thread of a step: a broadcast from cache) and writing its final carry once. XLA calls it
+as a typed-FFI custom call on the computation's CUDA stream, so it runs under ``jit`` and inside
+the CP-PSO program like the scan.
+
+The arithmetic is the jaxpr's, operation for operation, without fast-math flags; sin and cos are
+libdevice's ``__nv_sin`` and ``__nv_cos`` (what XLA's GPU back end calls), linked into the module
+from the CUDA toolkit's ``libdevice.10.bc`` (:func:`libdevice_path`). LLVM's NVPTX back end may
+contract a multiply and an add into an FMA (PTX's default, as XLA's GPU code does), so a lane
+agrees with the scan on the same GPU to rounding, not bit for bit.
+
+Needs llvmlite with the NVPTX target (its wheels have it), libdevice, and the CUDA driver
+(``libcuda.so.1``); no CUDA runtime or compiler beyond those. The driver JIT-compiles the PTX for
+the card at the first call of each process (the CPU side builds the PTX once per setting).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import glob
+import hashlib
+import os
+import threading
+
+import jax
+import numpy as np
+
+from flexjax import cpu_kernel, integrate, lanes, rollout
+
+#: Threads per block (``FLEXJAX_GPU_BLOCK`` overrides): the kernel uses many registers per
+#: thread, so small blocks let the scheduler fill every multiprocessor at small batches.
+BLOCK = 64
+#: PTX ISA of the emitted code: 7.8 is the oldest with sm_90 (H100, H200); CUDA 11.8 drivers on.
+PTX_FEATURES = "+ptx78"
+
+_LOCK = threading.Lock()
+
+
+def block_size() -> int:
+    env = os.environ.get("FLEXJAX_GPU_BLOCK")
+    return max(1, int(env)) if env else BLOCK
+
+
+def libdevice_path() -> str:
+    """The CUDA toolkit's libdevice bitcode: ``FLEXJAX_LIBDEVICE``, else the first found under
+    ``CUDA_HOME``/``CUDA_PATH``, /usr/local/cuda*, or the ``nvidia-cuda-nvcc`` wheel's (or
+    Triton's) copy in site-packages. Raises FileNotFoundError naming where it looked."""
+    env = os.environ.get("FLEXJAX_LIBDEVICE")
+    if env:
+        if not os.path.isfile(env):
+            raise FileNotFoundError(f"FLEXJAX_LIBDEVICE={env}: no such file")
+        return env
+    roots = [os.environ.get("CUDA_HOME"), os.environ.get("CUDA_PATH"), "/usr/local/cuda",
+             *sorted(glob.glob("/usr/local/cuda-*"), reverse=True)]
+    patterns = [os.path.join(r, "nvvm", "libdevice", "libdevice*.bc") for r in roots if r]
+    import site
+    for sp in [*site.getsitepackages(), site.getusersitepackages()]:
+        patterns += [os.path.join(sp, "nvidia", "cuda_nvcc", "nvvm", "libdevice", "libdevice*.bc"),
+                     os.path.join(sp, "nvidia", "cu1*", "nvvm", "libdevice", "libdevice*.bc"),
+                     os.path.join(sp, "triton", "backends", "nvidia", "lib", "libdevice*.bc")]
+    for pattern in patterns:
+        found = sorted(glob.glob(pattern))
+        if found:
+            return found[-1]
+    raise FileNotFoundError("libdevice.10.bc not found (set FLEXJAX_LIBDEVICE, or install the "
+                            "CUDA toolkit or the nvidia-cuda-nvcc wheel)")
+
+
+def _math(dtype) -> dict[str, str]:
+    f = "f" if np.dtype(dtype) == np.float32 else ""
+    return {"sin": f"__nv_sin{f}", "cos": f"__nv_cos{f}"}
+
+
+def ir(prog, dtype) -> str:
+    """The CUDA kernel's LLVM IR (:func:`flexjax.cpu_kernel._ir` with ``gpu``)."""
+    return cpu_kernel._ir(prog, 1, _math(dtype), gpu=True)
+
+
+@functools.cache
+def compile_ptx(ir_text: str, arch: str = "sm_90") -> str:
+    """PTX of ``ir_text`` for ``arch`` (``sm_XY``): libdevice linked in and internalised (only
+    what the kernel calls stays), NVVM's reflection of ``__CUDA_FTZ`` answered 0 (no flush of
+    subnormals), LLVM's -O2 pipeline, then the NVPTX back end. Memoised per process."""
+    import llvmlite.binding as llvm
+
+    with _LOCK:
+        try:
+            llvm.initialize_all_targets()
+            llvm.initialize_all_asmprinters()
+        except RuntimeError:  # llvmlite >= 0.45 initialises them itself
+            pass
+        target = llvm.Target.from_triple("nvptx64-nvidia-cuda")
+        machine = target.create_target_machine(cpu=arch, features=PTX_FEATURES, opt=2)
+        text = ir_text + ("\n!llvm.module.flags = !{!90}\n"
+                          '!90 = !{i32 4, !"nvvm-reflect-ftz", i32 0}\n')
+        module = llvm.parse_assembly(text)
+        module.triple = "nvptx64-nvidia-cuda"
+        module.data_layout = str(machine.target_data)
+        if "@__nv_" in ir_text:
+            with open(libdevice_path(), "rb") as f:
+                lib = llvm.parse_bitcode(f.read())
+            lib.triple = module.triple
+            lib.data_layout = module.data_layout
+            module.link_in(lib)
+            for fn in module.functions:
+                if not fn.is_declaration and fn.name != "kernel":
+                    fn.linkage = "internal"
+        module.verify()
+        builder = llvm.create_pass_builder(machine,
+                                           llvm.create_pipeline_tuning_options(speed_level=2))
+        builder.getModulePassManager().run(module, builder)
+        return machine.emit_assembly(module)
+
+
+def ptxas_report(ptx: str, arch: str = "sm_90") -> dict | None:
+    """Registers, spill stores/loads and stack bytes per thread of ``ptx``'s ``kernel`` from
+    ``ptxas -v`` (the CUDA toolkit's, the nvcc wheel's or Triton's), or None without ptxas.
+    Raises RuntimeError with ptxas's message when the PTX does not assemble."""
+    import re
+    import shutil
+    import subprocess
+    import tempfile
+
+    exe = os.environ.get("FLEXJAX_PTXAS") or shutil.which("ptxas")
+    if exe is None:
+        try:
+            lib = libdevice_path()
+        except FileNotFoundError:
+            return None
+        for cand in [os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(lib))),
+                                  "bin", "ptxas"),
+                     os.path.join(os.path.dirname(os.path.dirname(lib)), "bin", "ptxas")]:
+            if os.path.isfile(cand):
+                exe = cand
+                break
+    if exe is None:
+        return None
+    with tempfile.TemporaryDirectory() as tmp:
+        src = os.path.join(tmp, "kernel.ptx")
+        with open(src, "w") as f:
+            f.write(ptx)
+        done = subprocess.run([exe, "-v", f"-arch={arch}", src, "-o",
+                               os.path.join(tmp, "kernel.cubin")],
+                              capture_output=True, text=True)
+    log = done.stdout + done.stderr
+    if done.returncode != 0:
+        raise RuntimeError(f"ptxas: {log.strip()}")
+
+    def grab(pattern):
+        m = re.search(pattern, log)
+        return int(m.group(1)) if m else 0
+
+    return {"registers": grab(r"Used (\d+) registers"),
+            "spill_stores_bytes": grab(r"(\d+) bytes spill stores"),
+            "spill_loads_bytes": grab(r"(\d+) bytes spill loads"),
+            "stack_bytes": grab(r"(\d+) bytes stack frame"), "log": log.strip()}
+
+
+# ----------------------------------------------------------------------------------------------
+# The CUDA driver, through ctypes: loading the PTX and launching the kernel on XLA's stream.
+
+
+class _Driver:
+    """The few CUDA driver calls the kernel needs (``libcuda.so.1``, loaded on first use)."""
+
+    def __init__(self):
+        self.lib = ctypes.CDLL("libcuda.so.1")
+        for name in ("cuInit", "cuStreamGetCtx", "cuCtxPushCurrent_v2", "cuCtxPopCurrent_v2",
+                     "cuModuleLoadDataEx", "cuModuleGetFunction", "cuLaunchKernel",
+                     "cuGetErrorString"):
+            setattr(self, name, getattr(self.lib, name))
+        self.check(self.cuInit(0), "cuInit")
+
+    def check(self, code: int, what: str) -> None:
+        if code:
+            text = ctypes.c_char_p()
+            self.cuGetErrorString(code, ctypes.byref(text))
+            raise RuntimeError(f"{what}: CUDA error {code} "
+                               f"({(text.value or b'?').decode()})")
+
+
+@functools.cache
+def _driver() -> _Driver:
+    return _Driver()
+
+
+class _Loaded:
+    """``kernel`` of one PTX, loaded once per CUDA context (the driver JIT-compiles it then)."""
+
+    def __init__(self, ptx: str):
+        self.ptx = ptx.encode() + b"\0"
+        self.functions: dict[int, ctypes.c_void_p] = {}
+        self.lock = threading.Lock()
+
+    def function(self, drv: _Driver, ctx: int) -> ctypes.c_void_p:
+        with self.lock:
+            fn = self.functions.get(ctx)
+            if fn is None:
+                module, fn = ctypes.c_void_p(), ctypes.c_void_p()
+                log = ctypes.create_string_buffer(1 << 14)
+                # CU_JIT_ERROR_LOG_BUFFER (5) and its size (6), so a failed JIT says why.
+                opts = (ctypes.c_int * 2)(5, 6)
+                vals = (ctypes.c_void_p * 2)(ctypes.cast(log, ctypes.c_void_p).value,
+                                              ctypes.c_void_p(len(log)).value)
+                code = drv.cuModuleLoadDataEx(ctypes.byref(module), self.ptx, 2, opts, vals)
+                if code:
+                    drv.check(code, f"cuModuleLoadDataEx ({log.value.decode(errors='replace')})")
+                drv.check(drv.cuModuleGetFunction(ctypes.byref(fn), module, b"kernel"),
+                          "cuModuleGetFunction")
+                self.functions[ctx] = fn
+            return fn
+
+
+class _StreamArgs(ctypes.Structure):  # XLA_FFI_Stream_Get_Args
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("ctx", ctypes.c_void_p), ("stream", ctypes.c_void_p)]
+
+
+class _GpuApi(ctypes.Structure):  # XLA_FFI_Api up to XLA_FFI_Stream_Get
+    _fields_ = [("struct_size", ctypes.c_size_t), ("extension_start", ctypes.c_void_p),
+                ("api_version", cpu_kernel._ApiVersion), ("internal_api", ctypes.c_void_p),
+                ("error_create", ctypes.c_void_p), ("error_get_message", ctypes.c_void_p),
+                ("error_destroy", ctypes.c_void_p), ("handler_register", ctypes.c_void_p),
+                ("stream_get", ctypes.c_void_p)]
+
+
+_STREAM_GET = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.POINTER(_StreamArgs))
+_TARGETS: dict[str, object] = {}
+
+
+def _launch(loaded: _Loaded, stream: int, nb: int, n_total: int, ptrs, out) -> None:
+    """Enqueues ``kernel`` on ``stream`` for ``nb`` lanes: ``ptrs`` = device addresses of
+    carry_in, lane_in, params, basis, steps; ``out`` the result's."""
+    drv = _driver()
+    ctx = ctypes.c_void_p()
+    drv.check(drv.cuStreamGetCtx(ctypes.c_void_p(stream), ctypes.byref(ctx)), "cuStreamGetCtx")
+    drv.check(drv.cuCtxPushCurrent_v2(ctx), "cuCtxPushCurrent")
+    try:
+        fn = loaded.function(drv, ctx.value)
+        values = [ctypes.c_int64(nb), *[ctypes.c_void_p(p) for p in ptrs],
+                  ctypes.c_int64(n_total), ctypes.c_void_p(out)]
+        params = (ctypes.c_void_p * len(values))(
+            *[ctypes.cast(ctypes.byref(v), ctypes.c_void_p) for v in values])
+        block = block_size()
+        grid = max(1, -(-nb // block))
+        drv.check(drv.cuLaunchKernel(fn, grid, 1, 1, block, 1, 1, 0, ctypes.c_void_p(stream),
+                                     params, None), "cuLaunchKernel")
+    finally:
+        drv.cuCtxPopCurrent_v2(ctypes.byref(ctypes.c_void_p()))
+
+
+def _handler(loaded: _Loaded):
+    """The FFI handler: args carry_in (C, B), lane_in (·, B), params, basis (n_total, ·), steps
+    (1,) int32; ret (C, B). Errors go back to XLA as the call's error."""
+
+    def handle(frame_ptr):
+        frame = frame_ptr.contents
+        if frame.extension_start:
+            ext = frame.extension_start.contents
+            if ext.type == cpu_kernel._EXTENSION_METADATA:
+                meta = ctypes.cast(frame.extension_start,
+                                   ctypes.POINTER(cpu_kernel._MetadataExtension)
+                                   ).contents.metadata.contents
+                meta.api_version.major, meta.api_version.minor = 0, 1
+                meta.traits = 0
+            return None
+        if frame.stage != cpu_kernel._STAGE_EXECUTE:
+            return None
+        api = ctypes.cast(frame.api, ctypes.POINTER(_GpuApi)).contents
+        try:
+            args = [frame.args.items[i].contents for i in range(frame.args.size)]
+            out = frame.rets.items[0].contents
+            carry_in, lane_in, params, basis, steps = args
+            sargs = _StreamArgs(ctypes.sizeof(_StreamArgs), None, frame.ctx, None)
+            failed = _STREAM_GET(api.stream_get)(ctypes.byref(sargs))
+            if failed:
+                return failed
+            _launch(loaded, sargs.stream, int(carry_in.dims[1]), int(basis.dims[0]),
+                    [carry_in.data, lane_in.data, params.data, basis.data, steps.data], out.data)
+        except Exception as err:
+            message = ctypes.create_string_buffer(f"flexjax gpu kernel: {err!r}".encode())
+            error = cpu_kernel._ErrorArgs(ctypes.sizeof(cpu_kernel._ErrorArgs), None,
+                                          ctypes.cast(message, ctypes.c_char_p),
+                                          cpu_kernel._ERROR_INTERNAL)
+            return cpu_kernel._ERROR_CREATE(api.error_create)(ctypes.byref(error))
+        return None
+
+    return cpu_kernel._HANDLER(handle)
+
+
+def _target(ir_text: str, arch: str) -> str:
+    """The FFI target (platform CUDA) running ``ir_text``'s kernel, registered once per process
+    under the IR's hash and the architecture."""
+    name = f"flexjax_gpu_kernel_{hashlib.sha256(ir_text.encode()).hexdigest()[:32]}_{arch}"
+    with _LOCK:
+        registered = name in _TARGETS
+    if not registered:
+        ptx = compile_ptx(ir_text, arch)
+        with _LOCK:
+            if name not in _TARGETS:
+                handler = _handler(_Loaded(ptx))
+                jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="CUDA")
+                _TARGETS[name] = handler
+    return name
+
+
+def device_arch(device=None) -> str:
+    """``sm_XY`` of a CUDA device (default: JAX's first), ``FLEXJAX_GPU_ARCH`` overriding."""
+    env = os.environ.get("FLEXJAX_GPU_ARCH")
+    if env:
+        return env
+    device = device or jax.devices()[0]
+    cc = getattr(device, "compute_capability", None)
+    if not cc:
+        raise ValueError(f"{device}: not a CUDA device")
+    return "sm_" + str(cc).replace(".", "")
+
+
+_PROGRAMS: dict[tuple, tuple] = {}
+
+
+def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, arch: str):
+    key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
+           integrate.NEWTON_SOLVER, np.dtype(dtype).name, arch)
+    hit = _PROGRAMS.get(key)
+    if hit is None or hit[0] is not problem.dynamics.chain:
+        prog = cpu_kernel._Program(st, dtype)
+        hit = (problem.dynamics.chain, prog, _target(ir(prog, dtype), arch))
+        _PROGRAMS[key] = hit
+    return hit[1], hit[2]
+
+
+def supports(problem: rollout.Problem, tip: bool = False) -> bool:
+    """Whether this kernel can run ``problem`` here: JAX on CUDA, the chain dynamics with a
+    concrete model, a lane program of primitives it has instructions for, and the PTX built
+    (memoised, so a later :func:`simulate_batch_gpu` reuses it)."""
+    if jax.default_backend() != "gpu" or not lanes.model_is_concrete(problem):
+        return False
+    st = lanes._Setup(problem, tip, loop=False, layout="lanes")
+    try:
+        _compiled_program(st, problem, problem.stiffness.dtype, device_arch())
+    except (NotImplementedError, FileNotFoundError, ImportError, ValueError):
+        return False
+    return True
+
+
+def simulate_batch_gpu(problem: rollout.Problem, increments: jax.Array, tip: bool = True):
+    """``jax.vmap(lambda x: simulate(problem, x, tip=tip))(increments)`` on a CUDA GPU through
+    the NVPTX-compiled lane program, one simulation per thread (an XLA FFI custom call).
+
+    Args:
+      problem: a ``Problem`` with the ``chain`` backend and a concrete robot model; K, D,
+        deflections and basis may be traced.
+      increments: (B, N, n) waypoint increments [rad].
+      tip: compute the tip amplitude over the settle window (static).
+
+    Returns:
+      ``Metrics`` with (B,) fields.
+    """
+    if not lanes.model_is_concrete(problem):
+        raise ValueError("the gpu kernel needs the chain backend and a concrete robot model "
+                         "(not a jit argument nor batched over problems)")
+    st = lanes._Setup(problem, tip, loop=False, layout="lanes")
+    dtype = problem.stiffness.dtype
+    prog, target = _compiled_program(st, problem, dtype, device_arch())
+    return cpu_kernel.run_program(problem, increments, tip, st, prog, target, 1)

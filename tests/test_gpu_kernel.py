@@ -1,0 +1,140 @@
+"""The NVPTX-compiled lane program (``flexjax.gpu_kernel``), on a machine without a GPU.
+
+What can be checked here: the kernel's step is the CPU kernel's IR text (whose arithmetic
+tests/test_cpu_kernel.py compares with the vmapped scan), the PTX builds with libdevice and
+assembles for Hopper (``ptxas``, from the CUDA toolkit or the nvidia-cuda-nvcc wheel of the test
+extra), the FFI handler hands XLA's buffers to the launch in the right order (run here with the
+launch replaced by the CPU kernel on the same buffers), and CP-PSO picks this kernel for
+``simulation.kernel = "llvm"`` where JAX runs on a GPU. The launch on a real GPU is measured by
+``benchmarks/bench_gpu_peers.py`` (``--pallas-blocks llvm:64``), which also compares it with
+the scan there.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import jax
+import numpy as np
+import pytest
+from test_lanes import _assert_same, _increments
+from test_lanes import _problem as _lanes_problem
+
+import flexjax as fj
+from flexjax import cpu_kernel as ck
+from flexjax import gpu_kernel as gk
+from flexjax import lanes
+
+
+def _program(integrator="gl3", dtype=np.float64, tip=True):
+    import jax.numpy as jnp
+
+    p = _lanes_problem(integrator, dtype=jnp.float32 if dtype == np.float32 else jnp.float64)
+    st = lanes._Setup(p, tip, loop=False, layout="lanes")
+    return p, st, ck._Program(st, p.stiffness.dtype)
+
+
+def _section(text, start, end):
+    return text[text.index(f"\n{start}:\n"):text.index(f"\n{end}:\n")]
+
+
+def test_gpu_step_is_the_cpu_kernels_step():
+    """The step loop (the arithmetic) is the same text in both kernels; only the frame around
+    it (which lane, where n_motion comes from) differs."""
+    p, st, prog = _program()
+    gpu = gk.ir(prog, p.stiffness.dtype)
+    cpu = ck._ir(prog, 1, gk._math(p.stiffness.dtype))
+    for start, end in (("step_check", "step_body"), ("step_body", "lane_end")):
+        assert _section(gpu, start, end) == _section(cpu, start, end)
+    assert "@llvm.nvvm.read.ptx.sreg.tid.x" in gpu and '!"kernel"' in gpu
+    assert "@__nv_sin" in gpu and "@llvm.sin" not in gpu
+    with pytest.raises(ValueError, match="width 1"):
+        ck._ir(prog, 4, gpu=True)
+
+
+@pytest.mark.parametrize("integrator, dtype", [("gl2", np.float32), ("gl3", np.float64)])
+def test_ptx_builds_with_libdevice_and_assembles_for_hopper(integrator, dtype):
+    p, st, prog = _program(integrator, dtype)
+    ptx = gk.compile_ptx(gk.ir(prog, dtype), "sm_90")
+    assert ".visible .entry kernel(" in ptx and ".target sm_90" in ptx
+    assert ".extern" not in ptx and "__nvvm_reflect" not in ptx  # libdevice linked, resolved
+    assert "sin.approx" not in ptx and "cos.approx" not in ptx  # libdevice, not fast math
+    report = gk.ptxas_report(ptx, "sm_90")
+    if report is None:
+        pytest.skip("no ptxas here (the test extra's nvidia-cuda-nvcc-cu12 provides one)")
+    assert 0 < report["registers"] <= 255
+
+
+def test_ptxas_failure_and_missing_libdevice_are_clear_errors(monkeypatch, tmp_path):
+    if gk.ptxas_report(".version 7.8\n.target sm_90\n.address_size 64\n", "sm_90") is None:
+        pytest.skip("no ptxas here")
+    with pytest.raises(RuntimeError, match="ptxas"):
+        gk.ptxas_report(".version 7.8\n.target sm_90\n.address_size 64\nnot ptx\n", "sm_90")
+    monkeypatch.setenv("FLEXJAX_LIBDEVICE", str(tmp_path / "missing.bc"))
+    with pytest.raises(FileNotFoundError, match="FLEXJAX_LIBDEVICE"):
+        gk.libdevice_path()
+
+
+def test_off_a_gpu_the_kernel_is_not_offered():
+    p, _, _ = _program()
+    assert not gk.supports(p)
+    with pytest.raises(ValueError, match="not a CUDA device"):
+        gk.device_arch(jax.devices("cpu")[0])
+
+
+def test_handler_passes_xlas_buffers_in_order(monkeypatch):
+    """The CUDA handler registered for the CPU platform, its stream query and launch replaced:
+    the launch runs the CPU kernel (width 1) on the very buffers the handler was given (host
+    memory here), so the result equals the scan's only if every pointer, the lane count, the
+    step count and the arrival step (read from ``steps``) reach the launch in order."""
+    p, st, prog = _program("gl2")
+    seen = {}
+
+    def fake_stream_get(_address):
+        def get(args_ptr):
+            args_ptr._obj.stream = 1234
+            return None
+        return get
+
+    cpu = ck._kernel(ck._ir(prog, 1))
+
+    def fake_launch(loaded, stream, nb, n_total, ptrs, out):
+        seen.update(stream=stream, nb=nb, ptx=loaded.ptx[:7])
+        carry_in, lane_in, params, basis, steps = ptrs
+        n_motion = ctypes.cast(steps, ctypes.POINTER(ctypes.c_int32))[0]
+        cpu(0, nb, nb, carry_in, lane_in, params, basis, n_motion, n_total, out)
+
+    monkeypatch.setattr(gk, "_STREAM_GET", fake_stream_get)
+    monkeypatch.setattr(gk, "_launch", fake_launch)
+    handler = gk._handler(gk._Loaded("// ptx"))
+    name = "flexjax_test_gpu_handler_on_cpu"
+    jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="cpu")
+    gk._TARGETS[name] = handler  # kept alive
+    x = _increments(p, 3)
+    out = jax.jit(lambda v: ck.run_program(p, v, True, st, prog, name, 1))(x)
+    ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
+    _assert_same(ref, out)
+    assert seen == {"stream": 1234, "nb": 3, "ptx": b"// ptx\0"}
+
+
+def test_cp_pso_on_a_gpu_backend_calls_the_gpu_kernel(monkeypatch):
+    """``simulation.kernel = "llvm"`` where JAX runs on a GPU: the swarm's fitness goes through
+    ``gpu_kernel.simulate_batch_gpu`` (replaced here by the CPU kernel, which it equals)."""
+    from flexjax import experiments
+    from flexjax.io.config import load_config, with_overrides
+
+    calls = []
+
+    def fake_gpu(prob, inc, tip=True):
+        calls.append(inc.shape)
+        return ck.simulate_batch_cpu(prob, inc, tip=tip)
+
+    setup = experiments.make_setup(with_overrides(load_config("quick_a"),
+                                                  {"simulation.kernel": "llvm"}))
+    monkeypatch.setattr(gk, "simulate_batch_gpu", fake_gpu)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    opt = experiments.make_optimisation(setup)
+    monkeypatch.undo()
+    x = np.zeros((4, opt.problem.n_waypoints * opt.problem.n_joints))
+    f = np.asarray(jax.jit(opt.fitness)(x))
+    assert calls and calls[0][0] == 4 and np.all(np.isfinite(f))

@@ -151,7 +151,8 @@ def flexjax_section(robot, w0, refs, settings, batches, log):
 def block_entry(entry: str) -> tuple[str, int]:
     """(layout, lanes per program) of a ``--pallas-blocks`` entry: "32" is the lanes layout
     with 32 lanes a program, "stages:8" the stages layout with 8, "llvm:64" the LLVM-compiled
-    CUDA kernel (``flexjax.gpu_kernel``) with 64 threads a block."""
+    CUDA kernel (``flexjax.gpu_kernel``) with 64 threads a block, "llvm128:64" the same with at
+    most 128 registers a thread."""
     layout, _, size = entry.rpartition(":")
     return layout or "lanes", int(size)
 
@@ -172,10 +173,11 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
     ref = jax.device_get(jax.jit(jax.vmap(lambda v: fj.simulate(problem, v, tip=False)))(x))
     for entry in blocks:
         layout, block = block_entry(entry)
-        if layout == "llvm":  # the NVPTX-compiled lane program, `block` threads a block
-            from flexjax import gpu_kernel
+        if layout.startswith("llvm"):  # the NVPTX-compiled lane program, `block` threads
+            from flexjax import gpu_kernel  # a block, "llvm168:64": at most 168 registers
 
             os.environ["FLEXJAX_GPU_BLOCK"] = str(block)
+            os.environ["FLEXJAX_GPU_MAXREG"] = layout[4:] or "0"
             fn = jax.jit(lambda v: gpu_kernel.simulate_batch_gpu(problem, v, tip=False))
         else:
             fn = jax.jit(lambda v, b=block, lo=layout: lanes.simulate_batch_pallas(

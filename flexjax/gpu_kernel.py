@@ -32,6 +32,7 @@ import glob
 import hashlib
 import os
 import threading
+import time
 
 import jax
 import numpy as np
@@ -50,6 +51,12 @@ _LOCK = threading.Lock()
 def block_size() -> int:
     env = os.environ.get("FLEXJAX_GPU_BLOCK")
     return max(1, int(env)) if env else BLOCK
+
+
+def max_registers() -> int:
+    """Registers per thread the driver's JIT may use (``FLEXJAX_GPU_MAXREG``; 0: its choice,
+    up to 255). Fewer let more threads share a multiprocessor, at the cost of spills."""
+    return max(0, int(os.environ.get("FLEXJAX_GPU_MAXREG", "0")))
 
 
 def libdevice_path() -> str:
@@ -200,25 +207,33 @@ class _Loaded:
 
     def __init__(self, ptx: str):
         self.ptx = ptx.encode() + b"\0"
-        self.functions: dict[int, ctypes.c_void_p] = {}
+        self.functions: dict[tuple[int, int], ctypes.c_void_p] = {}
+        self.jit_s = 0.0  # the driver's last JIT compile [s]
         self.lock = threading.Lock()
 
     def function(self, drv: _Driver, ctx: int) -> ctypes.c_void_p:
+        maxreg = max_registers()
         with self.lock:
-            fn = self.functions.get(ctx)
+            fn = self.functions.get((ctx, maxreg))
             if fn is None:
                 module, fn = ctypes.c_void_p(), ctypes.c_void_p()
                 log = ctypes.create_string_buffer(1 << 14)
-                # CU_JIT_ERROR_LOG_BUFFER (5) and its size (6), so a failed JIT says why.
-                opts = (ctypes.c_int * 2)(5, 6)
-                vals = (ctypes.c_void_p * 2)(ctypes.cast(log, ctypes.c_void_p).value,
-                                              ctypes.c_void_p(len(log)).value)
-                code = drv.cuModuleLoadDataEx(ctypes.byref(module), self.ptx, 2, opts, vals)
+                # CU_JIT_ERROR_LOG_BUFFER (5) and its size (6), so a failed JIT says why;
+                # CU_JIT_MAX_REGISTERS (0) where set.
+                keys = [5, 6] + ([0] if maxreg else [])
+                values = [ctypes.cast(log, ctypes.c_void_p).value, len(log)] + (
+                    [maxreg] if maxreg else [])
+                opts = (ctypes.c_int * len(keys))(*keys)
+                vals = (ctypes.c_void_p * len(values))(*values)
+                t0 = time.perf_counter()
+                code = drv.cuModuleLoadDataEx(ctypes.byref(module), self.ptx, len(keys), opts,
+                                              vals)
                 if code:
                     drv.check(code, f"cuModuleLoadDataEx ({log.value.decode(errors='replace')})")
+                self.jit_s = time.perf_counter() - t0
                 drv.check(drv.cuModuleGetFunction(ctypes.byref(fn), module, b"kernel"),
                           "cuModuleGetFunction")
-                self.functions[ctx] = fn
+                self.functions[ctx, maxreg] = fn
             return fn
 
 

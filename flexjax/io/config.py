@@ -140,8 +140,9 @@ class SimulationConfig:
     dtype: str = "float64"  # "float32" | "float64"
     integrator: str = "gl2"  # "gl2" (2 stages, order 4: the paper's) | "gl3" (order 6) | "gl4" (8)
     # How CP-PSO simulates its swarm: "auto" ("llvm" where JAX runs on the CPU, else "scan") |
-    # "scan" (vmapped lax.scan, XLA) | "llvm" (the lane program compiled for this CPU by LLVM,
-    # the lanes split over threads: flexjax.cpu_kernel) | "pallas" (one Pallas kernel per swarm,
+    # "scan" (vmapped lax.scan, XLA) | "llvm" (the lane program compiled by LLVM: for this CPU,
+    # the lanes split over threads, flexjax.cpu_kernel; or for an NVIDIA GPU, a lane per
+    # thread, flexjax.gpu_kernel) | "pallas" (one Pallas kernel per swarm,
     # the time loop inside, a particle per thread: flexjax.lanes; for GPUs, interpreted
     # elsewhere) | "pallas-stages" (the same kernel with a particle's stage evaluations on
     # parallel threads: a shorter serial step, for swarms too small to fill a GPU)

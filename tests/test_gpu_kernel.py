@@ -3,8 +3,9 @@
 What can be checked here: the kernel's step is the CPU kernel's IR text (whose arithmetic
 tests/test_cpu_kernel.py compares with the vmapped scan), the PTX builds with libdevice and
 assembles for Hopper (``ptxas``, from the CUDA toolkit or the nvidia-cuda-nvcc wheel of the test
-extra), the FFI handler hands XLA's buffers to the launch in the right order (run here with the
-launch replaced by the CPU kernel on the same buffers), and CP-PSO picks this kernel for
+extra), the FFI handler hands XLA's buffers to the launch in the right order and the kernel's
+own frame (thread → lane, bounds, in-kernel arrival step) is right (the launch replaced by the
+kernel's IR compiled for the host, called once per thread, on the same buffers), and CP-PSO picks this kernel for
 ``simulation.kernel = "llvm"`` where JAX runs on a GPU. The launch on a real GPU is measured by
 ``benchmarks/bench_gpu_peers.py`` (``--pallas-blocks llvm:64``), which also compares it with
 the scan there.
@@ -82,11 +83,50 @@ def test_off_a_gpu_the_kernel_is_not_offered():
         gk.device_arch(jax.devices("cpu")[0])
 
 
+_SREG = ("tid", "ctaid", "ntid")
+
+
+def _gpu_kernel_on_the_cpu(prog, dtype):
+    """The CUDA kernel's IR compiled for the host instead: the thread-index registers read from
+    globals set before each call, libdevice's sin and cos replaced by LLVM's. Returns
+    ``run(block, nb, *args)``, which calls the kernel once per thread of every block of the
+    grid a launch of ``nb`` lanes has, so the kernel's own frame (which lane a thread takes,
+    the bounds check, the arrival step read from ``steps``, where it stores) runs as on a GPU."""
+    text = gk.ir(prog, dtype)
+    sfx = "f32" if dtype == np.float32 else "f64"
+    for name in ("sin", "cos"):
+        text = text.replace(f"@{gk._math(dtype)[name]}(", f"@llvm.{name}.{sfx}(")
+    defs = []
+    for reg in _SREG:
+        text = text.replace(f"declare i32 @llvm.nvvm.read.ptx.sreg.{reg}.x()", "")
+        text = text.replace(f"@llvm.nvvm.read.ptx.sreg.{reg}.x()", f"@sreg_{reg}()")
+        defs += [f"@g_{reg} = global i32 0",
+                 f"define i32 @sreg_{reg}() {{\n  %v = load i32, ptr @g_{reg}\n  ret i32 %v\n}}"]
+    engine = ck.compile_ir("\n".join(defs) + "\n" + text)
+    kernel = ctypes.CFUNCTYPE(None, ctypes.c_int64, *[ctypes.c_void_p] * 5, ctypes.c_int64,
+                              ctypes.c_void_p)(engine.get_function_address("kernel"))
+    regs = {r: ctypes.c_int32.from_address(engine.get_global_value_address(f"g_{r}"))
+            for r in _SREG}
+
+    def run(block, nb, *args):
+        regs["ntid"].value = block
+        for b in range(-(-nb // block)):
+            regs["ctaid"].value = b
+            for t in range(block):
+                regs["tid"].value = t
+                kernel(nb, *args)
+
+    run.engine = engine  # keeps the code alive
+    return run
+
+
 def test_handler_passes_xlas_buffers_in_order(monkeypatch):
     """The CUDA handler registered for the CPU platform, its stream query and launch replaced:
-    the launch runs the CPU kernel (width 1) on the very buffers the handler was given (host
-    memory here), so the result equals the scan's only if every pointer, the lane count, the
-    step count and the arrival step (read from ``steps``) reach the launch in order."""
+    the launch runs the GPU kernel's own IR (compiled for the host: _gpu_kernel_on_the_cpu) on
+    the very buffers the handler was given (host memory here), 3 lanes in blocks of 2 threads,
+    so the result equals the scan's only if every pointer, the lane count, the step count and
+    the arrival step (read from ``steps``) reach the launch in order and each thread runs and
+    stores its own lane (the fourth thread none)."""
     p, st, prog = _program("gl2")
     seen = {}
 
@@ -96,13 +136,11 @@ def test_handler_passes_xlas_buffers_in_order(monkeypatch):
             return None
         return get
 
-    cpu = ck._kernel(ck._ir(prog, 1))
+    gpu = _gpu_kernel_on_the_cpu(prog, np.float64)
 
     def fake_launch(loaded, stream, nb, n_total, ptrs, out):
         seen.update(stream=stream, nb=nb, ptx=loaded.ptx[:7])
-        carry_in, lane_in, params, basis, steps = ptrs
-        n_motion = ctypes.cast(steps, ctypes.POINTER(ctypes.c_int32))[0]
-        cpu(0, nb, nb, carry_in, lane_in, params, basis, n_motion, n_total, out)
+        gpu(2, nb, *ptrs, n_total, out)
 
     monkeypatch.setattr(gk, "_STREAM_GET", fake_stream_get)
     monkeypatch.setattr(gk, "_launch", fake_launch)

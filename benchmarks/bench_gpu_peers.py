@@ -152,7 +152,7 @@ def block_entry(entry: str) -> tuple[str, int]:
     """(layout, lanes per program) of a ``--pallas-blocks`` entry: "32" is the lanes layout
     with 32 lanes a program, "stages:8" the stages layout with 8, "llvm:64" the LLVM-compiled
     CUDA kernel (``flexjax.gpu_kernel``) with 64 threads a block, "llvm128:64" the same with at
-    most 128 registers a thread."""
+    most 128 registers a thread, "llvmo2:64" with the NVPTX back end at -O2."""
     layout, _, size = entry.rpartition(":")
     return layout or "lanes", int(size)
 
@@ -174,10 +174,12 @@ def pallas_section(robot, w0, refs, setting, batches, blocks, log):
     for entry in blocks:
         layout, block = block_entry(entry)
         if layout.startswith("llvm"):  # the NVPTX-compiled lane program, `block` threads
-            from flexjax import gpu_kernel  # a block, "llvm168:64": at most 168 registers
-
+            from flexjax import gpu_kernel  # a block; "llvm168o2:64": at most 168 registers,
+            #                                 the back end at -O2
+            regs, _, level = layout[4:].partition("o")
             os.environ["FLEXJAX_GPU_BLOCK"] = str(block)
-            os.environ["FLEXJAX_GPU_MAXREG"] = layout[4:] or "0"
+            os.environ["FLEXJAX_GPU_MAXREG"] = regs or "0"
+            os.environ["FLEXJAX_GPU_OPT"] = level or str(gpu_kernel.CODEGEN_OPT)
             fn = jax.jit(lambda v: gpu_kernel.simulate_batch_gpu(problem, v, tip=False))
         else:
             fn = jax.jit(lambda v, b=block, lo=layout: lanes.simulate_batch_pallas(

@@ -56,7 +56,7 @@ for stage in ${STAGES:-solver scaling expa}; do
               2>&1 | log gpu_pallas.log ;;
     llvm) timeout ${T_LLVM:-200} python3 benchmarks/bench_gpu_peers.py --json $OUT/gpu_llvm.json \
               --skip flexjax,mjx,diffrax --pallas-batches ${LLVM_BATCHES:-1024,4096,16384,65536} \
-              --pallas-blocks ${LLVM_BLOCKS:-llvm:64,llvm:128,llvm128:128} --pallas-dtypes ${LLVM_DTYPES:-float64,float32} \
+              --pallas-blocks ${LLVM_BLOCKS:-llvm:64,llvm:128,llvmo2:64,llvm128:128} --pallas-dtypes ${LLVM_DTYPES:-float64,float32} \
               2>&1 | log gpu_llvm.log ;;
     expa_llvm) expa dot pso_llvm --kernel llvm ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \

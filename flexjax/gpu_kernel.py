@@ -45,6 +45,16 @@ BLOCK = 64
 #: PTX ISA of the emitted code: 7.8 is the oldest with sm_90 (H100, H200); CUDA 11.8 drivers on.
 PTX_FEATURES = "+ptx78"
 
+#: The NVPTX back end's optimisation level (``FLEXJAX_GPU_OPT`` overrides): 0, its fast
+#: instruction selection, which keeps the IR's order of operations. At -O2 its scheduler
+#: interleaves the step's operations so that more values are live at once, and ptxas, already
+#: at 255 registers a thread, spills them: for experiment A's program for sm_90, the SASS of
+#: the float64 kernel had 1,589 spill loads and 1,042 spill stores (LDL, STL) among 10,960
+#: instructions at -O2, 375 and 319 among 9,360 at 0; float32: 525 and 377 among 8,656, 139 and
+#: 131 among 8,816 (ptxas and cuobjdump of CUDA 13; counts of the code, not timings: the GPU
+#: speed of either is not measured yet). The IR itself goes through LLVM's -O2 pipeline.
+CODEGEN_OPT = 0
+
 _LOCK = threading.Lock()
 
 
@@ -94,11 +104,18 @@ def ir(prog, dtype) -> str:
     return cpu_kernel._ir(prog, 1, _math(dtype), gpu=True)
 
 
+def codegen_opt() -> int:
+    env = os.environ.get("FLEXJAX_GPU_OPT")
+    return min(3, max(0, int(env))) if env else CODEGEN_OPT
+
+
 @functools.cache
-def compile_ptx(ir_text: str, arch: str = "sm_90") -> str:
+def compile_ptx(ir_text: str, arch: str = "sm_90", codegen_opt: int = CODEGEN_OPT) -> str:
     """PTX of ``ir_text`` for ``arch`` (``sm_XY``): libdevice linked in and internalised (only
     what the kernel calls stays), NVVM's reflection of ``__CUDA_FTZ`` answered 0 (no flush of
-    subnormals), LLVM's -O2 pipeline, then the NVPTX back end. Memoised per process."""
+    subnormals), LLVM's -O2 IR pipeline, then the NVPTX back end at ``codegen_opt``
+    (:data:`CODEGEN_OPT`; it contracts multiplies and adds into FMAs at any level). Memoised
+    per process."""
     import llvmlite.binding as llvm
 
     with _LOCK:
@@ -108,7 +125,7 @@ def compile_ptx(ir_text: str, arch: str = "sm_90") -> str:
         except RuntimeError:  # llvmlite >= 0.45 initialises them itself
             pass
         target = llvm.Target.from_triple("nvptx64-nvidia-cuda")
-        machine = target.create_target_machine(cpu=arch, features=PTX_FEATURES, opt=2)
+        machine = target.create_target_machine(cpu=arch, features=PTX_FEATURES, opt=codegen_opt)
         text = ir_text + ("\n!llvm.module.flags = !{!90}\n"
                           '!90 = !{i32 4, !"nvvm-reflect-ftz", i32 0}\n')
         module = llvm.parse_assembly(text)
@@ -124,8 +141,8 @@ def compile_ptx(ir_text: str, arch: str = "sm_90") -> str:
                 if not fn.is_declaration and fn.name != "kernel":
                     fn.linkage = "internal"
         module.verify()
-        builder = llvm.create_pass_builder(machine,
-                                           llvm.create_pipeline_tuning_options(speed_level=2))
+        builder = llvm.create_pass_builder(
+            machine, llvm.create_pipeline_tuning_options(speed_level=2))
         builder.getModulePassManager().run(module, builder)
         return machine.emit_assembly(module)
 
@@ -316,12 +333,14 @@ def _handler(loaded: _Loaded):
 
 def _target(ir_text: str, arch: str) -> str:
     """The FFI target (platform CUDA) running ``ir_text``'s kernel, registered once per process
-    under the IR's hash and the architecture."""
-    name = f"flexjax_gpu_kernel_{hashlib.sha256(ir_text.encode()).hexdigest()[:32]}_{arch}"
+    under the IR's hash, the architecture and the back end's level."""
+    level = codegen_opt()
+    name = (f"flexjax_gpu_kernel_{hashlib.sha256(ir_text.encode()).hexdigest()[:32]}_{arch}"
+            f"_o{level}")
     with _LOCK:
         registered = name in _TARGETS
     if not registered:
-        ptx = compile_ptx(ir_text, arch)
+        ptx = compile_ptx(ir_text, arch, level)
         with _LOCK:
             if name not in _TARGETS:
                 handler = _handler(_Loaded(ptx))
@@ -347,7 +366,7 @@ _PROGRAMS: dict[tuple, tuple] = {}
 
 def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, arch: str):
     key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
-           integrate.NEWTON_SOLVER, np.dtype(dtype).name, arch)
+           integrate.NEWTON_SOLVER, np.dtype(dtype).name, arch, codegen_opt())
     hit = _PROGRAMS.get(key)
     if hit is None or hit[0] is not problem.dynamics.chain:
         prog = cpu_kernel._Program(st, dtype)

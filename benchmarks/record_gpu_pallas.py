@@ -30,6 +30,7 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
+import peers  # noqa: E402
 from bench_gpu_peers import _best, block_entry  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -85,14 +86,30 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
                "below ran the vmapped scan (the CP-PSO program jits the problem as an argument, "
                "which the kernel cannot fold)." if session == 4 else "."))
         return text, [], None
-    sec = run["pallas"]["float64"]
-    dt, newton, dtype, integrator = sec["setting"]
-    setting = f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {dtype}, 20 s, settle 0"
-    blocks = {b: v for b, v in sec["throughput"].items() if "rows" in v}
+    # every dtype's entries (session 13's gpu_llvm.json has float32 too), keyed "entry dtype"
+    secs = run["pallas"]
+    sec = secs.get("float64") or next(iter(secs.values()))
+    dt, newton, _, integrator = sec["setting"]
+    blocks = {f"{b} {name}": v for name, sec_d in secs.items()
+              for b, v in sec_d["throughput"].items() if "rows" in v}
+    failed = {f"{b} {name}": v for name, sec_d in secs.items()
+              for b, v in sec_d["throughput"].items() if "error" in v}
+    accurate = {b: v for b, v in blocks.items() if v["accuracy"] <= peers.ACCURACY}
+
+    def setting_of(b):
+        return (f"{integrator} dt {dt * 1e3:g} ms, {newton} Newton, {b.rsplit(' ', 1)[1]}, "
+                f"20 s, settle 0")
+
     def label(b):
-        layout, size = block_entry(b)
-        return (f"Stages layout, {size} lanes per program (a thread per lane and stage)"
-                if layout == "stages" else f"Block {size} lanes per program")
+        entry, dtype = b.rsplit(" ", 1)
+        layout, size = block_entry(entry)
+        if layout.startswith("llvm"):
+            regs, _, level = layout[4:].partition("o")
+            return (f"LLVM CUDA kernel ({dtype}), {size} threads a block"
+                    + (f", at most {regs} registers" if regs else "")
+                    + (f", NVPTX back end -O{level}" if level else ""))
+        return (f"Stages layout ({dtype}), {size} lanes per program (a thread per lane and "
+                f"stage)" if layout == "stages" else f"Block {size} lanes per program ({dtype})")
 
     lines = []
     for b, v in blocks.items():
@@ -102,20 +119,21 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
                      + common.md_table(["batch", "sims/s", "s per batch", "compile [s]"], [
                          [r["batch"], f"{r['sims_per_s']:.1f}", f"{r['median_s']:.3f}",
                           f"{r['compile_s']:.1f}"] for r in v["rows"]]))
-    lines += [f"{label(b)}: did not compile: `{v['error'][:300]}`"
-              for b, v in sec["throughput"].items() if "error" in v]
-    if not blocks:
+    lines += [f"{label(b)}: did not run: `{v['error'][:300]}`" for b, v in failed.items()]
+    if not accurate:
         return "\n\n".join(lines), [], None
-    best_block, best = max(((b, _best(v["rows"])) for b, v in blocks.items()),
+    best_block, best = max(((b, _best(v["rows"])) for b, v in accurate.items()),
                            key=lambda bv: bv[1]["sims_per_s"])
+    setting = setting_of(best_block)
     best = {**best, "block": best_block, "accuracy": blocks[best_block]["accuracy"],
             "setting": setting}
+    kernel_name = label(best_block)
     base = sec["vmap_baseline"]
     records = [
         common.record("gpu_sims_per_s_lbr4", best["sims_per_s"], "sims/s",
                       "target 1e5 (issue 5)", 1e5, best["sims_per_s"] / 1e5,
                       accuracy=best["accuracy"], date=date, device=device, batch=best["batch"],
-                      setting=setting, kernel=f"pallas, {best_block} lanes per program"),
+                      setting=setting, kernel=kernel_name),
         common.record("gpu_pallas_speedup_vs_vmap", best["sims_per_s"], "sims/s",
                       f"flexjax vmapped scan, same setting, batch {base['batch']}, same process",
                       base["sims_per_s"], best["sims_per_s"] / base["sims_per_s"],
@@ -123,8 +141,9 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
     ]
     lines.append(
         f"Baseline in the same process: the vmapped scan at batch {base['batch']:,}, "
-        f"{base['sims_per_s']:.0f} sims/s (compile {base['compile_s']:.1f} s). **Pallas kernel: "
-        f"{best['sims_per_s']:.0f} sims/s at {best['batch']:,} ({best_block} lanes per program), "
+        f"{base['sims_per_s']:.0f} sims/s (compile {base['compile_s']:.1f} s). **Fastest kernel "
+        f"meeting the accuracy: {kernel_name}, {best['sims_per_s']:.0f} sims/s at "
+        f"{best['batch']:,}, "
         f"{best['sims_per_s'] / base['sims_per_s']:.1f}× the scan; target 10⁵ sims/s "
         f"{'met' if best['sims_per_s'] >= 1e5 else 'missed'}.**")
     return "\n\n".join(lines), records, best
@@ -239,14 +258,24 @@ def main(argv=None) -> int:
     p.add_argument("--session", type=int, default=4)
     args = p.parse_args(argv)
     run = _load(args.dir, "gpu_pallas.json")
+    llvm_run = _load(args.dir, "gpu_llvm.json")  # session 13: the LLVM CUDA kernel
+    if llvm_run is not None:  # one table: the LLVM entries beside the Pallas ones (same setting)
+        if run is None:
+            run = llvm_run
+        else:
+            for name, sec_d in llvm_run["pallas"].items():
+                run["pallas"].setdefault(name, sec_d)
+                if sec_d is not run["pallas"][name]:
+                    run["pallas"][name]["throughput"].update(sec_d["throughput"])
     pso = _load(args.dir, "pso_pallas.json")
+    llvm_pso = _load(args.dir, "pso_llvm.json")
     stages_run = _load(args.dir, "pso_stages.json")
     baseline = _load(args.dir, "pso_dot.json")  # the scan's experiment A, when the call ran it
     mjx_run = _load(args.dir, "gpu_mjx.json")
     with open(os.path.join(args.dir, "gpu.txt")) as f:
         lines_txt = f.read().splitlines()
     card = lines_txt[0].split(",")[0].strip()
-    meta = run or pso or stages_run or mjx_run
+    meta = run or pso or stages_run or llvm_pso or mjx_run
     device = f"gpu: {card} (jax {meta['jax']})"
     date = meta["date"]
     rel = os.path.relpath(args.dir, os.path.join(HERE, os.pardir))
@@ -255,9 +284,9 @@ def main(argv=None) -> int:
                                               args.session)
     expa_parts, expa_records = [], []
     # the kernel each file's runs used (session 4's pso_pallas.json ran the vmapped scan)
-    kernels = ("pallas", "pallas-stages")
+    kernels = ("pallas", "pallas-stages", "llvm")
     kernel_runs = [(r.get("kernel") if r.get("kernel") in kernels else "scan", r)
-                   for r in (pso, stages_run) if r]
+                   for r in (pso, stages_run, llvm_pso) if r]
     kernel_runs.sort(key=lambda kr: _wall(kr[1]))  # the fastest first: it names the records
     for i, (k, r) in enumerate(kernel_runs):
         parts_k, records_k = _expa_part(
@@ -277,7 +306,8 @@ def main(argv=None) -> int:
     common.update_results_json(records + expa_records + mjx_records)
     note = CALL_NOTES.get(os.path.basename(os.path.normpath(args.dir)), "")
     script = ("gpu_pallas_run.sh" if args.session < 8 else "gpu_s5_run.sh pallas expa_pallas expa"
-              + (" expa_stages" if stages_run else ""))
+              + (" expa_stages" if stages_run else "")
+              + (" llvm" if llvm_run else "") + (" expa_llvm" if llvm_pso else ""))
     flag = "" if args.session == 4 else f" --session {args.session}"
     text = (f"## GPU: session {args.session} (`{script}`)\n\n{card}, jax {meta['jax']}, {date}; raw "
             f"JSON and logs in `{rel}/`, this section made by `python "

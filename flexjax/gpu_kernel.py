@@ -49,10 +49,11 @@ PTX_FEATURES = "+ptx78"
 #: instruction selection, which keeps the IR's order of operations. At -O2 its scheduler
 #: interleaves the step's operations so that more values are live at once, and ptxas, already
 #: at 255 registers a thread, spills them: for experiment A's program for sm_90, the SASS of
-#: the float64 kernel had 1,589 spill loads and 1,042 spill stores (LDL, STL) among 10,960
-#: instructions at -O2, 375 and 319 among 9,360 at 0; float32: 525 and 377 among 8,656, 139 and
-#: 131 among 8,816 (ptxas and cuobjdump of CUDA 13; counts of the code, not timings: the GPU
-#: speed of either is not measured yet). The IR itself goes through LLVM's -O2 pipeline.
+#: the float64 kernel had 1,603 spill loads and 988 spill stores (LDL, STL) among 11,024
+#: instructions at -O2, 485 and 373 among 9,696 at 0; float32: 525 and 377 among 8,656, 139 and
+#: 131 among 8,816 (benchmarks/bench_gpu_kernel_static.py: ptxas and cuobjdump of CUDA 13;
+#: counts of the code, not timings: the GPU speed of either is not measured yet). The IR itself
+#: goes through LLVM's -O2 pipeline.
 CODEGEN_OPT = 0
 
 _LOCK = threading.Lock()

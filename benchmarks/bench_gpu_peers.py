@@ -334,7 +334,9 @@ def main(argv=None) -> int:
     p.add_argument("--pallas-batches", help="batches for the Pallas kernel")
     p.add_argument("--pallas-blocks",
                    help="lanes per program, one thread a lane; 'stages:B' for the stages "
-                        "layout (B lanes a program, a thread per lane and stage)")
+                        "layout (B lanes a program, a thread per lane and stage); 'llvm:B' "
+                        "for the LLVM CUDA kernel (B threads a block; 'llvmRoK:B' at most R "
+                        "registers, the NVPTX back end at -OK)")
     p.add_argument("--pallas-dtypes", default="float64,float32")
     p.add_argument("--pallas-setting", default="0.0125,1,gl3",
                    help="dt,Newton,integrator of the Pallas runs")
@@ -387,7 +389,8 @@ def main(argv=None) -> int:
             out["pallas"][dtype_name] = pallas_section(
                 robot, w0, refs, (float(dt), int(newton), dtype_name, integ),
                 ints(args.pallas_batches, "1,4" if q else "1024,16384,65536"),
-                (args.pallas_blocks or ("4" if q else "32,64,128")).split(","), log)
+                (args.pallas_blocks or ("4,llvm:64" if q else "32,64,128,llvm:64,llvm:128")
+                 ).split(","), log)
             save()
     if "mjx" not in skip:
         out["mjx"] = mjx_section(robot, w0, refs, steps_ms, mjx_batches, log)

@@ -193,10 +193,16 @@ def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None,
         x = scalar_literal(v)
         return x if width == 1 else "<" + ", ".join([f"{S} {x}"] * width) + ">"
 
+    lazy: dict = {}  # gpu: input → the lines loading it, emitted at its first use in a step
+
     def ref(v):
         if isinstance(v, jax_core.Literal):
             k = kind(v.aval)
             return literal(v.val, k), k
+        if v in lazy:
+            lines, name = lazy.pop(v)
+            body.extend(lines)
+            bind(v, name, "f")
         return names[v], kinds[v]
 
     def bind(v, name, k):
@@ -279,19 +285,46 @@ def _ir(prog: _Program, width: int = 1, math: dict[str, str] | None = None,
     for i in range(c):
         load_lanes("carry_in", i, f"ci{i}", lane)
         bind(inv[i], f"%c{i}", "f")
-    for i in range(w):
-        load_lanes("lane_in", i, f"w{i}", lane)
-        bind(inv[c + i], f"%w{i}", "f")
-    for i in range(q):
-        load_splat("params", str(i), f"k{i}", lane)
-        bind(inv[c + w + i], f"%k{i}", "f")
+    step = []
+    if gpu:
+        # A GPU thread has at most 255 registers, and ptxas spills what does not fit. So the
+        # inputs are not held across the step loop: the waypoints and parameters are loaded
+        # again in every step, and every input where the step first uses it (the NVPTX back
+        # end at level 0 keeps this order), from base pointers laundered through an opaque
+        # move (LLVM would hoist a load of an unchanged address out of the loop). A lane's
+        # waypoints lie together (lane_in is (nb, rows) here): immediate offsets from one base.
+        # For experiment A's float64 kernel: 375 spill loads and 319 stores in the SASS instead
+        # of 485 and 373 (benchmarks/bench_gpu_kernel_static.py).
+        lane.append(f"  %w.row = mul i64 %b, {w}")
+        for base in ("lane_in", "params"):
+            step.append(f'  %{base}.s = call ptr asm sideeffect "mov.b64 $0, $1;", "=l,l"'
+                        f"(ptr %{base})")
+        step.append(f"  %w.base = getelementptr {S}, ptr %lane_in.s, i64 %w.row")
+        for i in range(w):
+            lines = []
+            load_splat("w.base", str(i), f"w{i}", lines)
+            lazy[inv[c + i]] = (lines, f"%w{i}")
+        for i in range(q):
+            lines = []
+            load_splat("params.s", str(i), f"k{i}", lines)
+            lazy[inv[c + w + i]] = (lines, f"%k{i}")
+    else:
+        for i in range(w):
+            load_lanes("lane_in", i, f"w{i}", lane)
+            bind(inv[c + i], f"%w{i}", "f")
+        for i in range(q):
+            load_splat("params", str(i), f"k{i}", lane)
+            bind(inv[c + w + i], f"%k{i}", "f")
     bind(inv[c + w + q], "%index", "i")
     bind(inv[-1], "%n_motion", "i")
-    step = []
     for i in range(prog.n_basis):
-        step.append(f"  %xo{i} = add i64 %xbase, {i}")
-        load_splat("basis", f"%xo{i}", f"x{i}", step)
-        bind(inv[c + w + q + 1 + i], f"%x{i}", "f")
+        lines = [] if gpu else step
+        lines.append(f"  %xo{i} = add i64 %xbase, {i}")
+        load_splat("basis", f"%xo{i}", f"x{i}", lines)
+        if gpu:
+            lazy[inv[c + w + q + 1 + i]] = (lines, f"%x{i}")
+        else:
+            bind(inv[c + w + q + 1 + i], f"%x{i}", "f")
     emit(jaxpr, prog.jaxpr.consts)
     outs = [ref(v)[0] for v in jaxpr.outvars]
     phis = [f"  %c{i} = phi {V} [%ci{i}, %lane_body], [{outs[i]}, %step_body]" for i in range(c)]
@@ -611,9 +644,10 @@ def simulate_batch_cpu(problem: rollout.Problem, increments: jax.Array, tip: boo
 
 
 def run_program(problem: rollout.Problem, increments: jax.Array, tip: bool, st: lanes._Setup,
-                prog: _Program, target: str, width: int):
-    """The FFI call of a compiled lane program (``target``, CPU or GPU: the same arguments) on
-    (B, N, n) ``increments``, B padded to a multiple of ``width``; ``Metrics`` with (B,) fields."""
+                prog: _Program, target: str, width: int, gpu: bool = False):
+    """The FFI call of a compiled lane program (``target``, CPU or GPU: the same arguments, but
+    a GPU kernel reads lane_in as (B, rows)) on (B, N, n) ``increments``, B padded to a multiple
+    of ``width``; ``Metrics`` with (B,) fields."""
     n, P = st.n, st.P
     dtype = problem.stiffness.dtype
     w, w_in = lanes.lane_waypoints(problem, increments, width)  # (B, P, n), (padded, P, n)
@@ -630,7 +664,7 @@ def run_program(problem: rollout.Problem, increments: jax.Array, tip: bool, st: 
     lane_rows = [x for row in wl for x in row]
     if tip:
         lane_rows += [full(x) for x in lanes._tip_star(st, wl, static)]
-    lane_in = jnp.stack(lane_rows)  # (P·n [+ 3], B)
+    lane_in = jnp.stack(lane_rows, axis=-1 if gpu else 0)  # (P·n [+ 3], B), gpu (B, ·)
     params = jnp.concatenate([problem.stiffness, problem.damping,
                               problem.target_deflection]).astype(dtype)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)

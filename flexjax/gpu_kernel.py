@@ -49,11 +49,12 @@ PTX_FEATURES = "+ptx78"
 #: instruction selection, which keeps the IR's order of operations. At -O2 its scheduler
 #: interleaves the step's operations so that more values are live at once, and ptxas, already
 #: at 255 registers a thread, spills them: for experiment A's program for sm_90, the SASS of
-#: the float64 kernel had 1,603 spill loads and 988 spill stores (LDL, STL) among 11,024
-#: instructions at -O2, 485 and 373 among 9,696 at 0; float32: 525 and 377 among 8,656, 139 and
-#: 131 among 8,816 (benchmarks/bench_gpu_kernel_static.py: ptxas and cuobjdump of CUDA 13;
-#: counts of the code, not timings: the GPU speed of either is not measured yet). The IR itself
-#: goes through LLVM's -O2 pipeline.
+#: the float64 kernel had 1,589 spill loads and 1,042 spill stores (LDL, STL) among 10,960
+#: instructions at -O2, 375 and 319 among 9,360 at 0; float32: 545 and 387 among 8,576, 45 and 45
+#: among 8,472 (with the inputs loaded where used: cpu_kernel._ir; measured by
+#: benchmarks/bench_gpu_kernel_static.py with ptxas and cuobjdump of CUDA 13: counts of the
+#: code, not timings; the GPU speed of either is not measured yet). The IR itself goes through
+#: LLVM's -O2 pipeline.
 CODEGEN_OPT = 0
 
 _LOCK = threading.Lock()
@@ -294,7 +295,7 @@ def _launch(loaded: _Loaded, stream: int, nb: int, n_total: int, ptrs, out) -> N
 
 
 def _handler(loaded: _Loaded):
-    """The FFI handler: args carry_in (C, B), lane_in (·, B), params, basis (n_total, ·), steps
+    """The FFI handler: args carry_in (C, B), lane_in (B, ·), params, basis (n_total, ·), steps
     (1,) int32; ret (C, B). Errors go back to XLA as the call's error."""
 
     def handle(frame_ptr):
@@ -409,4 +410,4 @@ def simulate_batch_gpu(problem: rollout.Problem, increments: jax.Array, tip: boo
     st = lanes._Setup(problem, tip, loop=False, layout="lanes")
     dtype = problem.stiffness.dtype
     prog, target = _compiled_program(st, problem, dtype, device_arch())
-    return cpu_kernel.run_program(problem, increments, tip, st, prog, target, 1)
+    return cpu_kernel.run_program(problem, increments, tip, st, prog, target, 1, gpu=True)

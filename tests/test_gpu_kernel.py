@@ -5,15 +5,16 @@ tests/test_cpu_kernel.py compares with the vmapped scan), the PTX builds with li
 assembles for Hopper (``ptxas``, from the CUDA toolkit or the nvidia-cuda-nvcc wheel of the test
 extra), the FFI handler hands XLA's buffers to the launch in the right order and the kernel's
 own frame (thread → lane, bounds, in-kernel arrival step) is right (the launch replaced by the
-kernel's IR compiled for the host, called once per thread, on the same buffers), and CP-PSO picks this kernel for
-``simulation.kernel = "llvm"`` where JAX runs on a GPU. The launch on a real GPU is measured by
-``benchmarks/bench_gpu_peers.py`` (``--pallas-blocks llvm:64``), which also compares it with
-the scan there.
+kernel's IR compiled for the host, called once per thread, on the same buffers), and CP-PSO
+picks this kernel for ``simulation.kernel = "llvm"`` where JAX runs on a GPU. The launch on a
+real GPU is measured by ``benchmarks/bench_gpu_peers.py`` (``--pallas-blocks llvm:64``), which
+also compares it with the scan there.
 """
 
 from __future__ import annotations
 
 import ctypes
+import re
 
 import jax
 import numpy as np
@@ -40,13 +41,18 @@ def _section(text, start, end):
 
 
 def test_gpu_step_is_the_cpu_kernels_step():
-    """The step loop (the arithmetic) is the same text in both kernels; only the frame around
-    it (which lane, where n_motion comes from) differs."""
+    """The step loop's arithmetic is the same text in both kernels, in the same order; only the
+    frame around it (which lane, where n_motion comes from) and where inputs are loaded
+    differ."""
     p, st, prog = _program()
     gpu = gk.ir(prog, p.stiffness.dtype)
     cpu = ck._ir(prog, 1, gk._math(p.stiffness.dtype))
+    def arithmetic(text):  # the step's operations in order (the GPU loads inputs where used)
+        return [line for line in text.splitlines()
+                if line.strip() and not re.search(r"= (load|getelementptr|call ptr asm)|%xo", line)]
+
     for start, end in (("step_check", "step_body"), ("step_body", "lane_end")):
-        assert _section(gpu, start, end) == _section(cpu, start, end)
+        assert arithmetic(_section(gpu, start, end)) == arithmetic(_section(cpu, start, end))
     assert "@llvm.nvvm.read.ptx.sreg.tid.x" in gpu and '!"kernel"' in gpu
     assert "@__nv_sin" in gpu and "@llvm.sin" not in gpu
     with pytest.raises(ValueError, match="width 1"):
@@ -93,6 +99,9 @@ def _gpu_kernel_on_the_cpu(prog, dtype):
     grid a launch of ``nb`` lanes has, so the kernel's own frame (which lane a thread takes,
     the bounds check, the arrival step read from ``steps``, where it stores) runs as on a GPU."""
     text = gk.ir(prog, dtype)
+    # the PTX move that hides the base pointers from LLVM's loop hoisting: a plain copy here
+    text = re.sub(r'call ptr asm sideeffect "mov.b64 \$0, \$1;", "=l,l"\(ptr (%[\w.]+)\)',
+                  r"getelementptr i8, ptr \1, i64 0", text)
     sfx = "f32" if dtype == np.float32 else "f64"
     for name in ("sin", "cos"):
         text = text.replace(f"@{gk._math(dtype)[name]}(", f"@llvm.{name}.{sfx}(")
@@ -149,7 +158,7 @@ def test_handler_passes_xlas_buffers_in_order(monkeypatch):
     jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="cpu")
     gk._TARGETS[name] = handler  # kept alive
     x = _increments(p, 3)
-    out = jax.jit(lambda v: ck.run_program(p, v, True, st, prog, name, 1))(x)
+    out = jax.jit(lambda v: ck.run_program(p, v, True, st, prog, name, 1, gpu=True))(x)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)
     _assert_same(ref, out)
     assert seen == {"stream": 1234, "nb": 3, "ptx": b"// ptx\0"}

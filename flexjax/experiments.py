@@ -291,6 +291,12 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     if kernel == "llvm" and jax.default_backend() not in ("cpu", "gpu"):
         raise ConfigError("simulation.kernel", f"'llvm' runs where JAX runs on the CPU or an "
                           f"NVIDIA GPU, not on {jax.default_backend()!r}: use 'auto' or 'scan'")
+    if kernel == "llvm" and jax.default_backend() == "gpu":
+        try:
+            gpu_kernel.device_arch()
+        except ValueError:
+            raise ConfigError("simulation.kernel", "'llvm' on a GPU needs an NVIDIA (CUDA) "
+                              "device: use 'auto' or 'scan'") from None
     llvm_batch = (gpu_kernel.simulate_batch_gpu if jax.default_backend() == "gpu"
                   else cpu_kernel.simulate_batch_cpu)
     layout = "stages" if kernel == "pallas-stages" else "lanes"

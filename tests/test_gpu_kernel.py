@@ -166,8 +166,10 @@ def test_handler_passes_xlas_buffers_in_order(monkeypatch):
 
 def test_cp_pso_on_a_gpu_backend_calls_the_gpu_kernel(monkeypatch):
     """``simulation.kernel = "llvm"`` where JAX runs on a GPU: the swarm's fitness goes through
-    ``gpu_kernel.simulate_batch_gpu`` (replaced here by the CPU kernel, which it equals)."""
+    ``gpu_kernel.simulate_batch_gpu`` (replaced here by the CPU kernel, which it equals); a GPU
+    that is not a CUDA device is a config error naming the field."""
     from flexjax import experiments
+    from flexjax.errors import ConfigError
     from flexjax.io.config import load_config, with_overrides
 
     calls = []
@@ -180,6 +182,9 @@ def test_cp_pso_on_a_gpu_backend_calls_the_gpu_kernel(monkeypatch):
                                                   {"simulation.kernel": "llvm"}))
     monkeypatch.setattr(gk, "simulate_batch_gpu", fake_gpu)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    with pytest.raises(ConfigError, match="simulation.kernel.*NVIDIA"):  # JAX's CPU device
+        experiments.make_optimisation(setup)
+    monkeypatch.setattr(gk, "device_arch", lambda device=None: "sm_90")
     opt = experiments.make_optimisation(setup)
     monkeypatch.undo()
     x = np.zeros((4, opt.problem.n_waypoints * opt.problem.n_joints))

@@ -22,10 +22,8 @@ from __future__ import annotations
 
 import argparse
 import collections
-import glob
 import os
 import re
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -43,21 +41,6 @@ import _common as common  # noqa: E402
 
 import flexjax as fj  # noqa: E402
 from flexjax import cpu_kernel, gpu_kernel, lanes  # noqa: E402
-
-
-def _tool(name: str, env: str) -> str | None:
-    path = os.environ.get(env) or shutil.which(name)
-    if path:
-        return path
-    import site
-    for sp in site.getsitepackages():
-        for pattern in (f"{sp}/nvidia/cuda_nvcc/bin/{name}",
-                        f"{sp}/triton/backends/nvidia/bin/{name}"):
-            found = glob.glob(pattern)
-            if found:
-                return found[0]
-    found = sorted(glob.glob(f"/usr/local/cuda*/bin/{name}"))
-    return found[-1] if found else None
 
 
 def sass_counts(ptx: str, ptxas: str, cuobjdump: str, arch: str) -> tuple[dict, float]:
@@ -82,7 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--json")
     p.add_argument("--record", action="store_true")
     args = p.parse_args(argv)
-    ptxas, cuobjdump = _tool("ptxas", "FLEXJAX_PTXAS"), _tool("cuobjdump", "FLEXJAX_CUOBJDUMP")
+    ptxas, cuobjdump = gpu_kernel.cuda_tool("ptxas"), gpu_kernel.cuda_tool("cuobjdump")
     if ptxas is None or cuobjdump is None:
         print("bench_gpu_kernel_static: needs ptxas and cuobjdump (CUDA toolkit, or the "
               "nvidia-cuda-nvcc wheel and Triton)", file=sys.stderr)

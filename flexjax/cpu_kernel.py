@@ -526,9 +526,11 @@ _EXTENSION_METADATA, _STAGE_EXECUTE, _ERROR_INTERNAL = 1, 3, 13
 _TARGETS: dict[str, object] = {}  # FFI target name → its handler (kept alive here)
 
 
-def _handler(kernel, width):
-    """The FFI handler of ``kernel``: args carry_in (C, B), lane_in (·, B), params, basis
-    (n_total, ·), steps (1,) int32 = the arrival step; ret (C, B), the final carries."""
+def _ffi_handler(execute, label: str):
+    """An XLA FFI handler (ctypes) around ``execute(frame, args, out)``: it answers XLA's
+    metadata query (API 0.1, no traits), ignores every stage but execution, and hands the
+    call's buffers to ``execute``, which returns None or an XLA error it already has; an
+    exception becomes the call's error (``flexjax {label} kernel: ...``), not a number."""
 
     def handle(frame_ptr):
         frame = frame_ptr.contents
@@ -544,32 +546,48 @@ def _handler(kernel, width):
             return None
         try:
             args = [frame.args.items[i].contents for i in range(frame.args.size)]
-            out = frame.rets.items[0].contents
-            carry_in, lane_in, params, basis, steps = args
-            n_motion = ctypes.cast(steps.data, ctypes.POINTER(ctypes.c_int32))[0]
-            _launch(kernel, width, int(n_motion), int(carry_in.dims[1]), int(basis.dims[0]),
-                    [carry_in.data, lane_in.data, params.data, basis.data], out.data)
+            return execute(frame, args, frame.rets.items[0].contents)
         except Exception as err:  # reported through XLA as the call's error, not swallowed
-            message = ctypes.create_string_buffer(f"flexjax cpu kernel: {err!r}".encode())
+            message = ctypes.create_string_buffer(f"flexjax {label} kernel: {err!r}".encode())
             error = _ErrorArgs(ctypes.sizeof(_ErrorArgs), None,
                                ctypes.cast(message, ctypes.c_char_p), _ERROR_INTERNAL)
             return _ERROR_CREATE(frame.api.contents.error_create)(ctypes.byref(error))
-        return None
 
     return _HANDLER(handle)
+
+
+def _handler(kernel, width):
+    """The FFI handler of ``kernel``: args carry_in (C, B), lane_in (·, B), params, basis
+    (n_total, ·), steps (1,) int32 = the arrival step; ret (C, B), the final carries."""
+
+    def execute(frame, args, out):
+        carry_in, lane_in, params, basis, steps = args
+        n_motion = ctypes.cast(steps.data, ctypes.POINTER(ctypes.c_int32))[0]
+        _launch(kernel, width, int(n_motion), int(carry_in.dims[1]), int(basis.dims[0]),
+                [carry_in.data, lane_in.data, params.data, basis.data], out.data)
+
+    return _ffi_handler(execute, "cpu")
+
+
+def register_target(name: str, platform: str, make_handler) -> str:
+    """Registers the FFI target ``name`` for ``platform`` once per process, its handler from
+    ``make_handler()`` (called outside the lock: it may compile) and kept alive here."""
+    with _LOCK:
+        if name in _TARGETS:
+            return name
+    handler = make_handler()
+    with _LOCK:
+        if name not in _TARGETS:
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform=platform)
+            _TARGETS[name] = handler
+    return name
 
 
 def _target(ir: str, width: int) -> str:
     """The FFI target running :func:`_kernel` of ``ir``, registered once per process; its name
     is the IR's hash, so a program read back from JAX's persistent cache calls the same code."""
     name = f"flexjax_cpu_kernel_{hashlib.sha256(ir.encode()).hexdigest()[:32]}_w{width}"
-    kernel = _kernel(ir)  # compiles under _LOCK, so not inside it here
-    with _LOCK:
-        if name not in _TARGETS:
-            handler = _handler(kernel, width)
-            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="cpu")
-            _TARGETS[name] = handler
-    return name
+    return register_target(name, "cpu", lambda: _handler(_kernel(ir), width))
 
 
 _PROGRAMS: dict[tuple, tuple] = {}
@@ -580,17 +598,26 @@ _PROGRAMS: dict[tuple, tuple] = {}
 VECTOR_BYTES = 32
 
 
-def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, width: int):
-    """(program, FFI target name) of a setting, memoised on what the IR depends on."""
-    math = vector_math(width, dtype) if width > 1 else {}
+def compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, variant: tuple,
+                     make_target):
+    """(program, FFI target name) of a setting, memoised on what the IR depends on: the model,
+    the step's settings, the dtype and ``variant`` (what else the caller's IR depends on);
+    ``make_target(program)`` builds and registers the target on a miss."""
     key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
-           integrate.NEWTON_SOLVER, np.dtype(dtype).name, width, tuple(sorted(math.items())))
+           integrate.NEWTON_SOLVER, np.dtype(dtype).name, *variant)
     hit = _PROGRAMS.get(key)
     if hit is None or hit[0] is not problem.dynamics.chain:
         prog = _Program(st, dtype)
-        hit = (problem.dynamics.chain, prog, _target(_ir(prog, width, math), width))
+        hit = (problem.dynamics.chain, prog, make_target(prog))
         _PROGRAMS[key] = hit
     return hit[1], hit[2]
+
+
+def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, width: int):
+    """:func:`compiled_program` of this CPU kernel at ``width`` lanes per instruction."""
+    math = vector_math(width, dtype) if width > 1 else {}
+    return compiled_program(st, problem, dtype, ("cpu", width, tuple(sorted(math.items()))),
+                            lambda prog: _target(_ir(prog, width, math), width))
 
 
 def supports(problem: rollout.Problem, tip: bool = False) -> bool:

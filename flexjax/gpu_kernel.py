@@ -32,12 +32,11 @@ import glob
 import hashlib
 import os
 import threading
-import time
 
 import jax
 import numpy as np
 
-from flexjax import cpu_kernel, integrate, lanes, rollout
+from flexjax import cpu_kernel, lanes, rollout
 
 #: Threads per block (``FLEXJAX_GPU_BLOCK`` overrides): the kernel uses many registers per
 #: thread, so small blocks let the scheduler fill every multiprocessor at small batches.
@@ -71,29 +70,50 @@ def max_registers() -> int:
     return max(0, int(os.environ.get("FLEXJAX_GPU_MAXREG", "0")))
 
 
+def _toolkit_roots() -> list[str]:
+    """Folders a CUDA toolkit's files may lie under, in order: ``CUDA_HOME``, ``CUDA_PATH``,
+    /usr/local/cuda*, then the nvidia-cuda-nvcc wheel's and Triton's copies in site-packages."""
+    import site
+
+    roots = [os.environ.get("CUDA_HOME"), os.environ.get("CUDA_PATH"), "/usr/local/cuda",
+             *sorted(glob.glob("/usr/local/cuda-*"), reverse=True)]
+    for sp in [*site.getsitepackages(), site.getusersitepackages()]:
+        roots += [os.path.join(sp, "nvidia", "cuda_nvcc"),
+                  *sorted(glob.glob(os.path.join(sp, "nvidia", "cu1*"))),
+                  os.path.join(sp, "triton", "backends", "nvidia")]
+    return [r for r in roots if r]
+
+
 def libdevice_path() -> str:
     """The CUDA toolkit's libdevice bitcode: ``FLEXJAX_LIBDEVICE``, else the first found under
-    ``CUDA_HOME``/``CUDA_PATH``, /usr/local/cuda*, or the ``nvidia-cuda-nvcc`` wheel's (or
-    Triton's) copy in site-packages. Raises FileNotFoundError naming where it looked."""
+    :func:`_toolkit_roots`. Raises FileNotFoundError saying how to provide one."""
     env = os.environ.get("FLEXJAX_LIBDEVICE")
     if env:
         if not os.path.isfile(env):
             raise FileNotFoundError(f"FLEXJAX_LIBDEVICE={env}: no such file")
         return env
-    roots = [os.environ.get("CUDA_HOME"), os.environ.get("CUDA_PATH"), "/usr/local/cuda",
-             *sorted(glob.glob("/usr/local/cuda-*"), reverse=True)]
-    patterns = [os.path.join(r, "nvvm", "libdevice", "libdevice*.bc") for r in roots if r]
-    import site
-    for sp in [*site.getsitepackages(), site.getusersitepackages()]:
-        patterns += [os.path.join(sp, "nvidia", "cuda_nvcc", "nvvm", "libdevice", "libdevice*.bc"),
-                     os.path.join(sp, "nvidia", "cu1*", "nvvm", "libdevice", "libdevice*.bc"),
-                     os.path.join(sp, "triton", "backends", "nvidia", "lib", "libdevice*.bc")]
-    for pattern in patterns:
-        found = sorted(glob.glob(pattern))
-        if found:
-            return found[-1]
+    for root in _toolkit_roots():
+        for rel in (("nvvm", "libdevice"), ("lib",)):  # a toolkit's, Triton's
+            found = sorted(glob.glob(os.path.join(root, *rel, "libdevice*.bc")))
+            if found:
+                return found[-1]
     raise FileNotFoundError("libdevice.10.bc not found (set FLEXJAX_LIBDEVICE, or install the "
                             "CUDA toolkit or the nvidia-cuda-nvcc wheel)")
+
+
+def cuda_tool(name: str) -> str | None:
+    """A CUDA command-line tool (``ptxas``, ``cuobjdump``): ``FLEXJAX_<NAME>``, else ``PATH``,
+    else ``bin/`` under :func:`_toolkit_roots`; None where there is none."""
+    import shutil
+
+    path = os.environ.get(f"FLEXJAX_{name.upper()}") or shutil.which(name)
+    if path:
+        return path
+    for root in _toolkit_roots():
+        candidate = os.path.join(root, "bin", name)
+        if os.path.isfile(candidate):
+            return candidate
+    return None
 
 
 def _math(dtype) -> dict[str, str]:
@@ -151,25 +171,13 @@ def compile_ptx(ir_text: str, arch: str = "sm_90", codegen_opt: int = CODEGEN_OP
 
 def ptxas_report(ptx: str, arch: str = "sm_90") -> dict | None:
     """Registers, spill stores/loads and stack bytes per thread of ``ptx``'s ``kernel`` from
-    ``ptxas -v`` (the CUDA toolkit's, the nvcc wheel's or Triton's), or None without ptxas.
+    ``ptxas -v`` (:func:`cuda_tool`), or None without ptxas.
     Raises RuntimeError with ptxas's message when the PTX does not assemble."""
     import re
-    import shutil
     import subprocess
     import tempfile
 
-    exe = os.environ.get("FLEXJAX_PTXAS") or shutil.which("ptxas")
-    if exe is None:
-        try:
-            lib = libdevice_path()
-        except FileNotFoundError:
-            return None
-        for cand in [os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(lib))),
-                                  "bin", "ptxas"),
-                     os.path.join(os.path.dirname(os.path.dirname(lib)), "bin", "ptxas")]:
-            if os.path.isfile(cand):
-                exe = cand
-                break
+    exe = cuda_tool("ptxas")
     if exe is None:
         return None
     with tempfile.TemporaryDirectory() as tmp:
@@ -227,7 +235,6 @@ class _Loaded:
     def __init__(self, ptx: str):
         self.ptx = ptx.encode() + b"\0"
         self.functions: dict[tuple[int, int], ctypes.c_void_p] = {}
-        self.jit_s = 0.0  # the driver's last JIT compile [s]
         self.lock = threading.Lock()
 
     def function(self, drv: _Driver, ctx: int) -> ctypes.c_void_p:
@@ -244,12 +251,10 @@ class _Loaded:
                     [maxreg] if maxreg else [])
                 opts = (ctypes.c_int * len(keys))(*keys)
                 vals = (ctypes.c_void_p * len(values))(*values)
-                t0 = time.perf_counter()
                 code = drv.cuModuleLoadDataEx(ctypes.byref(module), self.ptx, len(keys), opts,
                                               vals)
                 if code:
                     drv.check(code, f"cuModuleLoadDataEx ({log.value.decode(errors='replace')})")
-                self.jit_s = time.perf_counter() - t0
                 drv.check(drv.cuModuleGetFunction(ctypes.byref(fn), module, b"kernel"),
                           "cuModuleGetFunction")
                 self.functions[ctx, maxreg] = fn
@@ -270,7 +275,6 @@ class _GpuApi(ctypes.Structure):  # XLA_FFI_Api up to XLA_FFI_Stream_Get
 
 
 _STREAM_GET = ctypes.CFUNCTYPE(ctypes.c_void_p, ctypes.POINTER(_StreamArgs))
-_TARGETS: dict[str, object] = {}
 
 
 def _launch(loaded: _Loaded, stream: int, nb: int, n_total: int, ptrs, out) -> None:
@@ -296,41 +300,20 @@ def _launch(loaded: _Loaded, stream: int, nb: int, n_total: int, ptrs, out) -> N
 
 def _handler(loaded: _Loaded):
     """The FFI handler: args carry_in (C, B), lane_in (B, ·), params, basis (n_total, ·), steps
-    (1,) int32; ret (C, B). Errors go back to XLA as the call's error."""
+    (1,) int32; ret (C, B). XLA's stream comes from the frame (``XLA_FFI_Stream_Get``)."""
 
-    def handle(frame_ptr):
-        frame = frame_ptr.contents
-        if frame.extension_start:
-            ext = frame.extension_start.contents
-            if ext.type == cpu_kernel._EXTENSION_METADATA:
-                meta = ctypes.cast(frame.extension_start,
-                                   ctypes.POINTER(cpu_kernel._MetadataExtension)
-                                   ).contents.metadata.contents
-                meta.api_version.major, meta.api_version.minor = 0, 1
-                meta.traits = 0
-            return None
-        if frame.stage != cpu_kernel._STAGE_EXECUTE:
-            return None
+    def execute(frame, args, out):
+        carry_in, lane_in, params, basis, steps = args
         api = ctypes.cast(frame.api, ctypes.POINTER(_GpuApi)).contents
-        try:
-            args = [frame.args.items[i].contents for i in range(frame.args.size)]
-            out = frame.rets.items[0].contents
-            carry_in, lane_in, params, basis, steps = args
-            sargs = _StreamArgs(ctypes.sizeof(_StreamArgs), None, frame.ctx, None)
-            failed = _STREAM_GET(api.stream_get)(ctypes.byref(sargs))
-            if failed:
-                return failed
-            _launch(loaded, sargs.stream, int(carry_in.dims[1]), int(basis.dims[0]),
-                    [carry_in.data, lane_in.data, params.data, basis.data, steps.data], out.data)
-        except Exception as err:
-            message = ctypes.create_string_buffer(f"flexjax gpu kernel: {err!r}".encode())
-            error = cpu_kernel._ErrorArgs(ctypes.sizeof(cpu_kernel._ErrorArgs), None,
-                                          ctypes.cast(message, ctypes.c_char_p),
-                                          cpu_kernel._ERROR_INTERNAL)
-            return cpu_kernel._ERROR_CREATE(api.error_create)(ctypes.byref(error))
+        sargs = _StreamArgs(ctypes.sizeof(_StreamArgs), None, frame.ctx, None)
+        failed = _STREAM_GET(api.stream_get)(ctypes.byref(sargs))
+        if failed:
+            return failed
+        _launch(loaded, sargs.stream, int(carry_in.dims[1]), int(basis.dims[0]),
+                [carry_in.data, lane_in.data, params.data, basis.data, steps.data], out.data)
         return None
 
-    return cpu_kernel._HANDLER(handle)
+    return cpu_kernel._ffi_handler(execute, "gpu")
 
 
 def _target(ir_text: str, arch: str) -> str:
@@ -339,16 +322,8 @@ def _target(ir_text: str, arch: str) -> str:
     level = codegen_opt()
     name = (f"flexjax_gpu_kernel_{hashlib.sha256(ir_text.encode()).hexdigest()[:32]}_{arch}"
             f"_o{level}")
-    with _LOCK:
-        registered = name in _TARGETS
-    if not registered:
-        ptx = compile_ptx(ir_text, arch, level)
-        with _LOCK:
-            if name not in _TARGETS:
-                handler = _handler(_Loaded(ptx))
-                jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="CUDA")
-                _TARGETS[name] = handler
-    return name
+    return cpu_kernel.register_target(
+        name, "CUDA", lambda: _handler(_Loaded(compile_ptx(ir_text, arch, level))))
 
 
 def device_arch(device=None) -> str:
@@ -363,18 +338,10 @@ def device_arch(device=None) -> str:
     return "sm_" + str(cc).replace(".", "")
 
 
-_PROGRAMS: dict[tuple, tuple] = {}
-
-
 def _compiled_program(st: lanes._Setup, problem: rollout.Problem, dtype, arch: str):
-    key = (id(problem.dynamics.chain), st.h, st.s, st.iterations, st.tip, st.P,
-           integrate.NEWTON_SOLVER, np.dtype(dtype).name, arch, codegen_opt())
-    hit = _PROGRAMS.get(key)
-    if hit is None or hit[0] is not problem.dynamics.chain:
-        prog = cpu_kernel._Program(st, dtype)
-        hit = (problem.dynamics.chain, prog, _target(ir(prog, dtype), arch))
-        _PROGRAMS[key] = hit
-    return hit[1], hit[2]
+    """:func:`flexjax.cpu_kernel.compiled_program` of this kernel for ``arch``."""
+    return cpu_kernel.compiled_program(st, problem, dtype, ("gpu", arch, codegen_opt()),
+                                       lambda prog: _target(ir(prog, dtype), arch))
 
 
 def supports(problem: rollout.Problem, tip: bool = False) -> bool:

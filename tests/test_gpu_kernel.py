@@ -153,10 +153,8 @@ def test_handler_passes_xlas_buffers_in_order(monkeypatch):
 
     monkeypatch.setattr(gk, "_STREAM_GET", fake_stream_get)
     monkeypatch.setattr(gk, "_launch", fake_launch)
-    handler = gk._handler(gk._Loaded("// ptx"))
-    name = "flexjax_test_gpu_handler_on_cpu"
-    jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(handler), platform="cpu")
-    gk._TARGETS[name] = handler  # kept alive
+    name = ck.register_target("flexjax_test_gpu_handler_on_cpu", "cpu",
+                              lambda: gk._handler(gk._Loaded("// ptx")))
     x = _increments(p, 3)
     out = jax.jit(lambda v: ck.run_program(p, v, True, st, prog, name, 1, gpu=True))(x)
     ref = jax.jit(jax.vmap(lambda v: fj.simulate(p, v)))(x)

@@ -173,6 +173,24 @@ def _basis(kind: str, times: np.ndarray, duration: float, n_waypoints: int) -> t
     return traj.Basis(embed(ptp.pos), embed(ptp.vel), embed(ptp.acc))
 
 
+_LOOP_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
+
+
+@functools.cache
+def _loop_emitters_available() -> bool:
+    """Whether JAX runs on a CPU whose XLA has the fusion-emitter switch (XLA of jax 0.11
+    removed it and rejects the option: "No such compile option"); probed once a process."""
+    if jax.default_backend() != "cpu":
+        return False
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=_LOOP_EMITTERS).lower(1.0).compile()
+    except Exception as err:  # noqa: BLE001 - XLA's error type differs between releases
+        if "compile option" in str(err):
+            return False
+        raise
+    return True
+
+
 def one_shot_jit(fn, **jit_kw):
     """``jax.jit(fn)`` for a program that a command runs once or a few times (an evaluation,
     not the optimiser's loop), compiled on a CPU with XLA's loop emitters instead of its fusion
@@ -181,8 +199,7 @@ def one_shot_jit(fn, **jit_kw):
     deflection 2.8 → 1.9 s; results equal to 3e-16). The backend is read at the first call."""
     @functools.cache
     def jitted():
-        cpu = jax.default_backend() == "cpu"
-        opts = {"xla_cpu_use_fusion_emitters": False} if cpu else None
+        opts = _LOOP_EMITTERS if _loop_emitters_available() else None
         return jax.jit(fn, compiler_options=opts, **jit_kw)
 
     return lambda *args, **kwargs: jitted()(*args, **kwargs)

@@ -1,0 +1,69 @@
+"""One-shot programs compile on every supported jax: XLA's CPU loop-emitter option is asked for
+only where XLA has it (jax 0.11 removed it and rejects the program that names it)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from flexjax import rollout
+
+
+@pytest.fixture
+def fresh_probe():
+    rollout._loop_emitters_available.cache_clear()
+    yield
+    rollout._loop_emitters_available.cache_clear()
+
+
+def _jit_rejecting(message):
+    """``jax.jit`` as an XLA without the option: a program naming it fails to compile."""
+    real = jax.jit
+
+    def jit(fn, compiler_options=None, **kw):
+        if compiler_options and "xla_cpu_use_fusion_emitters" in compiler_options:
+            def fail(*args, **kwargs):
+                raise RuntimeError(message)
+
+            class Lowered:
+                def compile(self):
+                    fail()
+
+            class Rejected:
+                __call__ = staticmethod(fail)
+
+                def lower(self, *args, **kwargs):
+                    return Lowered()
+
+            return Rejected()
+        return real(fn, compiler_options=compiler_options, **kw)
+
+    return jit
+
+
+def test_one_shot_program_runs_where_xla_lacks_the_option(monkeypatch, fresh_probe):
+    monkeypatch.setattr(jax, "jit", _jit_rejecting(
+        "INVALID_ARGUMENT: No such compile option: 'xla_cpu_use_fusion_emitters'"))
+    assert rollout._loop_emitters_available() is False
+    f = rollout.one_shot_jit(lambda x: jnp.sin(x) * 2.0)
+    np.testing.assert_allclose(f(jnp.asarray(0.5)), 2.0 * np.sin(0.5), rtol=1e-6)
+
+
+def test_other_compile_errors_are_not_swallowed(monkeypatch, fresh_probe):
+    monkeypatch.setattr(jax, "jit", _jit_rejecting("RESOURCE_EXHAUSTED: out of memory"))
+    with pytest.raises(RuntimeError, match="out of memory"):
+        rollout._loop_emitters_available()
+
+
+def test_probe_agrees_with_this_xla(fresh_probe):
+    """Where the probe says yes, a program naming the option compiles; where no, it fails."""
+    opts = rollout._LOOP_EMITTERS
+    try:
+        jax.jit(lambda x: x * 3.0, compiler_options=opts).lower(2.0).compile()
+        accepted = True
+    except Exception as err:  # noqa: BLE001 - XLA's error type differs between releases
+        assert "compile option" in str(err)
+        accepted = False
+    assert rollout._loop_emitters_available() is (accepted and jax.default_backend() == "cpu")

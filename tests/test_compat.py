@@ -19,25 +19,16 @@ def fresh_probe():
 
 
 def _jit_rejecting(message):
-    """``jax.jit`` as an XLA without the option: a program naming it fails to compile."""
+    """``jax.jit`` as an XLA without the option: a program naming it fails when lowered or
+    called."""
     real = jax.jit
 
     def jit(fn, compiler_options=None, **kw):
         if compiler_options and "xla_cpu_use_fusion_emitters" in compiler_options:
-            def fail(*args, **kwargs):
+            def rejected(*args, **kwargs):
                 raise RuntimeError(message)
 
-            class Lowered:
-                def compile(self):
-                    fail()
-
-            class Rejected:
-                __call__ = staticmethod(fail)
-
-                def lower(self, *args, **kwargs):
-                    return Lowered()
-
-            return Rejected()
+            return real(rejected, **kw)
         return real(fn, compiler_options=compiler_options, **kw)
 
     return jit

@@ -102,11 +102,12 @@ def test_bench_plan_picks_the_set_for_the_device():
 
 
 def test_bad_input_from_a_real_process(tmp_path):
-    """The same through the installed entry point: exit 2, one stderr line, no traceback."""
+    """The same from a real process (`python -m flexjax`): exit 2, one stderr line, no
+    traceback."""
     cfg = _write(tmp_path, "bad.toml", BAD["unknown robot"][0])
     out = tmp_path / "out"
     p = subprocess.run(
-        [sys.executable, "-m", "flexjax.cli", "simulate", cfg, "--out", str(out)],
+        [sys.executable, "-m", "flexjax", "simulate", cfg, "--out", str(out)],
         capture_output=True, text=True, timeout=120,
     )
     lines = [line for line in p.stderr.splitlines() if "warp" not in line.lower()]

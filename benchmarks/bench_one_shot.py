@@ -1,16 +1,23 @@
-"""The one-shot programs at LLVM ``-O0`` against the optimising back end (session 15).
+"""The short-compile XLA options of ``flexjax optimize`` on a CPU against what they replace.
 
 ``flexjax optimize`` (the README's first command) on an empty compilation cache, in fresh
-processes, alternating: as shipped (``rollout.one_shot_options``: the recorded simulations, the
-static deflection and the mass matrix compiled with ``xla_backend_optimization_level = 0``) and
-with that level removed (the optimising back end, as before session 15; the loop emitters stay
-where XLA has them). Each run's wall time, the XLA compile time it logs (``jax_log_compiles``),
-and a hash of the printed table of trajectories, which must be the same for both. Medians of the
-pairs and their ratio.
+processes, alternating: as shipped, and with one of the two measures removed (``--without``):
+
+- ``one_shot`` (session 15): the one-shot programs (the recorded simulations, the static
+  deflection, the mass matrix; ``rollout.one_shot_options``) compiled with
+  ``xla_backend_optimization_level = 0``; removed, the optimising back end compiles them (the
+  loop emitters stay where XLA has them).
+- ``kernel_host`` (session 16): CP-PSO's program around the CPU kernel at ``-O1`` with the loop
+  emitters where XLA has them (``rollout.kernel_host_options``); removed, XLA's defaults.
+
+Each run's wall time, the XLA compile time it logs (``jax_log_compiles``), and a hash of the
+printed table of trajectories, which must be the same for both. Medians of the pairs and their
+ratio.
 
 Usage::
 
-    python benchmarks/bench_one_shot.py [--repeats 3] [--json PATH] [--no-record]
+    python benchmarks/bench_one_shot.py [--without one_shot|kernel_host] [--repeats 3]
+        [--json PATH] [--no-record]
 """
 
 from __future__ import annotations
@@ -25,8 +32,8 @@ import tempfile
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
 
-# One cold run, in its own process: argv[1] is "shipped" or "optimised", argv[2] an empty
-# directory for its cache and output.
+# One cold run, in its own process: argv[1] is "shipped" or the measure removed ("one_shot",
+# "kernel_host"), argv[2] an empty directory for its cache and output.
 _CHILD = r"""
 import contextlib, hashlib, io, json, logging, os, re, sys, time
 d = sys.argv[2]
@@ -34,8 +41,10 @@ os.environ["FLEXJAX_CACHE_DIR"] = os.path.join(d, "cache")
 import jax
 jax.config.update("jax_log_compiles", True)
 from flexjax import cli, rollout
-if sys.argv[1] == "optimised":
+if sys.argv[1] == "one_shot":
     rollout._ONE_SHOT_LEVEL = {}
+elif sys.argv[1] == "kernel_host":
+    rollout.kernel_host_options = lambda: None
 log = io.StringIO()
 logging.getLogger("jax").addHandler(logging.StreamHandler(log))
 out = io.StringIO()
@@ -52,7 +61,12 @@ print(json.dumps({"rc": rc, "wall_s": wall, "compile_s": compile_s,
                   "rows": len(table)}))
 """
 
-_SIDES = ("shipped", "optimised")
+#: --without → (RESULTS.md section, heading, the baseline's row label).
+_MEASURES = {
+    "one_shot": ("bench_one_shot", "One-shot programs at -O0", "optimised"),
+    "kernel_host": ("bench_one_shot_kernel_host", "CP-PSO's program around the CPU kernel at -O1",
+                    "XLA defaults"),
+}
 
 
 def cold_run(side: str) -> dict:
@@ -72,6 +86,8 @@ def cold_run(side: str) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--without", choices=tuple(_MEASURES), default="one_shot",
+                    help="the measure the baseline runs without (default one_shot)")
     ap.add_argument("--repeats", type=int, default=3, help="pairs of cold runs (default 3)")
     ap.add_argument("--json", help="write the raw figures here")
     ap.add_argument("--no-record", action="store_true", help="leave RESULTS.md as it is")
@@ -79,41 +95,44 @@ def main(argv=None) -> int:
     if args.repeats < 1:
         print("bench_one_shot: --repeats must be at least 1", file=sys.stderr)
         return 2
-    runs = {side: [] for side in _SIDES}
+    section, heading, label = _MEASURES[args.without]
+    sides = ("shipped", args.without)
+    runs = {side: [] for side in sides}
     loads = [common.load_average()]
     for i in range(args.repeats):
-        for side in (_SIDES if i % 2 == 0 else _SIDES[::-1]):  # alternate who goes first
+        for side in (sides if i % 2 == 0 else sides[::-1]):  # alternate who goes first
             runs[side].append(cold_run(side))
             r = runs[side][-1]
-            print(f"  {side:9s} wall {r['wall_s']:5.1f} s  compile {r['compile_s']:5.1f} s",
+            print(f"  {side:11s} wall {r['wall_s']:5.1f} s  compile {r['compile_s']:5.1f} s",
                   flush=True)
     loads.append(common.load_average())
-    same = len({r["table"] for side in _SIDES for r in runs[side]}) == 1
+    same = len({r["table"] for side in sides for r in runs[side]}) == 1
     med = {side: {k: common.median([r[k] for r in runs[side]]) for k in ("wall_s", "compile_s")}
-           for side in _SIDES}
+           for side in sides}
     wall_ratio = common.median([o["wall_s"] / s["wall_s"]
-                                for s, o in zip(runs["shipped"], runs["optimised"])])
+                                for s, o in zip(runs["shipped"], runs[args.without])])
     out = {"device": common.device(), "versions": common.versions(), "date": common.now(),
-           "load_averages": loads, "runs": runs, "median": med,
-           "wall_ratio_optimised_over_shipped": wall_ratio, "same_table": same}
-    rows = [[side, f"{med[side]['wall_s']:.1f}", f"{med[side]['compile_s']:.1f}",
-             ", ".join(f"{r['wall_s']:.1f}" for r in runs[side])] for side in _SIDES]
+           "load_averages": loads, "without": args.without, "runs": runs, "median": med,
+           "wall_ratio_baseline_over_shipped": wall_ratio, "same_table": same}
+    rows = [[side if side == "shipped" else label, f"{med[side]['wall_s']:.1f}",
+             f"{med[side]['compile_s']:.1f}", ", ".join(f"{r['wall_s']:.1f}" for r in runs[side])]
+            for side in sides]
     text = [
-        "## One-shot programs at -O0 (`bench_one_shot.py`)",
+        f"## {heading} (`bench_one_shot.py --without {args.without}`)",
         "",
         common.context_line(loads),
         "",
         f"`flexjax optimize` on an empty cache, {args.repeats} pairs of fresh processes, "
         "alternating:",
         "",
-        common.md_table(["one-shot programs", "wall [s] (median)", "XLA compile [s] (median)",
+        common.md_table(["programs", "wall [s] (median)", "XLA compile [s] (median)",
                          "wall of each run [s]"], rows),
         "",
-        f"Optimising back end over -O0, median of the pairs' wall-time ratios: "
+        f"{label[0].upper() + label[1:]} over shipped, median of the pairs' wall-time ratios: "
         f"**{wall_ratio:.2f}×**; the printed table of trajectories "
         f"{'identical in every run' if same else 'DIFFERS between runs'}.",
     ]
-    common.finish(out, args.json, "bench_one_shot", "\n".join(text), not args.no_record)
+    common.finish(out, args.json, section, "\n".join(text), not args.no_record)
     return 0 if same else 1
 
 

@@ -362,7 +362,8 @@ def pso_programs(opt: Optimisation, task_axis: int | None = None, length: int = 
     trajectory is particle 0), and ``advance(state, problem, n)`` → (state, best fitness after
     each step (B, length)) for a traced n ≤ ``length`` steps (``pso.advance``). The fitness
     appears only in ``advance``, so it is compiled once: the first call's extra step evaluates
-    the initial swarm. ``task_axis`` 0 when the problem is stacked per seed, None when shared."""
+    the initial swarm. ``task_axis`` 0 when the problem is stacked per seed, None when shared.
+    With the CPU kernel ``advance`` is compiled with :func:`rollout.kernel_host_options`."""
     S = opt.setup.cfg.optimizer.swarm
     D = opt.params.lower.shape[0]
     include = jnp.zeros((1, D), opt.setup.dtype)  # the initial trajectory itself
@@ -372,7 +373,8 @@ def pso_programs(opt: Optimisation, task_axis: int | None = None, length: int = 
     advance = jax.jit(jax.vmap(
         lambda st, prob, n: pso.advance(opt.params, st, lambda x: opt.fitness_of(prob, x), n,
                                         length),
-        in_axes=(0, task_axis, None)))
+        in_axes=(0, task_axis, None)),
+        compiler_options=rollout.kernel_host_options() if opt.kernel == "llvm" else None)
     return init, advance
 
 

@@ -177,6 +177,9 @@ _LOOP_EMITTERS = {"xla_cpu_use_fusion_emitters": False}
 # LLVM's -O0 for the one-shot programs: they run once or a few times for tens of ms, so the
 # optimiser's passes cost more than they save.
 _ONE_SHOT_LEVEL = {"xla_backend_optimization_level": 0}
+# LLVM's -O1 for the programs around the CPU kernel: -O0 would change CP-PSO's swarm (XLA's
+# arithmetic rounds differently there) and slow each iteration by 40%; -O1 does neither.
+_KERNEL_HOST_LEVEL = {"xla_backend_optimization_level": 1}
 
 
 @functools.cache
@@ -215,6 +218,20 @@ def one_shot_jit(fn, **jit_kw):
         return jax.jit(fn, compiler_options=one_shot_options(), **jit_kw)
 
     return lambda *args, **kwargs: jitted()(*args, **kwargs)
+
+
+def kernel_host_options() -> dict | None:
+    """XLA options, on a CPU, of a program whose simulations run in the CPU kernel (an FFI call,
+    :mod:`flexjax.cpu_kernel`), so that XLA compiles only the light work around them (CP-PSO's
+    update, the penalties, the energies at arrival): the back end at ``-O1`` and, where XLA has
+    them (jax < 0.11), the loop emitters; elsewhere none. Experiment A's CP-PSO program
+    (fast_a) compiles in 1.7 s instead of 3.4 s with jax 0.10 and iterates as fast: a cold
+    ``flexjax optimize`` 1.12× faster (``benchmarks/bench_one_shot.py --without kernel_host``),
+    1.01× with jax 0.12 (-O1 alone). The swarm is the same in float32; in float64 the loop
+    emitters round differently, and best-fitness histories agree to 1e-9 relative."""
+    if jax.default_backend() != "cpu":
+        return None
+    return {**_KERNEL_HOST_LEVEL, **(_LOOP_EMITTERS if _loop_emitters_available() else {})}
 
 
 _static_deflection = one_shot_jit(static_deflection, static_argnames="iterations")

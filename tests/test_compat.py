@@ -76,3 +76,31 @@ def test_one_shot_program_at_o0_equals_the_optimised_program():
     m_ref, r_ref = jax.jit(sim)(p, x)
     _assert_same(m_ref, m_once)
     np.testing.assert_allclose(r_once.deflection, r_ref.deflection, rtol=1e-12, atol=1e-15)
+
+
+def test_cp_pso_program_around_the_cpu_kernel_equals_xlas_default(monkeypatch):
+    """CP-PSO's program around the CPU kernel is compiled at ``-O1`` (with the loop emitters
+    where XLA has them): the same few iterations compiled with XLA's defaults give the same
+    best-fitness history to round-off, from the same swarm."""
+    from flexjax import experiments
+    from flexjax.io.config import load_config, with_overrides
+
+    setup = experiments.make_setup(with_overrides(
+        load_config("quick_a"), {"simulation.kernel": "llvm", "optimizer.swarm": 8}))
+    opt = experiments.make_optimisation(setup)
+    opts = rollout.kernel_host_options()
+    if jax.default_backend() == "cpu":
+        assert opts["xla_backend_optimization_level"] == 1
+
+    def history():
+        init, advance = experiments.pso_programs(opt, length=4)
+        state = init(jnp.stack([jax.random.PRNGKey(3)]))
+        state, hist = advance(state, opt.problem, jnp.int32(4))
+        return np.asarray(hist), np.asarray(state.position)
+
+    h, x = history()
+    monkeypatch.setattr(rollout, "kernel_host_options", lambda: None)  # XLA's defaults
+    h_ref, x_ref = history()
+    assert np.all(np.isfinite(h)) and h[0, -1] < h[0, 0]
+    np.testing.assert_allclose(h, h_ref, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-12, atol=1e-15)

@@ -128,7 +128,8 @@ def _dispatch(args) -> int:
                                      seeds=seeds)
         if "tasks" in r:
             for t in r["tasks"]:
-                print(f"task {t['task']:3d}: E_vib {_fmt(t['initial']['residual_vibration_energy_J'])}"
+                e0 = _fmt(t["initial"]["residual_vibration_energy_J"])
+                print(f"task {t['task']:3d}: E_vib {e0}"
                       f" -> {_fmt(t['optimized']['residual_vibration_energy_J'])} J, constraints "
                       f"satisfied: {t['constraints_satisfied']}")
             print(f"flexjax: {r['n_tasks']} tasks in one batch, {r['evaluations']} simulations in "
@@ -185,7 +186,8 @@ def _fmt(x, unit=""):
 
 def _summary_simulate(r, out):
     print(
-        f"flexjax: {r['trajectory']} trajectory: V_d = {_fmt(r['residual_elastic_energy_J'], ' J')}, "
+        f"flexjax: {r['trajectory']} trajectory: "
+        f"V_d = {_fmt(r['residual_elastic_energy_J'], ' J')}, "
         f"E_vib = {_fmt(r['residual_vibration_energy_J'], ' J')}, "
         f"peak residual torque = {_fmt(r['peak_residual_torque_Nm'], ' Nm')}, "
         f"tip amplitude = {_fmt(r['tip_amplitude_mm'], ' mm')} -> {out}/result.json"

@@ -187,7 +187,7 @@ def _real_block_form(a: np.ndarray):
     return np.stack(cols, 1), tuple(blocks)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _eigenbasis_cached(a_bytes: bytes, s: int):
     w, blocks = _real_block_form(np.frombuffer(a_bytes).reshape(s, s))
     return w, np.linalg.inv(w), blocks

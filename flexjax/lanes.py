@@ -41,15 +41,15 @@ ODEs II, §IV.8 (simplified Newton).
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import rollout
+from flexjax import integrate, rollout
 from flexjax.dynamics import ChainModel, _ancestor_mask, _joint_body
-from flexjax import integrate
 from flexjax.integrate import _eigenbasis, _extrapolation_matrix, tableau_for_stages
 
 # --------------------------------------------------------------------------- lane-scalar algebra

@@ -273,7 +273,8 @@ def _shaped_lines(r) -> str:
         return ""
     rows = [f"{k}: E_vib {_g(v['residual_vibration_energy_J'])} J, peak residual torque "
             f"{_g(v['peak_residual_torque_Nm'])} Nm" for k, v in sb.items() if isinstance(v, dict)]
-    return (f"Input-shaping baselines (modes at the target {', '.join(f'{f:.3g}' for f in sb['mode_frequencies_hz'])} Hz; "
+    modes = ", ".join(f"{f:.3g}" for f in sb["mode_frequencies_hz"])
+    return (f"Input-shaping baselines (modes at the target {modes} Hz; "
             f"the move shortened by the all-mode ZVD shaper's {sb['shaper_duration_s']:.3f} s and "
             f"shaped, so it arrives at T): " + "; ".join(rows) + ".\n")
 
@@ -297,8 +298,8 @@ def _beyond(results: dict, out_dir: str) -> list[str]:
     r = results.get("robust_a")
     if r is not None and "robustness" in r:
         rb = r["robustness"]
-        rows = ["| trajectory | E_vib at nominal K [J] | worst [J] | median [J] | worst K / K_nom − 1 |"
-                "\n|---|---|---|---|---|\n"]
+        rows = ["| trajectory | E_vib at nominal K [J] | worst [J] | median [J] "
+                "| worst K / K_nom − 1 |\n|---|---|---|---|---|\n"]
         for k, v in rb["trajectories"].items():
             worst_k = ", ".join(f"{x:+.2f}" for x in v["worst_stiffness_rel"])
             rows.append(f"| {k} | {_g(v['nominal_J'])} | {_g(v['worst_J'])} | "
@@ -309,8 +310,8 @@ def _beyond(results: dict, out_dir: str) -> list[str]:
             f"Objective: the {o['robust_mode']} E_vib over {o['robust_samples']} stiffness samples "
             f"within ±{100 * o['robust_stiffness_rel']:.0f}% per joint; evaluated over "
             f"{rb['evaluation']} (not the optimised samples). `optimized` is the robust "
-            "trajectory; `fast_a optimum (nominal K)` is experiment A's CP-PSO result above, on the "
-            "same grid.\n",
+            "trajectory; `fast_a optimum (nominal K)` is experiment A's CP-PSO result above, on "
+            "the same grid.\n",
             "".join(rows),
         ]
     b = results.get("batch_a")
@@ -319,11 +320,12 @@ def _beyond(results: dict, out_dir: str) -> list[str]:
                 "ratio | constraints |\n|---|---|---|---|---|---|---|\n"]
         for t in b["tasks"]:
             fmt = lambda xs: ", ".join(f"{x:g}" for x in xs)  # noqa: E731
+            ratio = t["vibration_energy_ratio"]
             rows.append(
                 f"| {t['task']} | {fmt(t['start_deg'])} | {fmt(t['target_deg'])} | "
                 f"{_g(t['initial']['residual_vibration_energy_J'])} | "
                 f"{_g(t['optimized']['residual_vibration_energy_J'])} | "
-                f"{_g(100 * t['vibration_energy_ratio'] if t['vibration_energy_ratio'] else None, '%')}"
+                f"{_g(100 * ratio if ratio else None, '%')}"
                 f" | {t['constraints_satisfied']} |\n")
         out += [
             "### A batch of tasks in one call (`batch_a`)\n",

@@ -151,7 +151,8 @@ def load_robot(
     try:
         mj_model = spec.compile()
     except Exception as err:
-        raise ConfigError("robot.model", f"cannot compile {path}: {str(err).splitlines()[0]}") from None
+        raise ConfigError("robot.model",
+                          f"cannot compile {path}: {str(err).splitlines()[0]}") from None
     # Reorder the active list to generalised-coordinate order.
     order = sorted(active, key=lambda jn: mj_model.jnt_dofadr[mj_model.joint(jn).id])
     n = len(order)
@@ -196,7 +197,8 @@ def export_mjcf(robot: Robot) -> str:
         act.set_to_position(kp=float(kp))
     for jn, kv in zip(robot.joint_names, robot.damping):
         if kv > 0:
-            act = spec.add_actuator(name=f"damper_{jn}", target=jn, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+            act = spec.add_actuator(name=f"damper_{jn}", target=jn,
+                                    trntype=mujoco.mjtTrn.mjTRN_JOINT)
             act.set_to_velocity(kv=float(kv))
     spec.compile()
     return spec.to_xml()

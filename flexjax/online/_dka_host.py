@@ -20,7 +20,7 @@ import functools
 import numpy as np
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def host_kernel():
     """The jitted kernel ``(inputs (6, n), k_v, k_t1, k_t2, min_time, min_speed) -> (31, n)``.
 

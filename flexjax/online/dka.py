@@ -562,7 +562,7 @@ class DKAPlanner:
         self._inputs[:] = 1.0
         self._compiled(self._inputs)
 
-    def replan(self, t_sd0, T, pos0, vel0, acc0, target) -> "PackedPlan":
+    def replan(self, t_sd0, T, pos0, vel0, acc0, target) -> PackedPlan:
         """The low-latency call: numpy inputs (times scalar or (n,), states (n,)) to the packed
         (31, n) numpy plan, wrapped in a :class:`PackedPlan` whose fields are views taken on
         access. One copy in, one compiled call, no per-field work."""

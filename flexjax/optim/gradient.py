@@ -26,7 +26,8 @@ per particle and iteration. A gradient step costs one forward and one backward p
 (plus the recomputation inside checkpointed segments); ``benchmarks/bench_hybrid.py`` measures its
 wall time against the CP-PSO fitness simulation at the same batch size, and the hybrid is charged
 ``gradient_step_cost`` simulations per gradient (default ``GRADIENT_STEP_COST`` = 7: measured
-6.60 against the settle-free fitness), plus one forward per polished point for the final loss and one for re-scoring. (The rule
+6.60 against the settle-free fitness), plus one forward per polished point for the final loss
+and one for re-scoring. (The rule
 "forward + backward ≈ 3 forwards" would undercount: the backward pass of the implicit step is
 dearer than its forward, and checkpointing recomputes the motion twice.)
 

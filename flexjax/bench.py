@@ -16,7 +16,8 @@ Sets (``--only`` picks a subset by name):
   vector instruction rate against this core's measured peak, trigonometry's share), ``ffi``
   (the kernel's cost per call as an FFI call vs a host callback, ``flexjax optimize`` with an
   empty and a filled compilation cache), ``one_shot`` (``flexjax optimize`` cold with the
-  evaluation programs at LLVM -O0, as shipped, vs the optimising back end);
+  evaluation programs at LLVM -O0, as shipped, vs the optimising back end), ``kernel_host``
+  (the same with CP-PSO's program around the CPU kernel at -O1 vs XLA's defaults);
 * GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs
   swarm), ``gpu_peers`` (flexjax vs MJX and diffrax at the accuracy target).
 """
@@ -31,8 +32,8 @@ from pathlib import Path
 
 from flexjax.errors import ConfigError
 
-#: name -> (script, arguments added by --quick, raw JSON kept in benchmarks/ when recording,
-#: whether the script takes --no-record)
+#: name -> (script and its fixed arguments, arguments added by --quick, raw JSON kept in
+#: benchmarks/ when recording, whether the script takes --no-record)
 SCRIPTS = {
     "simulate": ("bench_simulate.py", ["--quick"], None, True),
     "cpu_peers": ("bench_cpu_peers.py", ["--quick"], None, True),
@@ -43,11 +44,13 @@ SCRIPTS = {
                  "cpu_roofline_cpu.json", True),
     "ffi": ("bench_cpu_ffi.py", ["--repeats", "3", "--calls", "20"], "cpu_ffi_cpu.json", True),
     "one_shot": ("bench_one_shot.py", ["--repeats", "1"], "one_shot_cpu.json", True),
+    "kernel_host": ("bench_one_shot.py --without kernel_host", ["--repeats", "1"],
+                    "kernel_host_cpu.json", True),
     "gpu": ("bench_gpu.py", ["--max-batch", "4096", "--swarms", "1,64"], "gpu.json", False),
     "gpu_peers": ("bench_gpu_peers.py", ["--quick"], "gpu_peers.json", False),
 }
 CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online", "roofline", "ffi",
-           "one_shot")
+           "one_shot", "kernel_host")
 GPU_SET = ("gpu", "gpu_peers")
 
 
@@ -97,8 +100,9 @@ def run_bench(out: str, quick: bool = False, only: str | None = None) -> int:
         out_path.mkdir(parents=True, exist_ok=True)
     summary = []
     for i, name in enumerate(names, 1):
-        script, quick_args, raw_json, takes_no_record = SCRIPTS[name]
-        cmd = [sys.executable, str(bench / script)] + (quick_args if quick else [])
+        command, quick_args, raw_json, takes_no_record = SCRIPTS[name]
+        script, *fixed = command.split()
+        cmd = [sys.executable, str(bench / script)] + fixed + (quick_args if quick else [])
         if not record:
             cmd += ["--json", str(out_path / f"{name}.json")]
             cmd += ["--no-record"] if takes_no_record else []

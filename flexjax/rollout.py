@@ -226,7 +226,7 @@ def kernel_host_options() -> dict | None:
     update, the penalties, the energies at arrival): the back end at ``-O1`` and, where XLA has
     them (jax < 0.11), the loop emitters; elsewhere none. Experiment A's CP-PSO program
     (fast_a) compiles in 1.7 s instead of 3.4 s with jax 0.10 and iterates as fast: a cold
-    ``flexjax optimize`` 1.12× faster (``benchmarks/bench_one_shot.py --without kernel_host``),
+    ``flexjax optimize`` 1.11–1.12× faster (``benchmarks/bench_one_shot.py --without kernel_host``),
     1.01× with jax 0.12 (-O1 alone). The swarm is the same in float32; in float64 the loop
     emitters round differently, and best-fitness histories agree to 1e-9 relative."""
     if jax.default_backend() != "cpu":

@@ -98,7 +98,7 @@ def test_bench_plan_picks_the_set_for_the_device():
     assert bench.plan(None, "gpu") == ["gpu", "gpu_peers"]
     assert bench.plan("online, pso", "gpu") == ["online", "pso"]
     for name in bench.SCRIPTS:  # every script named exists in the checkout
-        assert (bench.benchmarks_dir() / bench.SCRIPTS[name][0]).is_file()
+        assert (bench.benchmarks_dir() / bench.SCRIPTS[name][0].split()[0]).is_file()
 
 
 def test_bad_input_from_a_real_process(tmp_path):

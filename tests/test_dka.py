@@ -433,8 +433,9 @@ def test_planner_backends_on_random_and_infeasible_inputs(backend):
         if ok.any():
             _assert_plans_close(pick(got, ok), pick(want, ok), rtol=1e-12)
         for name in dka.DKAPlan._fields:  # infeasible joints: the same (safe, finite) fields
-            np.testing.assert_allclose(getattr(pick(got, ~ok), name), getattr(pick(want, ~ok), name),
-                                       rtol=1e-12, atol=1e-12, err_msg=name)  # fmt: skip
+            np.testing.assert_allclose(getattr(pick(got, ~ok), name),
+                                       getattr(pick(want, ~ok), name),
+                                       rtol=1e-12, atol=1e-12, err_msg=name)
         statuses.update(want.status.tolist())
     assert statuses == {dka.OK, dka.ZERO_VELOCITY, dka.TOO_LITTLE_TIME, dka.BAD_INPUT}
     feasible = np.setdiff1d(np.arange(1001), bad)[:7]

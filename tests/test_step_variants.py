@@ -141,8 +141,8 @@ def test_every_step_variant_gives_the_same_simulation(integrator, dt, monkeypatc
     assert bool(np.all(ref.ok))
     for key, m in out.items():
         assert bool(np.all(m.ok)), key
-        for field in ("residual_vibration_energy", "residual_elastic_energy", "peak_residual_torque",
-                      "tip_amplitude"):
+        for field in ("residual_vibration_energy", "residual_elastic_energy",
+                      "peak_residual_torque", "tip_amplitude"):
             np.testing.assert_allclose(np.asarray(getattr(m, field)),
                                        np.asarray(getattr(ref, field)), rtol=1e-8,
                                        err_msg=f"{key} {field}")

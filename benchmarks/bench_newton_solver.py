@@ -229,8 +229,8 @@ def _section(out, raw=None) -> str:
                     f"{out['accuracy'][v]['agreement']:.0e} of {variants[0]})" for v in variants)
     prof = ""
     if out.get("profile"):
-        lines = [f"- {v}: {t['launches_per_step']:.0f} kernels and {t['device_us_per_step']:.0f} µs "
-                 f"of device time per step; GEMM kernels "
+        lines = [f"- {v}: {t['launches_per_step']:.0f} kernels and "
+                 f"{t['device_us_per_step']:.0f} µs of device time per step; GEMM kernels "
                  f"{sum(r['share'] for r in t['top'] if 'gemm' in r['kernel']) * 100:.0f} % of it"
                  for v, t in out["profile"].items() if v != "batch" and t]
         prof = (f"\nProfile at batch {out['profile']['batch']} (one traced call):\n\n"

@@ -6,9 +6,9 @@ method (``solve_ivp``, finite-difference Jacobian, M and bias from MuJoCo C: ``p
 simulates every lane once at each rtol of ``--rtols`` (atol = rtol · 1e-4); its accuracy is the
 worst relative error of V_d and E_vib over the lanes against Radau at rtol 1e-11
 (``peers.tight_reference``, cached), its cost the median wall time of a solve, and the ratio is
-taken against its fastest rtol that meets the target. flexjax runs the same 8 lanes in one vmapped call and a
-batch of 64 at its fastest accurate setting (gl3 12.5 ms, 1 Newton, float64), compiled first,
-median of 3, in the same process. Ratio = flexjax simulations/s over the peer's.
+taken against its fastest rtol that meets the target. flexjax runs the same 8 lanes in one vmapped
+call and a batch of 64 at its fastest accurate setting (gl3 12.5 ms, 1 Newton, float64), compiled
+first, median of 3, in the same process. Ratio = flexjax simulations/s over the peer's.
 
 Usage::
 
@@ -45,7 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="PATH")
     p.add_argument("--no-record", action="store_true", help="do not touch results.json / .md")
     p.add_argument("--batch", type=int, default=64, help="flexjax batch for its throughput")
-    p.add_argument("--rtols", default="1e-8,1e-7,1e-6,1e-5,1e-4", help="SciPy tolerances, comma-separated")
+    p.add_argument("--rtols", default="1e-8,1e-7,1e-6,1e-5,1e-4",
+                   help="SciPy tolerances, comma-separated")
     args = p.parse_args(argv)
     lanes = peers.ACCURACY_LANES
     robot, w0 = peers.experiment_a()

@@ -17,7 +17,8 @@ Variants: ``stages`` = ``loop`` (the stages and Newton iterations as loops in th
 kernel's default), ``unrolled`` (stages unrolled, one tensor load and one store per program) or
 ``session4`` (the kernel as session 4 left it, the named baseline: stages unrolled and a tensor
 load or store per waypoint row and output, ``flexjax/lanes.py`` read from git at
-``SESSION4_COMMIT``); dtype float32 or float64. lbr4, experiment A's 20-s move, gl3 at 12.5 ms, one Newton iteration, block 32.
+``SESSION4_COMMIT``); dtype float32 or float64. lbr4, experiment A's 20-s move, gl3 at 12.5 ms,
+one Newton iteration, block 32.
 
 Needs ``pip install triton`` (Linux x86-64; no GPU or CUDA install needed).
 

@@ -85,13 +85,15 @@ def main(argv=None) -> int:
         common.record("gpu_speedup_vs_mjx", fx_best["sims_per_s"], "sims/s",
                       f"MJX RK4 {mjx_step:g} ms float64 vmapped (best batch measured, "
                       f"{mjx_best['batch']})", mjx_best["sims_per_s"],
-                      fx_best["sims_per_s"] / mjx_best["sims_per_s"], accuracy=acc_row["accuracy"], date=date, device=device,
+                      fx_best["sims_per_s"] / mjx_best["sims_per_s"], accuracy=acc_row["accuracy"],
+                      date=date, device=device,
                       peer_accuracy=mjx_acc.get(mjx_step), equal_batch_ratios=equal,
                       setting=setting),
         common.record("gpu_speedup_vs_diffrax", fx_best["sims_per_s"], "sims/s",
                       f"diffrax Kvaerno5 rtol {dfx['rtol']:g} vmapped, batch "
                       f"{dfx_best['batch']}", dfx_best["sims_per_s"],
-                      fx_best["sims_per_s"] / dfx_best["sims_per_s"], accuracy=acc_row["accuracy"], date=date, device=device,
+                      fx_best["sims_per_s"] / dfx_best["sims_per_s"], accuracy=acc_row["accuracy"],
+                      date=date, device=device,
                       peer_accuracy=dfx["accuracy"], setting=setting,
                       note="flexjax at its best batch against diffrax's one measured batch"),
         common.record("gpu_compile_s", fx_best["compile_s"], "s", "target 10 s", 10.0,

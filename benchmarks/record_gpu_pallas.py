@@ -309,8 +309,8 @@ def main(argv=None) -> int:
               + (" expa_stages" if stages_run else "")
               + (" llvm" if llvm_run else "") + (" expa_llvm" if llvm_pso else ""))
     flag = "" if args.session == 4 else f" --session {args.session}"
-    text = (f"## GPU: session {args.session} (`{script}`)\n\n{card}, jax {meta['jax']}, {date}; raw "
-            f"JSON and logs in `{rel}/`, this section made by `python "
+    text = (f"## GPU: session {args.session} (`{script}`)\n\n{card}, jax {meta['jax']}, {date}; "
+            f"raw JSON and logs in `{rel}/`, this section made by `python "
             f"benchmarks/record_gpu_pallas.py --dir {rel}{flag}`. {note}\n\n"
             + "\n\n".join(parts) + "\n")
     common.update_results_md(f"gpu_session{args.session}", text)

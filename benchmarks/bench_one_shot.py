@@ -1,7 +1,8 @@
-"""The short-compile XLA options of ``flexjax optimize`` on a CPU against what they replace.
+"""The start-up measures of ``flexjax optimize`` on a CPU against what they replace.
 
-``flexjax optimize`` (the README's first command) on an empty compilation cache, in fresh
-processes, alternating: as shipped, and with one of the two measures removed (``--without``):
+``flexjax optimize`` (the README's first command) on an empty compilation cache (or, with
+``--warm``, on one the same side's run has just filled), in fresh processes, alternating: as
+shipped, and with one of these measures removed (``--without``):
 
 - ``one_shot`` (session 15): the one-shot programs (the recorded simulations, the static
   deflection, the mass matrix; ``rollout.one_shot_options``) compiled with
@@ -9,6 +10,8 @@ processes, alternating: as shipped, and with one of the two measures removed (``
   loop emitters stay where XLA has them).
 - ``kernel_host`` (session 16): CP-PSO's program around the CPU kernel at ``-O1`` with the loop
   emitters where XLA has them (``rollout.kernel_host_options``); removed, XLA's defaults.
+- ``unbatched`` (session 16): with one seed, CP-PSO's loop traced without ``vmap`` over seeds
+  (``experiments.pso_programs(n_seeds=1)``); removed, vmapped over a batch of one.
 
 Each run's wall time, the XLA compile time it logs (``jax_log_compiles``), and a hash of the
 printed table of trajectories, which must be the same for both. Medians of the pairs and their
@@ -16,8 +19,8 @@ ratio.
 
 Usage::
 
-    python benchmarks/bench_one_shot.py [--without one_shot|kernel_host] [--repeats 3]
-        [--json PATH] [--no-record]
+    python benchmarks/bench_one_shot.py [--without one_shot|kernel_host|unbatched] [--warm]
+        [--repeats 3] [--json PATH] [--no-record]
 """
 
 from __future__ import annotations
@@ -32,8 +35,8 @@ import tempfile
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
 
-# One cold run, in its own process: argv[1] is "shipped" or the measure removed ("one_shot",
-# "kernel_host"), argv[2] an empty directory for its cache and output.
+# One run, in its own process: argv[1] is "shipped" or the measure removed ("one_shot",
+# "kernel_host", "unbatched"), argv[2] a directory for its cache and output.
 _CHILD = r"""
 import contextlib, hashlib, io, json, logging, os, re, sys, time
 d = sys.argv[2]
@@ -45,6 +48,11 @@ if sys.argv[1] == "one_shot":
     rollout._ONE_SHOT_LEVEL = {}
 elif sys.argv[1] == "kernel_host":
     rollout.kernel_host_options = lambda: None
+elif sys.argv[1] == "unbatched":
+    from flexjax import experiments
+    batched = experiments.pso_programs
+    experiments.pso_programs = lambda opt, task_axis=None, length=1, n_seeds=None: batched(
+        opt, task_axis, length)
 log = io.StringIO()
 logging.getLogger("jax").addHandler(logging.StreamHandler(log))
 out = io.StringIO()
@@ -66,13 +74,20 @@ _MEASURES = {
     "one_shot": ("bench_one_shot", "One-shot programs at -O0", "optimised"),
     "kernel_host": ("bench_one_shot_kernel_host", "CP-PSO's program around the CPU kernel at -O1",
                     "XLA defaults"),
+    "unbatched": ("bench_one_shot_unbatched", "One seed's CP-PSO loop traced without vmap",
+                  "vmapped over one seed"),
 }
 
 
-def cold_run(side: str) -> dict:
+def timed_run(side: str, warm: bool = False) -> dict:
+    """One ``flexjax optimize`` of ``side`` on an empty cache, or with ``warm`` on the cache an
+    untimed run of the same side has just filled (each run a fresh process)."""
     with tempfile.TemporaryDirectory() as d:
-        res = subprocess.run([sys.executable, "-c", _CHILD, side, d], capture_output=True,
-                             text=True, check=False)
+        for _ in range(2 if warm else 1):
+            res = subprocess.run([sys.executable, "-c", _CHILD, side, d], capture_output=True,
+                                 text=True, check=False)
+            if res.returncode:
+                break
     lines = [line for line in res.stdout.splitlines() if line.startswith("{")]
     if res.returncode or not lines:
         raise SystemExit(f"bench_one_shot: the {side} run failed (exit {res.returncode}):\n"
@@ -88,7 +103,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--without", choices=tuple(_MEASURES), default="one_shot",
                     help="the measure the baseline runs without (default one_shot)")
-    ap.add_argument("--repeats", type=int, default=3, help="pairs of cold runs (default 3)")
+    ap.add_argument("--warm", action="store_true",
+                    help="time runs on a filled cache (each side's own) instead of cold ones")
+    ap.add_argument("--repeats", type=int, default=3, help="pairs of runs (default 3)")
     ap.add_argument("--json", help="write the raw figures here")
     ap.add_argument("--no-record", action="store_true", help="leave RESULTS.md as it is")
     args = ap.parse_args(argv)
@@ -96,12 +113,14 @@ def main(argv=None) -> int:
         print("bench_one_shot: --repeats must be at least 1", file=sys.stderr)
         return 2
     section, heading, label = _MEASURES[args.without]
+    if args.warm:
+        section, heading = f"{section}_warm", f"{heading}, warm"
     sides = ("shipped", args.without)
     runs = {side: [] for side in sides}
     loads = [common.load_average()]
     for i in range(args.repeats):
         for side in (sides if i % 2 == 0 else sides[::-1]):  # alternate who goes first
-            runs[side].append(cold_run(side))
+            runs[side].append(timed_run(side, args.warm))
             r = runs[side][-1]
             print(f"  {side:11s} wall {r['wall_s']:5.1f} s  compile {r['compile_s']:5.1f} s",
                   flush=True)
@@ -118,12 +137,13 @@ def main(argv=None) -> int:
              f"{med[side]['compile_s']:.1f}", ", ".join(f"{r['wall_s']:.1f}" for r in runs[side])]
             for side in sides]
     text = [
-        f"## {heading} (`bench_one_shot.py --without {args.without}`)",
+        f"## {heading} (`bench_one_shot.py --without {args.without}"
+        f"{' --warm' if args.warm else ''}`)",
         "",
         common.context_line(loads),
         "",
-        f"`flexjax optimize` on an empty cache, {args.repeats} pairs of fresh processes, "
-        "alternating:",
+        f"`flexjax optimize` on {'a filled' if args.warm else 'an empty'} cache, "
+        f"{args.repeats} pairs of fresh processes, alternating:",
         "",
         common.md_table(["programs", "wall [s] (median)", "XLA compile [s] (median)",
                          "wall of each run [s]"], rows),

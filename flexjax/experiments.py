@@ -356,25 +356,37 @@ class _Progress:
             self.bar.close()
 
 
-def pso_programs(opt: Optimisation, task_axis: int | None = None, length: int = 1):
+def pso_programs(opt: Optimisation, task_axis: int | None = None, length: int = 1,
+                 n_seeds: int | None = None):
     """The two jitted CP-PSO programs of :func:`run_pso`, batched over seeds (axis 0):
     ``init(keys (B, 2))`` → an unevaluated swarm (``pso.init_unevaluated``; the initial
     trajectory is particle 0), and ``advance(state, problem, n)`` → (state, best fitness after
     each step (B, length)) for a traced n ≤ ``length`` steps (``pso.advance``). The fitness
     appears only in ``advance``, so it is compiled once: the first call's extra step evaluates
     the initial swarm. ``task_axis`` 0 when the problem is stacked per seed, None when shared.
-    With the CPU kernel ``advance`` is compiled with :func:`rollout.kernel_host_options`."""
+    With the CPU kernel ``advance`` is compiled with :func:`rollout.kernel_host_options`.
+    With ``n_seeds`` 1 and a shared problem ``advance`` is the unbatched loop, the seed axis
+    taken off before it and put back after: the same results to the bit, traced in 0.5 s
+    instead of 1.7 s (fast_a; vmap batches the loop's body by interpreting it again, in
+    Python)."""
     S = opt.setup.cfg.optimizer.swarm
     D = opt.params.lower.shape[0]
     include = jnp.zeros((1, D), opt.setup.dtype)  # the initial trajectory itself
 
     init = jax.jit(jax.vmap(
         lambda key: pso.init_unevaluated(key, opt.params, S, include=include)))
-    advance = jax.jit(jax.vmap(
-        lambda st, prob, n: pso.advance(opt.params, st, lambda x: opt.fitness_of(prob, x), n,
-                                        length),
-        in_axes=(0, task_axis, None)),
-        compiler_options=rollout.kernel_host_options() if opt.kernel == "llvm" else None)
+
+    def one(st, prob, n):
+        return pso.advance(opt.params, st, lambda x: opt.fitness_of(prob, x), n, length)
+
+    def unbatched(st, prob, n):
+        st, hist = one(jax.tree.map(lambda a: a[0], st), prob, n)
+        return jax.tree.map(lambda a: a[None], st), hist[None]
+
+    fn = (unbatched if n_seeds == 1 and task_axis is None
+          else jax.vmap(one, in_axes=(0, task_axis, None)))
+    advance = jax.jit(fn, compiler_options=(rollout.kernel_host_options()
+                                            if opt.kernel == "llvm" else None))
     return init, advance
 
 
@@ -407,7 +419,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     probs = opt.problem if problems is None else problems
 
     # One program for every chunk: ``chunk`` iterations, plus the initial evaluation in the first.
-    init_j, advance_j = pso_programs(opt, task_axis, length=chunk + 1)
+    init_j, advance_j = pso_programs(opt, task_axis, length=chunk + 1, n_seeds=len(seeds))
     state_shape = jax.eval_shape(init_j, keys)
     compile_time = 0.0
 

@@ -328,3 +328,24 @@ def test_state_dtypes_and_shapes():
     assert jax.tree.structure(stepped) == jax.tree.structure(state)
     for x, y in zip(jax.tree.leaves(stepped), jax.tree.leaves(state), strict=True):
         assert x.shape == y.shape and x.dtype == y.dtype
+
+
+@pytest.mark.parametrize("kernel", ["llvm", "scan"])
+def test_one_seed_runs_unbatched_to_the_same_swarm(kernel):
+    """``run_pso`` with one seed runs the unbatched loop (``pso_programs(n_seeds=1)``, traced
+    without vmap); with two it vmaps over them. Seed 0's history and final swarm are the same
+    either way."""
+    from flexjax import experiments
+    from flexjax.io.config import load_config, with_overrides
+
+    over = {"optimizer.swarm": 8, "optimizer.iterations": 3, "optimizer.chunk": 2,
+            "task.duration_s": 0.5, "simulation.settle_s": 0.1, "simulation.kernel": kernel}
+    opt = experiments.make_optimisation(experiments.make_setup(
+        with_overrides(load_config("quick_a"), over)))
+    one = experiments.run_pso(opt, [0], None, progress=False)
+    two = experiments.run_pso(opt, [0, 1], None, progress=False)
+    assert len(one["history"][0]) == 4 and np.all(np.isfinite(one["history"][0]))
+    np.testing.assert_allclose(one["history"][0], two["history"][0], rtol=1e-12, atol=0)
+    np.testing.assert_allclose(np.asarray(one["state"].position)[0],
+                               np.asarray(two["state"].position)[0], rtol=1e-12, atol=1e-15)
+    assert not np.allclose(two["history"][0], two["history"][1])  # the seeds differ

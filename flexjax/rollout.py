@@ -197,12 +197,18 @@ def _loop_emitters_available() -> bool:
     return True
 
 
+def _cpu_options(level: dict) -> dict | None:
+    """On a CPU, ``level`` (the back end's optimisation level) and, where XLA has them
+    (jax < 0.11), its loop emitters; elsewhere None (the GPU programs keep XLA's defaults)."""
+    if jax.default_backend() != "cpu":
+        return None
+    return {**level, **(_LOOP_EMITTERS if _loop_emitters_available() else {})}
+
+
 def one_shot_options() -> dict | None:
     """XLA options of :func:`one_shot_jit` here: on a CPU, the back end at ``-O0`` and, where
     XLA has them (jax < 0.11), its loop emitters; elsewhere none."""
-    if jax.default_backend() != "cpu":
-        return None
-    return {**_ONE_SHOT_LEVEL, **(_LOOP_EMITTERS if _loop_emitters_available() else {})}
+    return _cpu_options(_ONE_SHOT_LEVEL)
 
 
 def one_shot_jit(fn, **jit_kw):
@@ -229,9 +235,7 @@ def kernel_host_options() -> dict | None:
     ``flexjax optimize`` 1.11–1.12× faster (``benchmarks/bench_one_shot.py --without kernel_host``),
     1.01× with jax 0.12 (-O1 alone). The swarm is the same in float32; in float64 the loop
     emitters round differently, and best-fitness histories agree to 1e-9 relative."""
-    if jax.default_backend() != "cpu":
-        return None
-    return {**_KERNEL_HOST_LEVEL, **(_LOOP_EMITTERS if _loop_emitters_available() else {})}
+    return _cpu_options(_KERNEL_HOST_LEVEL)
 
 
 _static_deflection = one_shot_jit(static_deflection, static_argnames="iterations")

@@ -12,6 +12,9 @@ shipped, and with one of these measures removed (``--without``):
   emitters where XLA has them (``rollout.kernel_host_options``); removed, XLA's defaults.
 - ``unbatched`` (session 16): with one seed, CP-PSO's loop traced without ``vmap`` over seeds
   (``experiments.pso_programs(n_seeds=1)``); removed, vmapped over a batch of one.
+- ``background`` (session 17): the baselines (``experiments.evaluate_baselines``: the recorded
+  initial, quintic, cycloid and ZVD runs) simulated on a second thread while CP-PSO runs;
+  removed, after it (``run_optimize(background=False)``).
 
 Each run's wall time, the XLA compile time it logs (``jax_log_compiles``), and a hash of the
 printed table of trajectories, which must be the same for both. Medians of the pairs and their
@@ -19,7 +22,7 @@ ratio.
 
 Usage::
 
-    python benchmarks/bench_one_shot.py [--without one_shot|kernel_host|unbatched] [--warm]
+    python benchmarks/bench_one_shot.py [--without one_shot|kernel_host|unbatched|background] [--warm]
         [--repeats 3] [--json PATH] [--no-record]
 """
 
@@ -36,7 +39,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
 
 # One run, in its own process: argv[1] is "shipped" or the measure removed ("one_shot",
-# "kernel_host", "unbatched"), argv[2] a directory for its cache and output.
+# "kernel_host", "unbatched", "background"), argv[2] a directory for its cache and output.
 _CHILD = r"""
 import contextlib, hashlib, io, json, logging, os, re, sys, time
 d = sys.argv[2]
@@ -53,6 +56,10 @@ elif sys.argv[1] == "unbatched":
     batched = experiments.pso_programs
     experiments.pso_programs = lambda opt, task_axis=None, length=1, n_seeds=None: batched(
         opt, task_axis, length)
+elif sys.argv[1] == "background":
+    import functools
+    from flexjax import experiments
+    experiments.run_optimize = functools.partial(experiments.run_optimize, background=False)
 log = io.StringIO()
 logging.getLogger("jax").addHandler(logging.StreamHandler(log))
 out = io.StringIO()
@@ -63,7 +70,7 @@ wall = time.perf_counter() - t
 compile_s = sum(map(float, re.findall(r"Finished XLA compilation of \S+ in ([0-9.]+) s",
                                       log.getvalue())))
 table = [l for l in out.getvalue().splitlines()
-         if re.match(r"^(initial|quintic|cycloid|optimi[sz]ed)\b", l)]
+         if re.match(r"^(initial|quintic|cycloid|optimi[sz]ed|ZVD)\b", l)]
 print(json.dumps({"rc": rc, "wall_s": wall, "compile_s": compile_s,
                   "table": hashlib.sha256("\n".join(table).encode()).hexdigest()[:12],
                   "rows": len(table)}))
@@ -76,6 +83,8 @@ _MEASURES = {
                     "XLA defaults"),
     "unbatched": ("bench_one_shot_unbatched", "One seed's CP-PSO loop traced without vmap",
                   "vmapped over one seed"),
+    "background": ("bench_one_shot_background", "Baselines simulated beside CP-PSO",
+                   "baselines after CP-PSO"),
 }
 
 

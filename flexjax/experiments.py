@@ -7,9 +7,12 @@ References: Cao et al. 2019, §IV.A–B; flexjax DESIGN §5, §6, §8.
 
 from __future__ import annotations
 
+import concurrent.futures
+import contextlib
 import dataclasses
 import math
 import os
+import threading
 import time
 from typing import Any
 
@@ -506,11 +509,13 @@ def constraint_report(opt: Optimisation, increments: np.ndarray) -> dict:
 
 def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resume: bool = False,
                  progress: bool = True, figures: bool = True, stop_after: int | None = None,
-                 seeds=None):
+                 seeds=None, background: bool = True):
     """``flexjax optimize``: CP-PSO on the config's task, with the paper's comparison set.
 
     ``seeds`` (several) runs independent swarms in one batch and reports each, their median and
-    range; the published trajectory is the best seed's.
+    range; the published trajectory is the best seed's. ``background``: the baselines
+    (:func:`evaluate_baselines`) are simulated on a second thread while the optimiser runs; the
+    result is the same either way.
     """
     if seed is not None:
         cfg = cfgmod.with_overrides(cfg, {"optimizer.seed": seed})
@@ -532,7 +537,11 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
     method = cfg.optimizer.method
     if method != "cp-pso" and resume:
         raise ConfigError("--resume", f"only cp-pso runs are checkpointed, not {method!r}")
-    with res.output_dir(out_dir) as out:
+    with res.output_dir(out_dir) as out, contextlib.ExitStack() as stack:
+        # The baselines do not depend on the optimum: evaluated beside the optimiser, unless the
+        # run is meant to stop early (``stop_after``, tests) or ``background`` is off.
+        baselines_ = (stack.enter_context(_in_background(evaluate_baselines, opt))
+                      if background and stop_after is None else None)
         if method == "cp-pso":
             run = run_pso(opt, seeds, ckdir, resume, progress, stop_after)
             if run["iterations_done"] < cfg.optimizer.iterations:
@@ -541,7 +550,8 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
             from flexjax.optim.gradient import run_method
 
             run = run_method(opt, seeds)
-        result = evaluate_and_write(out, opt, run, figures)
+        prepared = baselines_.result() if baselines_ is not None else None
+        result = evaluate_and_write(out, opt, run, figures, prepared)
     return result
 
 
@@ -625,8 +635,69 @@ class _Stopped(Exception):
     """Internal: a run stopped early on purpose (tests); leaves only checkpoints."""
 
 
-def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
-    """Evaluates the best seed's trajectory beside the baselines and writes every output."""
+class _Cancelled(Exception):
+    """Internal: the baselines' evaluation was called off (the run it served failed)."""
+
+
+def _closed(setup: Setup) -> bool:
+    """Whether the task starts and ends at the same pose (no point-to-point move)."""
+    return bool(np.allclose(setup.waypoints[0], setup.waypoints[-1]))
+
+
+def evaluate_baselines(opt: Optimisation, cancelled=lambda: False) -> dict:
+    """What :func:`evaluate_and_write` reports that the optimum does not change: the recorded
+    runs of the initial trajectory and of the quintic and cycloid baselines (not for a closed
+    path: they would not move) and the on-time ZVD baselines (``flexjax.baselines``).
+
+    ``cancelled()`` is asked between simulations; once true, the evaluation stops with
+    :class:`_Cancelled`. Returns a dict: ``problems`` (label -> Problem), ``runs`` (label ->
+    (Metrics, Rollout)), ``shaped`` (``baselines.ShapedBaselines`` or None) and ``shaped_report``
+    (the ``shaped_baselines`` entry of result.json, or None).
+    """
+    setup = opt.setup
+    problems = {"initial": opt.problem}
+    if not _closed(setup):
+        problems["quintic"] = make_problem(setup, "quintic")
+        problems["cycloid"] = make_problem(setup, "cycloid")
+    zero = np.zeros((opt.problem.n_waypoints, opt.problem.n_joints))
+    runs = {}
+    for k, p in problems.items():
+        if cancelled():
+            raise _Cancelled()
+        runs[k] = recorded_run(p, zero)
+    shaped = report = None
+    if not _closed(setup):
+        shaped = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration,
+                                           opt.problem, setup.cfg.simulation, on_time_only=True)
+        if cancelled():
+            raise _Cancelled()
+        report = _shaped_baselines(shaped)
+    return {"problems": problems, "runs": runs, "shaped": shaped, "shaped_report": report}
+
+
+@contextlib.contextmanager
+def _in_background(fn, *args):
+    """``fn(*args, cancelled)`` on a second thread, as a future; on leaving, the thread is told
+    to stop (if the caller has not taken the result) and waited for.
+
+    Why: the baselines' simulations are compiled (XLA releases the GIL) on the second core while
+    CP-PSO traces and compiles its loop on the first: fast_a's ``flexjax optimize`` 1.17× faster
+    cold (16.5 → 14.1 s) and 1.09× warm (10.2 → 9.3 s), the printed table the same
+    (``benchmarks/bench_one_shot.py --without background [--warm]``)."""
+    stop = threading.Event()
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="flexjax-baselines")
+    try:
+        yield pool.submit(fn, *args, stop.is_set)
+    finally:
+        stop.set()
+        pool.shutdown(wait=True)
+
+
+def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool,
+                       prepared: dict | None = None):
+    """Evaluates the best seed's trajectory beside the baselines and writes every output.
+
+    ``prepared``: :func:`evaluate_baselines` of ``opt``, where already computed."""
     state = run["state"]
     fitness = np.asarray(state.global_best_fitness, dtype=np.float64)
     shape = (opt.problem.n_waypoints, opt.problem.n_joints)
@@ -635,19 +706,12 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
     best = positions[best_index]
     setup = opt.setup
     cfg = setup.cfg
-    problems = {
-        "initial": opt.problem,
-        "quintic": make_problem(setup, "quintic"),
-        "cycloid": make_problem(setup, "cycloid"),
-        "optimized": opt.problem,
-    }
+    prepared = prepared if prepared is not None else evaluate_baselines(opt)
+    problems = {**prepared["problems"], "optimized": opt.problem}
     zero = np.zeros_like(best)
-    incs = {"initial": zero, "quintic": zero, "cycloid": zero, "optimized": best}
-    closed = bool(np.allclose(setup.waypoints[0], setup.waypoints[-1]))
-    if closed:  # a closed path: the point-to-point baselines would not move at all
-        for k in ("quintic", "cycloid"):
-            del problems[k], incs[k]
-    runs = {k: recorded_run(problems[k], incs[k]) for k in problems}
+    incs = {k: zero for k in problems} | {"optimized": best}
+    closed = _closed(setup)
+    runs = {**prepared["runs"], "optimized": recorded_run(opt.problem, best)}
     table = {k: metrics_dict(v[0]) for k, v in runs.items()}
     if closed:
         note = "not applicable: the task starts and ends at the same pose (no point-to-point move)"
@@ -689,10 +753,8 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool):
         result["vibration_energy_ratio"] = opt_e / init_e
     shaped = {}  # the ZVD baselines need a point-to-point move
     if not closed:
-        sb = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration,
-                                       opt.problem, cfg.simulation, on_time_only=True)
-        result["shaped_baselines"] = _shaped_baselines(sb)
-        shaped = sb.problems
+        result["shaped_baselines"] = prepared["shaped_report"]
+        shaped = prepared["shaped"].problems
     o = cfg.optimizer
     if o.robust:
         from flexjax.optim import robust

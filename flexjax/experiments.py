@@ -523,35 +523,38 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
     if cfg.batch.tasks:
         return run_optimize_tasks(cfg, out_dir, progress=progress)
     setup = make_setup(cfg)
-    opt = make_optimisation(setup)
     ckdir = os.path.join(os.path.abspath(out_dir), "checkpoints")
     if resume and not os.path.isdir(ckdir):
         raise ConfigError("--resume", f"no checkpoints in {ckdir}")
-    if not resume and os.path.isdir(ckdir):
-        import shutil
-
-        shutil.rmtree(ckdir)  # a fresh run must not pick up another run's checkpoints
-    from flexjax.optim import robust
-
-    opt = robust.configured(opt)  # the robust objective, where the config asks for it
     method = cfg.optimizer.method
     if method != "cp-pso" and resume:
         raise ConfigError("--resume", f"only cp-pso runs are checkpointed, not {method!r}")
-    with res.output_dir(out_dir) as out, contextlib.ExitStack() as stack:
-        # The baselines do not depend on the optimum: evaluated beside the optimiser, unless the
-        # run is meant to stop early (``stop_after``, tests) or ``background`` is off.
-        baselines_ = (stack.enter_context(_in_background(evaluate_baselines, opt))
+    problem = make_problem(setup, "spline")
+    with contextlib.ExitStack() as stack:
+        # The baselines do not depend on the optimum: evaluated beside the optimiser (and the
+        # compile of its kernel), unless the run is meant to stop early (``stop_after``, tests)
+        # or ``background`` is off.
+        baselines_ = (stack.enter_context(_in_background(evaluate_baselines, setup, problem))
                       if background and stop_after is None else None)
-        if method == "cp-pso":
-            run = run_pso(opt, seeds, ckdir, resume, progress, stop_after)
-            if run["iterations_done"] < cfg.optimizer.iterations:
-                raise _Stopped()
-        else:
-            from flexjax.optim.gradient import run_method
+        opt = make_optimisation(setup, problem)
+        if not resume and os.path.isdir(ckdir):
+            import shutil
 
-            run = run_method(opt, seeds)
-        prepared = baselines_.result() if baselines_ is not None else None
-        result = evaluate_and_write(out, opt, run, figures, prepared)
+            shutil.rmtree(ckdir)  # a fresh run must not pick up another run's checkpoints
+        from flexjax.optim import robust
+
+        opt = robust.configured(opt)  # the robust objective, where the config asks for it
+        with res.output_dir(out_dir) as out:
+            if method == "cp-pso":
+                run = run_pso(opt, seeds, ckdir, resume, progress, stop_after)
+                if run["iterations_done"] < cfg.optimizer.iterations:
+                    raise _Stopped()
+            else:
+                from flexjax.optim.gradient import run_method
+
+                run = run_method(opt, seeds)
+            prepared = baselines_.result() if baselines_ is not None else None
+            result = evaluate_and_write(out, opt, run, figures, prepared)
     return result
 
 
@@ -644,7 +647,7 @@ def _closed(setup: Setup) -> bool:
     return bool(np.allclose(setup.waypoints[0], setup.waypoints[-1]))
 
 
-def evaluate_baselines(opt: Optimisation, cancelled=lambda: False) -> dict:
+def evaluate_baselines(setup: Setup, problem: rollout.Problem, cancelled=lambda: False) -> dict:
     """What :func:`evaluate_and_write` reports that the optimum does not change: the recorded
     runs of the initial trajectory and of the quintic and cycloid baselines (not for a closed
     path: they would not move) and the on-time ZVD baselines (``flexjax.baselines``).
@@ -654,12 +657,11 @@ def evaluate_baselines(opt: Optimisation, cancelled=lambda: False) -> dict:
     (Metrics, Rollout)), ``shaped`` (``baselines.ShapedBaselines`` or None) and ``shaped_report``
     (the ``shaped_baselines`` entry of result.json, or None).
     """
-    setup = opt.setup
-    problems = {"initial": opt.problem}
+    problems = {"initial": problem}
     if not _closed(setup):
         problems["quintic"] = make_problem(setup, "quintic")
         problems["cycloid"] = make_problem(setup, "cycloid")
-    zero = np.zeros((opt.problem.n_waypoints, opt.problem.n_joints))
+    zero = np.zeros((problem.n_waypoints, problem.n_joints))
     runs = {}
     for k, p in problems.items():
         if cancelled():
@@ -668,7 +670,7 @@ def evaluate_baselines(opt: Optimisation, cancelled=lambda: False) -> dict:
     shaped = report = None
     if not _closed(setup):
         shaped = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration,
-                                           opt.problem, setup.cfg.simulation, on_time_only=True)
+                                           problem, setup.cfg.simulation, on_time_only=True)
         if cancelled():
             raise _Cancelled()
         report = _shaped_baselines(shaped)
@@ -681,8 +683,9 @@ def _in_background(fn, *args):
     to stop (if the caller has not taken the result) and waited for.
 
     Why: the baselines' simulations are compiled (XLA releases the GIL) on the second core while
-    CP-PSO traces and compiles its loop on the first: fast_a's ``flexjax optimize`` 1.17× faster
-    cold (16.5 → 14.1 s) and 1.09× warm (10.2 → 9.3 s), the printed table the same
+    the first builds the CPU kernel and traces and compiles CP-PSO's loop: fast_a's ``flexjax
+    optimize`` 1.17× faster cold in two runs of 4 pairs (16.5 → 14.1 s, 20.1 → 17.1 s) and
+    1.09× and 1.20× warm (3 pairs each), the printed table the same
     (``benchmarks/bench_one_shot.py --without background [--warm]``)."""
     stop = threading.Event()
     pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="flexjax-baselines")
@@ -706,7 +709,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool,
     best = positions[best_index]
     setup = opt.setup
     cfg = setup.cfg
-    prepared = prepared if prepared is not None else evaluate_baselines(opt)
+    prepared = prepared if prepared is not None else evaluate_baselines(setup, opt.problem)
     problems = {**prepared["problems"], "optimized": opt.problem}
     zero = np.zeros_like(best)
     incs = {k: zero for k in problems} | {"optimized": best}

@@ -69,7 +69,8 @@ def test_a_failed_optimiser_stops_the_baselines_and_writes_nothing(tmp_path, mon
 
 
 def test_cancelled_baselines_stop_before_the_next_simulation():
-    opt = experiments.make_optimisation(experiments.make_setup(_config()))
+    setup = experiments.make_setup(_config())
+    problem = experiments.make_problem(setup, "spline")
     calls = []
 
     def cancelled():
@@ -77,8 +78,8 @@ def test_cancelled_baselines_stop_before_the_next_simulation():
         return len(calls) > 1  # the initial trajectory's run, then stop
 
     with pytest.raises(experiments._Cancelled):
-        experiments.evaluate_baselines(opt, cancelled)
+        experiments.evaluate_baselines(setup, problem, cancelled)
     assert len(calls) == 2
-    full = experiments.evaluate_baselines(opt)
+    full = experiments.evaluate_baselines(setup, problem)
     assert list(full["runs"]) == ["initial", "quintic", "cycloid"]
     assert np.isfinite(full["runs"]["initial"][0].residual_vibration_energy)

@@ -17,7 +17,9 @@ Sets (``--only`` picks a subset by name):
   (the kernel's cost per call as an FFI call vs a host callback, ``flexjax optimize`` with an
   empty and a filled compilation cache), ``one_shot`` (``flexjax optimize`` cold with the
   evaluation programs at LLVM -O0, as shipped, vs the optimising back end), ``kernel_host``
-  (the same with CP-PSO's program around the CPU kernel at -O1 vs XLA's defaults);
+  (the same with CP-PSO's program around the CPU kernel at -O1 vs XLA's defaults),
+  ``background`` (the same with the baselines simulated on a second thread beside CP-PSO vs
+  after it);
 * GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs
   swarm), ``gpu_peers`` (flexjax vs MJX and diffrax at the accuracy target).
 """
@@ -46,11 +48,13 @@ SCRIPTS = {
     "one_shot": ("bench_one_shot.py", ["--repeats", "1"], "one_shot_cpu.json", True),
     "kernel_host": ("bench_one_shot.py --without kernel_host", ["--repeats", "1"],
                     "kernel_host_cpu.json", True),
+    "background": ("bench_one_shot.py --without background", ["--repeats", "1"],
+                   "background_cpu.json", True),
     "gpu": ("bench_gpu.py", ["--max-batch", "4096", "--swarms", "1,64"], "gpu.json", False),
     "gpu_peers": ("bench_gpu_peers.py", ["--quick"], "gpu_peers.json", False),
 }
 CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online", "roofline", "ffi",
-           "one_shot", "kernel_host")
+           "one_shot", "kernel_host", "background")
 GPU_SET = ("gpu", "gpu_peers")
 
 

@@ -700,7 +700,8 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool,
                        prepared: dict | None = None):
     """Evaluates the best seed's trajectory beside the baselines and writes every output.
 
-    ``prepared``: :func:`evaluate_baselines` of ``opt``, where already computed."""
+    ``prepared``: :func:`evaluate_baselines` of ``opt.setup`` and ``opt.problem``, where
+    already computed (else it is computed here)."""
     state = run["state"]
     fitness = np.asarray(state.global_best_fitness, dtype=np.float64)
     shape = (opt.problem.n_waypoints, opt.problem.n_joints)

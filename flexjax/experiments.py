@@ -654,11 +654,12 @@ def evaluate_baselines(setup: Setup, problem: rollout.Problem, cancelled=lambda:
 
     ``cancelled()`` is asked between simulations; once true, the evaluation stops with
     :class:`_Cancelled`. Returns a dict: ``problems`` (label -> Problem), ``runs`` (label ->
-    (Metrics, Rollout)), ``shaped`` (``baselines.ShapedBaselines`` or None) and ``shaped_report``
-    (the ``shaped_baselines`` entry of result.json, or None).
+    (Metrics, Rollout)), ``closed`` (:func:`_closed`), ``shaped`` (``baselines.ShapedBaselines``
+    or None) and ``shaped_report`` (the ``shaped_baselines`` entry of result.json, or None).
     """
+    closed = _closed(setup)
     problems = {"initial": problem}
-    if not _closed(setup):
+    if not closed:
         problems["quintic"] = make_problem(setup, "quintic")
         problems["cycloid"] = make_problem(setup, "cycloid")
     zero = np.zeros((problem.n_waypoints, problem.n_joints))
@@ -668,13 +669,14 @@ def evaluate_baselines(setup: Setup, problem: rollout.Problem, cancelled=lambda:
             raise _Cancelled()
         runs[k] = recorded_run(p, zero)
     shaped = report = None
-    if not _closed(setup):
+    if not closed:
         shaped = baselines.shaped_problems(setup.robot, setup.waypoints, setup.duration,
                                            problem, setup.cfg.simulation, on_time_only=True)
         if cancelled():
             raise _Cancelled()
         report = _shaped_baselines(shaped)
-    return {"problems": problems, "runs": runs, "shaped": shaped, "shaped_report": report}
+    return {"problems": problems, "runs": runs, "closed": closed, "shaped": shaped,
+            "shaped_report": report}
 
 
 @contextlib.contextmanager
@@ -714,7 +716,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool,
     problems = {**prepared["problems"], "optimized": opt.problem}
     zero = np.zeros_like(best)
     incs = {k: zero for k in problems} | {"optimized": best}
-    closed = _closed(setup)
+    closed = prepared["closed"]
     runs = {**prepared["runs"], "optimized": recorded_run(opt.problem, best)}
     table = {k: metrics_dict(v[0]) for k, v in runs.items()}
     if closed:

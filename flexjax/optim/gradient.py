@@ -27,9 +27,9 @@ per particle and iteration. A gradient step costs one forward and one backward p
 wall time against the CP-PSO fitness simulation at the same batch size, and the hybrid is charged
 ``gradient_step_cost`` simulations per gradient (default ``GRADIENT_STEP_COST`` = 7: measured
 6.60 against the settle-free fitness), plus one forward per polished point for the final loss
-and one for re-scoring. (The rule
-"forward + backward ≈ 3 forwards" would undercount: the backward pass of the implicit step is
-dearer than its forward, and checkpointing recomputes the motion twice.)
+and one for re-scoring. (The rule "forward + backward ≈ 3 forwards" would undercount: the
+backward pass of the implicit step is dearer than its forward, and checkpointing recomputes the
+motion twice.)
 
 References: Cao et al. 2019, eq. (15) (penalised objective); Kingma & Ba 2015 (Adam); Griewank &
 Walther 2000 (checkpointing, O(√S) memory); flexjax DESIGN §5–6, issue 6.

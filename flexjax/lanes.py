@@ -47,6 +47,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from flexjax import integrate, rollout
 from flexjax.dynamics import ChainModel, _ancestor_mask, _joint_body
@@ -59,12 +60,40 @@ def _const(x) -> bool:
     return isinstance(x, float)
 
 
+def _lax_ok(a, b) -> bool:
+    """Whether ``a`` and ``b`` can go to ``lax`` (:func:`_lax`): a Python float and a floating
+    array, or two arrays of one shape and dtype; anything that broadcasts or promotes goes
+    through ``jnp``. Why: binding the primitive directly traces about 3× faster than ``jnp``'s
+    operators, and a step is thousands of them (benchmarks/RESULTS.md)."""
+    if _const(a):
+        return getattr(b, "dtype", None) is not None and b.dtype.kind == "f"
+    if _const(b):
+        return getattr(a, "dtype", None) is not None and a.dtype.kind == "f"
+    return getattr(a, "shape", None) == getattr(b, "shape", 0) and a.dtype == b.dtype
+
+
+def _lax(a, b):
+    """``a, b`` with a Python float made a scalar of the other's dtype, as ``jnp`` makes it
+    (``lax`` would make it float64; the weak type ``jnp`` gives it changes no result)."""
+    if _const(a):
+        return _scalar(a, b.dtype), b
+    if _const(b):
+        return a, _scalar(b, a.dtype)
+    return a, b
+
+
+def _scalar(x: float, dtype):
+    return np.asarray(x, dtype)
+
+
 def add(a, b):
     if _const(a) and a == 0.0:
         return b
     if _const(b) and b == 0.0:
         return a
-    return a + b
+    if _const(a) and _const(b):
+        return a + b
+    return lax.add(*_lax(a, b)) if _lax_ok(a, b) else a + b
 
 
 def sub(a, b):
@@ -72,7 +101,9 @@ def sub(a, b):
         return a
     if _const(a) and a == 0.0:
         return -b
-    return a - b
+    if _const(a) and _const(b):
+        return a - b
+    return lax.sub(*_lax(a, b)) if _lax_ok(a, b) else a - b
 
 
 def mul(a, b):
@@ -85,7 +116,9 @@ def mul(a, b):
             return b
         if a == -1.0:
             return -b
-    return a * b
+        if _const(b):
+            return a * b
+    return lax.mul(*_lax(a, b)) if _lax_ok(a, b) else a * b
 
 
 def total(terms):

@@ -15,6 +15,9 @@ shipped, and with one of these measures removed (``--without``):
 - ``background`` (session 17): the baselines (``experiments.evaluate_baselines``: the recorded
   initial, quintic, cycloid and ZVD runs) simulated on a second thread while CP-PSO runs;
   removed, after it (``run_optimize(background=False)``).
+- ``lax_trace`` (session 18): the lane program's arithmetic traced by binding ``lax``
+  primitives directly (``lanes._lax_ok``); removed, through ``jnp``'s operators (the same
+  jaxpr, traced more slowly).
 
 Each run's wall time, the XLA compile time it logs (``jax_log_compiles``), and a hash of the
 printed table of trajectories, which must be the same for both. Medians of the pairs and their
@@ -22,8 +25,8 @@ ratio.
 
 Usage::
 
-    python benchmarks/bench_one_shot.py [--without one_shot|kernel_host|unbatched|background] [--warm]
-        [--repeats 3] [--json PATH] [--no-record]
+    python benchmarks/bench_one_shot.py [--without one_shot|kernel_host|unbatched|background|
+        lax_trace] [--warm] [--repeats 3] [--json PATH] [--no-record]
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as common  # noqa: E402
 
 # One run, in its own process: argv[1] is "shipped" or the measure removed ("one_shot",
-# "kernel_host", "unbatched", "background"), argv[2] a directory for its cache and output.
+# "kernel_host", "unbatched", "background", "lax_trace"), argv[2] a directory for its cache and output.
 _CHILD = r"""
 import contextlib, hashlib, io, json, logging, os, re, sys, time
 d = sys.argv[2]
@@ -60,6 +63,9 @@ elif sys.argv[1] == "background":
     import functools
     from flexjax import experiments
     experiments.run_optimize = functools.partial(experiments.run_optimize, background=False)
+elif sys.argv[1] == "lax_trace":
+    from flexjax import lanes
+    lanes._lax_ok = lambda a, b: False
 log = io.StringIO()
 logging.getLogger("jax").addHandler(logging.StreamHandler(log))
 out = io.StringIO()
@@ -85,6 +91,8 @@ _MEASURES = {
                   "vmapped over one seed"),
     "background": ("bench_one_shot_background", "Baselines simulated beside CP-PSO",
                    "baselines after CP-PSO"),
+    "lax_trace": ("bench_one_shot_lax_trace", "Lane arithmetic traced through lax",
+                  "traced through jnp"),
 }
 
 

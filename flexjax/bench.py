@@ -19,7 +19,7 @@ Sets (``--only`` picks a subset by name):
   evaluation programs at LLVM -O0, as shipped, vs the optimising back end), ``kernel_host``
   (the same with CP-PSO's program around the CPU kernel at -O1 vs XLA's defaults),
   ``background`` (the same with the baselines simulated on a second thread beside CP-PSO vs
-  after it);
+  after it), ``lax_trace`` (warm, the lane program traced through ``lax`` vs ``jnp``);
 * GPU: ``gpu`` (throughput 1 → 65,536, experiment A at paper scale, per-iteration time vs
   swarm), ``gpu_peers`` (flexjax vs MJX and diffrax at the accuracy target).
 """
@@ -50,11 +50,13 @@ SCRIPTS = {
                     "kernel_host_cpu.json", True),
     "background": ("bench_one_shot.py --without background", ["--repeats", "1"],
                    "background_cpu.json", True),
+    "lax_trace": ("bench_one_shot.py --without lax_trace --warm", ["--repeats", "1"],
+                  "lax_trace_warm_cpu.json", True),
     "gpu": ("bench_gpu.py", ["--max-batch", "4096", "--swarms", "1,64"], "gpu.json", False),
     "gpu_peers": ("bench_gpu_peers.py", ["--quick"], "gpu_peers.json", False),
 }
 CPU_SET = ("simulate", "cpu_peers", "two_cores", "pso", "online", "roofline", "ffi",
-           "one_shot", "kernel_host", "background")
+           "one_shot", "kernel_host", "background", "lax_trace")
 GPU_SET = ("gpu", "gpu_peers")
 
 

@@ -230,3 +230,25 @@ def test_a_program_with_the_kernel_is_read_back_from_the_persistent_cache(tmp_pa
     hit = "Persistent compilation cache hit for 'jit__lambda'"
     assert hit not in runs[0].stderr and hit in runs[1].stderr
     assert runs[0].stdout == runs[1].stdout
+
+
+def test_lane_arithmetic_through_lax_traces_the_program_jnp_traces(monkeypatch):
+    """``lanes.add``/``sub``/``mul`` bind ``lax`` primitives directly (faster to trace) only
+    where ``jnp`` binds the same one: the kernel's IR (float64 and float32) and the lane scan's
+    jaxpr in both layouts are identical with the fast path turned off."""
+    p = _problem("gl2")
+    x = _increments(p, 2)
+
+    def programs():
+        out = []
+        for dtype in (jnp.float64, jnp.float32):
+            prog = ck._Program(ck.lanes._Setup(p, True), dtype)
+            out.append(ck._ir(prog, 4, ck.vector_math(4, dtype)))
+        for layout in ("lanes", "stages"):
+            out.append(str(jax.make_jaxpr(
+                lambda v, lo=layout: ck.lanes.simulate_batch(p, v, layout=lo))(x)))
+        return out
+
+    fast = programs()
+    monkeypatch.setattr(ck.lanes, "_lax_ok", lambda a, b: False)
+    assert programs() == fast

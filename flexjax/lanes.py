@@ -62,19 +62,23 @@ def _const(x) -> bool:
 
 def _lax_ok(a, b) -> bool:
     """Whether ``a`` and ``b`` can go to ``lax`` (:func:`_lax`): a Python float and a floating
-    array, or two arrays of one shape and dtype; anything that broadcasts or promotes goes
-    through ``jnp``. Why: binding the primitive directly traces about 3× faster than ``jnp``'s
-    operators, and a step is thousands of them (benchmarks/RESULTS.md)."""
+    JAX array (a tracer, while tracing), or two JAX arrays of one shape and dtype; anything
+    that broadcasts or promotes, and NumPy values, go through ``jnp``/NumPy as before. Why:
+    binding the primitive directly skips ``jnp``'s dispatch, and a step is thousands of
+    operations (experiment A's lane program traced in 0.6 s instead of 1.0 s; the same jaxpr,
+    tests/test_cpu_kernel.py)."""
     if _const(a):
-        return getattr(b, "dtype", None) is not None and b.dtype.kind == "f"
+        return isinstance(b, jax.Array) and b.dtype.kind == "f"
     if _const(b):
-        return getattr(a, "dtype", None) is not None and a.dtype.kind == "f"
-    return getattr(a, "shape", None) == getattr(b, "shape", 0) and a.dtype == b.dtype
+        return isinstance(a, jax.Array) and a.dtype.kind == "f"
+    return (isinstance(a, jax.Array) and isinstance(b, jax.Array) and a.shape == b.shape
+            and a.dtype == b.dtype)
 
 
 def _lax(a, b):
     """``a, b`` with a Python float made a scalar of the other's dtype, as ``jnp`` makes it
-    (``lax`` would make it float64; the weak type ``jnp`` gives it changes no result)."""
+    (``lax`` would make it float64; ``jnp`` also marks it weakly typed, which changes nothing
+    in the traced program)."""
     if _const(a):
         return _scalar(a, b.dtype), b
     if _const(b):

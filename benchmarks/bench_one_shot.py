@@ -16,7 +16,7 @@ shipped, and with one of these measures removed (``--without``):
   initial, quintic, cycloid and ZVD runs) simulated on a second thread while CP-PSO runs;
   removed, after it (``run_optimize(background=False)``).
 - ``lax_trace`` (session 18): the lane program's arithmetic traced by binding ``lax``
-  primitives directly (``lanes._lax_ok``); removed, through ``jnp``'s operators (the same
+  primitives directly (``lanes.LAX_FAST_PATH``); removed, through ``jnp``'s operators (the same
   jaxpr, traced more slowly).
 
 Each run's wall time, the XLA compile time it logs (``jax_log_compiles``), and a hash of the
@@ -65,7 +65,7 @@ elif sys.argv[1] == "background":
     experiments.run_optimize = functools.partial(experiments.run_optimize, background=False)
 elif sys.argv[1] == "lax_trace":
     from flexjax import lanes
-    lanes._lax_ok = lambda a, b: False
+    lanes.LAX_FAST_PATH = False
 log = io.StringIO()
 logging.getLogger("jax").addHandler(logging.StreamHandler(log))
 out = io.StringIO()

@@ -41,6 +41,7 @@ ODEs II, §IV.8 (simplified Newton).
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -60,34 +61,30 @@ def _const(x) -> bool:
     return isinstance(x, float)
 
 
-def _lax_ok(a, b) -> bool:
-    """Whether ``a`` and ``b`` can go to ``lax`` (:func:`_lax`): a Python float and a floating
-    JAX array (a tracer, while tracing), or two JAX arrays of one shape and dtype; anything
-    that broadcasts or promotes, and NumPy values, go through ``jnp``/NumPy as before. Why:
-    binding the primitive directly skips ``jnp``'s dispatch, and a step is thousands of
-    operations (experiment A's lane program traced in 0.6 s instead of 1.0 s; the same jaxpr,
-    tests/test_cpu_kernel.py)."""
-    if _const(a):
-        return isinstance(b, jax.Array) and b.dtype.kind == "f"
-    if _const(b):
-        return isinstance(a, jax.Array) and a.dtype.kind == "f"
-    return (isinstance(a, jax.Array) and isinstance(b, jax.Array) and a.shape == b.shape
-            and a.dtype == b.dtype)
+#: Whether :func:`_binary` binds ``lax`` primitives directly where it can (off: ``jnp``'s
+#: operators throughout; the traced program is the same, tests/test_cpu_kernel.py).
+LAX_FAST_PATH = True
 
 
-def _lax(a, b):
-    """``a, b`` with a Python float made a scalar of the other's dtype, as ``jnp`` makes it
-    (``lax`` would make it float64; ``jnp`` also marks it weakly typed, which changes nothing
-    in the traced program)."""
-    if _const(a):
-        return _scalar(a, b.dtype), b
-    if _const(b):
-        return a, _scalar(b, a.dtype)
-    return a, b
-
-
-def _scalar(x: float, dtype):
-    return np.asarray(x, dtype)
+def _binary(primitive, fallback, a, b):
+    """``fallback(a, b)`` of two lane scalars, as ``primitive`` (``lax.add``, ...) bound
+    directly where ``jnp`` would bind just that: a Python float with a floating JAX array (a
+    tracer, while tracing), the float made a scalar of the array's dtype as ``jnp`` makes it
+    (``lax`` would make it float64), or two JAX arrays of one shape and dtype. Two floats,
+    NumPy values and anything that broadcasts or promotes go through ``fallback``. Why: a step
+    is thousands of these, and skipping ``jnp``'s dispatch traces experiment A's lane program
+    in 0.6 s instead of 1.0 s."""
+    if LAX_FAST_PATH:
+        if _const(a):
+            if isinstance(b, jax.Array) and b.dtype.kind == "f":
+                return primitive(np.asarray(a, b.dtype), b)
+        elif _const(b):
+            if isinstance(a, jax.Array) and a.dtype.kind == "f":
+                return primitive(a, np.asarray(b, a.dtype))
+        elif (isinstance(a, jax.Array) and isinstance(b, jax.Array) and a.shape == b.shape
+              and a.dtype == b.dtype):
+            return primitive(a, b)
+    return fallback(a, b)
 
 
 def add(a, b):
@@ -95,9 +92,7 @@ def add(a, b):
         return b
     if _const(b) and b == 0.0:
         return a
-    if _const(a) and _const(b):
-        return a + b
-    return lax.add(*_lax(a, b)) if _lax_ok(a, b) else a + b
+    return _binary(lax.add, operator.add, a, b)
 
 
 def sub(a, b):
@@ -105,9 +100,7 @@ def sub(a, b):
         return a
     if _const(a) and a == 0.0:
         return -b
-    if _const(a) and _const(b):
-        return a - b
-    return lax.sub(*_lax(a, b)) if _lax_ok(a, b) else a - b
+    return _binary(lax.sub, operator.sub, a, b)
 
 
 def mul(a, b):
@@ -120,9 +113,7 @@ def mul(a, b):
             return b
         if a == -1.0:
             return -b
-        if _const(b):
-            return a * b
-    return lax.mul(*_lax(a, b)) if _lax_ok(a, b) else a * b
+    return _binary(lax.mul, operator.mul, a, b)
 
 
 def total(terms):

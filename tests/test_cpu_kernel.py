@@ -250,5 +250,5 @@ def test_lane_arithmetic_through_lax_traces_the_program_jnp_traces(monkeypatch):
         return out
 
     fast = programs()
-    monkeypatch.setattr(ck.lanes, "_lax_ok", lambda a, b: False)
+    monkeypatch.setattr(ck.lanes, "LAX_FAST_PATH", False)
     assert programs() == fast

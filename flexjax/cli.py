@@ -11,18 +11,31 @@ import os
 import sys
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (``flexjax optimize: error: ...``), exit status 2.
+
+    argparse prints the whole usage block before the message; a one-line error names the
+    command and points to its ``--help`` instead, like every other bad input here."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _parser() -> tuple[argparse.ArgumentParser, dict]:
+    p = _Parser(
         prog="flexjax",
         description="Vibration suppression of elastic-joint robot arms (Cao et al. 2019), in JAX.",
     )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    from flexjax.bench import SCRIPTS as bench_names
 
     def common(sp, default_config):
         sp.add_argument(
             "config", nargs="?", default=None,
             help=f"TOML config file or built-in name (default: {default_config})",
         )
+        sp.add_argument("--config", dest="config_option", default=None, metavar="CONFIG",
+                        help="the same as the positional CONFIG")
         sp.add_argument("--out", default=None, help="output directory (default: runs/<name>)")
         sp.add_argument(
             "--set", action="append", default=[], metavar="KEY=VALUE",
@@ -55,10 +68,24 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="benchmarks",
                    help="benchmarks (record into results.json / RESULTS.md) or a directory for "
                         "one JSON per script")
-    b.add_argument("--only", help="comma-separated: simulate, cpu_peers, two_cores, pso, online, "
-                                  "roofline, gpu, gpu_peers (default: the CPU set, or the GPU "
-                                  "set on a GPU)")
-    return p
+    b.add_argument("--only", help=f"comma-separated: {', '.join(bench_names)} (default: the "
+                                  "CPU set, or the GPU set on a GPU)")
+    return p, sub.choices
+
+
+def _parse(argv):
+    """The parsed arguments; an unknown option is reported by its command's parser."""
+    parser, commands = _parser()
+    args, unknown = parser.parse_known_args(argv)
+    command = commands[args.command]
+    if unknown:
+        command.error(f"unrecognized arguments: {' '.join(unknown)}")
+    option = getattr(args, "config_option", None)
+    if option is not None:
+        if args.config is not None and args.config != option:
+            command.error(f"config given twice ({args.config!r} and --config {option!r})")
+        args.config = option
+    return args
 
 
 def _load(args, default_name):
@@ -89,7 +116,7 @@ def _enable_x64():
 def main(argv: list[str] | None = None) -> int:
     from flexjax.errors import ConfigError
 
-    args = _parser().parse_args(argv)
+    args = _parse(argv)
     try:
         return _dispatch(args)
     except ConfigError as err:

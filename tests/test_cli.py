@@ -91,6 +91,32 @@ def test_bench_unknown_name_one_line_exit_2(tmp_path, capsys):
     assert "nope" in err[0] and not out.exists()
 
 
+@pytest.mark.parametrize("argv, command, words", [
+    (["optimize", "quick_a", "--bogus", "1"], "flexjax optimize", "--bogus 1"),
+    (["simulate", "--trajectory", "foo"], "flexjax simulate", "'foo'"),
+    (["optimize", "fast_a", "--config", "quick_a"], "flexjax optimize", "config given twice"),
+    ([], "flexjax", "COMMAND"),
+])
+def test_command_line_errors_are_one_line_naming_the_command(argv, command, words, tmp_path,
+                                                             capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(argv + ["--out", str(tmp_path / "out")] if argv else argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and len(err) == 1, err
+    assert err[0].startswith(f"{command}: error: ") and words in err[0], err[0]
+    assert err[0].endswith(f"(see {command} --help)")
+    assert not (tmp_path / "out").exists()
+
+
+def test_config_option_is_the_positional_config():
+    from flexjax.cli import _parse
+
+    assert _parse(["optimize", "--config", "quick_a"]).config == "quick_a"
+    assert _parse(["optimize", "quick_a", "--config", "quick_a"]).config == "quick_a"
+    assert _parse(["simulate", "quick_a"]).config == "quick_a"
+    assert _parse(["online"]).config is None
+
+
 def test_bench_plan_picks_the_set_for_the_device():
     from flexjax import bench
 

@@ -89,18 +89,19 @@ def plan(only: str | None, platform: str) -> list[str]:
     return list(GPU_SET if platform in ("gpu", "cuda", "rocm") else CPU_SET)
 
 
-def run_bench(out: str, quick: bool = False, only: str | None = None) -> int:
+def run_bench(out: str | None = None, quick: bool = False, only: str | None = None) -> int:
     """Runs the selected scripts one after another; returns 0 if all succeeded, else 1.
 
     Args:
-      out: ``benchmarks`` (the checkout's: results go into results.json / RESULTS.md) or another
-        directory (each script's JSON goes there; the checkout's records are left alone).
+      out: None or the checkout's ``benchmarks/`` (results go into its results.json /
+        RESULTS.md, from whatever working directory) or another directory (each script's JSON
+        goes there; the checkout's records are left alone).
       quick: smaller, faster variants (smoke runs; their numbers are not the recorded ones).
       only: comma-separated names of ``SCRIPTS``.
     """
     bench = benchmarks_dir()
     names = plan(only, _platform())
-    out_path = Path(out).resolve()
+    out_path = bench.resolve() if out is None else Path(out).resolve()
     record = out_path == bench.resolve()
     if not record:
         out_path.mkdir(parents=True, exist_ok=True)

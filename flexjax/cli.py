@@ -65,9 +65,9 @@ def _parser() -> tuple[argparse.ArgumentParser, dict]:
 
     b = sub.add_parser("bench", help="run the benchmark scripts of benchmarks/")
     b.add_argument("--quick", action="store_true", help="smaller smoke-test variants")
-    b.add_argument("--out", default="benchmarks",
-                   help="benchmarks (record into results.json / RESULTS.md) or a directory for "
-                        "one JSON per script")
+    b.add_argument("--out", default=None,
+                   help="a directory for one JSON per script (default: record into the "
+                        "checkout's benchmarks/results.json and RESULTS.md)")
     b.add_argument("--only", help=f"comma-separated: {', '.join(bench_names)} (default: the "
                                   "CPU set, or the GPU set on a GPU)")
     return p, sub.choices

@@ -127,6 +127,21 @@ def test_bench_plan_picks_the_set_for_the_device():
         assert (bench.benchmarks_dir() / bench.SCRIPTS[name][0].split()[0]).is_file()
 
 
+def test_bench_records_into_the_checkout_from_any_directory(tmp_path, monkeypatch, capsys):
+    from flexjax import bench
+
+    calls = []
+    monkeypatch.setattr(bench.subprocess, "call", lambda cmd, env: calls.append(cmd) or 0)
+    monkeypatch.chdir(tmp_path)  # not the checkout: no ./benchmarks here
+    assert bench.run_bench(None, only="online") == 0
+    assert calls[0][-2:] == ["--json", str(bench.benchmarks_dir() / "online_cpu.json")]
+    assert "--no-record" not in calls[0] and not (tmp_path / "benchmarks").exists()
+    assert bench.run_bench(str(tmp_path / "elsewhere"), only="online") == 0
+    assert calls[1][-3:] == ["--json", str(tmp_path / "elsewhere" / "online.json"),
+                             "--no-record"]
+    capsys.readouterr()
+
+
 def test_bad_input_from_a_real_process(tmp_path):
     """The same from a real process (`python -m flexjax`): exit 2, one stderr line, no
     traceback."""

@@ -588,3 +588,21 @@ def test_config_path_is_a_folder(tmp_path):
     with pytest.raises(ConfigError) as info:
         C.load_config(str(tmp_path))
     assert info.value.field == "config"
+
+
+def test_the_readmes_config_example_loads_and_every_builtin_name_it_lists_exists(tmp_path):
+    import re
+
+    with open(os.path.join(REPO, "README.md"), encoding="utf-8") as f:
+        readme = f.read()
+    block = re.search(r"### Config\n\n```toml\n(.*?)```", readme, re.S).group(1)
+    path = tmp_path / "readme.toml"
+    path.write_text(block)
+    cfg = C.load_config(str(path))
+    assert cfg.simulation.integrator == "gl3" and cfg.optimizer.iterations == 200
+    listed = re.search(r"`CONFIG` is a TOML file or the name of a built-in one \((.*?)\)", readme,
+                       re.S).group(1)
+    names = set(re.findall(r"`(\w+)`", listed)) - {"configs"}
+    shipped = {os.path.splitext(n)[0] for n in os.listdir(CONFIGS_DIR) if n.endswith(".toml")}
+    assert names <= shipped
+    assert shipped - names <= {f"paper_b_case{i}" for i in (2, 3)}  # "paper_b_case1 …"

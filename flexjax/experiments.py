@@ -10,6 +10,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import threading
@@ -393,6 +394,44 @@ def pso_programs(opt: Optimisation, task_axis: int | None = None, length: int = 
     return init, advance
 
 
+# What a resumed run must share with the checkpointed one to end where an uninterrupted run
+# ends: everything that shapes the swarm or its fitness. The iteration count may grow (resume to
+# run longer); the checkpoint cadence and the online / plant sections play no part.
+_RESUME_SECTIONS = ("robot", "task", "simulation", "optimizer", "constraints")
+_RESUME_FREE = {("optimizer", "iterations")}
+
+
+def _resume_fingerprint(cfg: cfgmod.Config) -> dict:
+    """The config values a resumed run must match, as JSON (``section.key`` -> value)."""
+    d = json.loads(json.dumps(cfgmod.config_to_dict(cfg)))
+    return {f"{section}.{key}": value for section in _RESUME_SECTIONS
+            for key, value in d[section].items() if (section, key) not in _RESUME_FREE}
+
+
+def _restore_for_resume(checkpointer, state_shape, cfg: cfgmod.Config, seeds: list[int]):
+    """The latest checkpoint's (state, metadata), or a ConfigError naming what differs."""
+    hint = "resume with the config and seeds it was written with, or run without --resume"
+    step = checkpointer.latest_step()
+    meta = checkpointer.read_metadata(step)
+    if meta.get("seeds") != seeds:
+        raise ConfigError("--resume", f"checkpoint has seeds {meta.get('seeds')}, not {seeds}")
+    saved = meta.get("run")
+    if saved is not None:
+        now = _resume_fingerprint(cfg)
+        differ = [k for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+        if differ:
+            k = differ[0]
+            raise ConfigError("--resume", f"the checkpoint was written with {k} = "
+                              f"{json.dumps(saved.get(k))}, this run has {json.dumps(now.get(k))}"
+                              f"{f' (and {len(differ) - 1} more)' if len(differ) > 1 else ''}; "
+                              + hint)
+    try:
+        return checkpointer.restore(step, state_shape)
+    except ValueError as err:  # a checkpoint of an earlier version, without "run"
+        raise ConfigError("--resume", f"the checkpoint does not fit this run "
+                          f"({str(err).splitlines()[0]}); {hint}") from None
+
+
 def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             resume: bool = False, progress: bool = True, stop_after: int | None = None,
             problems: rollout.Problem | None = None) -> dict:
@@ -434,11 +473,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
 
         checkpointer = Checkpointer(checkpoint_dir, keep=ck.keep)
         if resume and checkpointer.latest_step() is not None:
-            state, meta = checkpointer.restore(None, state_shape)
-            if meta.get("seeds") != seeds:
-                raise ConfigError(
-                    "--resume", f"checkpoint has seeds {meta.get('seeds')}, not {seeds}"
-                )
+            state, meta = _restore_for_resume(checkpointer, state_shape, opt.setup.cfg, seeds)
             history = [list(h) for h in meta["history"]]
     if state is None:
         c0 = time.perf_counter()
@@ -471,7 +506,8 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             best = float(np.min(np.asarray(state.global_best_fitness)))
             bar.update(n, best, steps * S * len(seeds) / max(dt, 1e-9))
             if checkpointer is not None and (done % every == 0 or done == o.iterations):
-                checkpointer.save(done, state, {"seeds": seeds, "history": history})
+                checkpointer.save(done, state, {"seeds": seeds, "history": history,
+                                                "run": _resume_fingerprint(opt.setup.cfg)})
             if stop_after is not None and done >= stop_after:
                 break
     finally:

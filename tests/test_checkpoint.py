@@ -58,6 +58,20 @@ def test_round_trip_swarm_state_is_bitwise(tmp_path):
     assert empty == {}
 
 
+def test_restore_into_other_shapes_names_the_array_and_metadata_reads_alone(tmp_path):
+    params = _params()
+    state = pso.init(jax.random.PRNGKey(0), params, sphere, SWARM)
+    with Checkpointer(tmp_path / "ckpt") as checkpointer:
+        checkpointer.save(3, state, {"seeds": [0]})
+        assert checkpointer.read_metadata() == checkpointer.read_metadata(3) == {"seeds": [0]}
+        wider = pso.init(jax.random.PRNGKey(0), params, sphere, SWARM + 2)
+        with pytest.raises(ValueError, match=r"position has shape \(10, 6\) in step 3, this "
+                                             r"run needs \(12, 6\)"):
+            checkpointer.restore(3, wider)
+        with pytest.raises(FileNotFoundError):
+            checkpointer.read_metadata(4)
+
+
 def test_keep_and_step_order(tmp_path):
     tree = {"a": jnp.arange(3.0), "b": jnp.zeros((), jnp.int32)}
     with Checkpointer(tmp_path, keep=2) as checkpointer:

@@ -224,3 +224,35 @@ def test_sigkill_then_resume_equals_uninterrupted(tmp_path):
             reference["config"]["task"]["duration_s"])
         assert shaped[name]["residual_vibration_energy_J"] < 1e-2 * initial
     assert len(shaped["mode_frequencies_hz"]) == 4 and resumed["shaped_baselines"] == shaped
+
+
+def test_resume_with_another_config_is_one_line_naming_the_value(tmp_path, capsys):
+    """A checkpoint resumed under a config that changes the swarm or its fitness would not end
+    where the uninterrupted run ends (or would not fit at all): refused, naming the value."""
+    from flexjax.io.checkpoint import Checkpointer
+
+    out = tmp_path / "run"
+    base = ["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
+            "--set", "optimizer.iterations=2"]
+    assert main(base) == 0
+    published = (out / "result.json").read_text()
+    capsys.readouterr()
+    for override, words in (("task.waypoints=6", "task.waypoints = 4, this run has 6"),
+                            ("optimizer.swarm=4", "optimizer.swarm = 8, this run has 4")):
+        assert main(base + ["--resume", "--set", override]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("flexjax: error: --resume: "), err
+        assert words in err[0], err[0]
+        assert (out / "result.json").read_text() == published
+    # A checkpoint without the config it was written with (an earlier version): the shapes
+    # still decide, in one line.
+    with Checkpointer(out / "checkpoints") as checkpointer:
+        step = checkpointer.latest_step()
+        meta = checkpointer.read_metadata(step)
+    assert meta["run"]["task.waypoints"] == 4
+    del meta["run"]
+    (out / "checkpoints" / str(step) / "metadata" / "metadata").write_text(json.dumps(meta))
+    assert main(base + ["--resume", "--set", "task.waypoints=6"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "the checkpoint does not fit this run" in err[0], err
+    assert main(base + ["--resume", "--set", "optimizer.iterations=3"]) == 0  # may run longer

@@ -29,13 +29,13 @@ _METADATA = "metadata"
 
 
 @contextlib.contextmanager
-def _quiet_orbax() -> Iterator[None]:
-    # Orbax logs every save/restore at INFO through absl; keep only warnings and errors while we
-    # call it, and leave the caller's logging configuration as it was.
+def _quiet_orbax(least: int = logging.WARNING) -> Iterator[None]:
+    # Orbax logs every save/restore at INFO through absl; keep only warnings and errors (or
+    # messages from `least` up) while we call it, and leave the caller's logging as it was.
     logger = logging.getLogger("absl")
     level = logger.level
-    if logger.getEffectiveLevel() < logging.WARNING:
-        logger.setLevel(logging.WARNING)
+    if logger.getEffectiveLevel() < least:
+        logger.setLevel(least)
     try:
         yield
     finally:
@@ -142,12 +142,50 @@ class Checkpointer:
         elif int(step) not in self.all_steps():
             raise FileNotFoundError(f"checkpoint: no step {step} in {self.directory}")
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        self._check_shapes(int(step), abstract)
         args = ocp.args.Composite(
             **{_STATE: ocp.args.StandardRestore(abstract), _METADATA: ocp.args.JsonRestore()}
         )
         with _quiet_orbax():
             restored = self._manager.restore(int(step), args=args)
         return restored[_STATE], dict(restored[_METADATA])
+
+    def _check_shapes(self, step: int, abstract: Any) -> None:
+        """Raises ValueError where a stored array's shape differs from `abstract`'s.
+
+        Checked from the stored tree's metadata before orbax reads anything: a restore into the
+        wrong shapes fails inside orbax's asynchronous reads, whose other failures are then
+        reported (as "exception ignored") when the process exits."""
+        path = os.path.join(self.directory, str(step), _STATE)
+        with _quiet_orbax(logging.ERROR), ocp.StandardCheckpointer() as reader:
+            stored = reader.metadata(path)
+        stored = getattr(getattr(stored, "item_metadata", stored), "tree", None)
+        if not isinstance(stored, dict):
+            return  # a layout this check does not know: orbax's own checks remain
+        for key_path, leaf in jax.tree_util.tree_flatten_with_path(abstract)[0]:
+            name = key_path[0]
+            name = getattr(name, "name", getattr(name, "key", None))
+            have = getattr(stored.get(name), "shape", None) if len(key_path) == 1 else None
+            if have is not None and tuple(have) != tuple(leaf.shape):
+                raise ValueError(f"checkpoint: {name} has shape {tuple(have)} in step {step}, "
+                                 f"this run needs {tuple(leaf.shape)}")
+
+    def read_metadata(self, step: int | None = None) -> dict[str, Any]:
+        """The metadata dict of checkpoint `step` (None: the latest), without reading the pytree.
+
+        Raises:
+          FileNotFoundError: as `restore`.
+        """
+        if step is None:
+            step = self.latest_step()
+            if step is None:
+                raise FileNotFoundError(f"checkpoint: no checkpoint in {self.directory}")
+        elif int(step) not in self.all_steps():
+            raise FileNotFoundError(f"checkpoint: no step {step} in {self.directory}")
+        args = ocp.args.Composite(**{_METADATA: ocp.args.JsonRestore()})
+        with _quiet_orbax():
+            restored = self._manager.restore(int(step), args=args)
+        return dict(restored[_METADATA])
 
     def close(self) -> None:
         """Finish pending work and release orbax's resources."""

@@ -16,6 +16,7 @@ References: Singer & Seering 1990 (ZVD); Singhose 2009 (multi-mode shapers by co
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -52,9 +53,12 @@ def mode_frequencies(problem: rollout.Problem, q=None) -> tuple[np.ndarray, np.n
     phi = inv.T @ y
     omega = np.sqrt(np.maximum(w2, 0.0))
     d = np.diag(np.asarray(problem.damping, np.float64))
-    zeta = np.einsum("ji,jk,ki->i", phi, d, phi) / (2.0 * omega * np.einsum(
-        "ji,jk,ki->i", phi, m, phi))
-    return omega / (2.0 * np.pi), zeta
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zeta = np.einsum("ji,jk,ki->i", phi, d, phi) / (2.0 * omega * np.einsum(
+            "ji,jk,ki->i", phi, m, phi))
+    # A mode with G's curvature above K's stiffness does not oscillate (the arm would sag away
+    # from the target): frequency 0, damping ratio NaN.
+    return omega / (2.0 * np.pi), np.where(omega > 0.0, zeta, np.nan)
 
 
 def zvd(frequency_hz: float, damping_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -99,7 +103,8 @@ class ShapedBaselines(NamedTuple):
     problems: dict  # name -> rollout.Problem (simulate each with zero increments)
     frequency_hz: np.ndarray  # (n,) modes at the target, ascending
     damping_ratio: np.ndarray  # (n,)
-    delay_s: float  # duration of the all-mode shaper (how much the on-time moves are shortened)
+    delay_s: float  # duration of the all-mode shaper (how much the on-time moves are shortened);
+    # inf where a mode does not oscillate (then no baseline)
 
 
 def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
@@ -119,6 +124,8 @@ def shaped_problems(robot, waypoints, duration: float, problem: rollout.Problem,
     simulation).
     """
     f, z = mode_frequencies(problem)
+    if not np.all(f > 0.0):  # a mode that does not oscillate cannot be shaped
+        return ShapedBaselines({}, f, z, math.inf)
     first, every = _zvd_of_modes(f, z, "first"), _zvd_of_modes(f, z, "all")
     delay = float(every[0][-1])
     out = {}

@@ -7,6 +7,7 @@ status 2 and no traceback; nothing that looks like a finished result is left beh
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -173,6 +174,10 @@ def _dispatch(args) -> int:
         r = loop.run_online(cfg, out, figures=not args.no_figures)
         print(f"flexjax: online run written to {out}/result.json "
               f"(triggers at {', '.join(f'{t:.3f}' for t in r['trigger_times_s']) or 'none'} s)")
+        if not r.get("ok", True):
+            print(f"flexjax: warning: {r.get('error') or 'the online run failed'}",
+                  file=sys.stderr)
+            return 1
         return 0
     if cmd == "reproduce":
         _enable_x64()
@@ -232,22 +237,37 @@ def _summary_optimize(r, out):
         if "note" in m:
             lines.append(f"{k:<12} {m['note']}")
             continue
+        if m.get("ok") is False:  # no number for a failed simulation: its message instead
+            lines.append(f"{k:<12} {m.get('error') or 'simulation failed'}")
+            continue
         lines.append(
             f"{k:<12} {_fmt(m['residual_vibration_energy_J']):>12} "
             f"{_fmt(m['residual_elastic_energy_J']):>12} {_fmt(m['peak_residual_torque_Nm']):>12} "
             f"{_fmt(m['tip_amplitude_mm']):>10}"
         )
+    shaped_rows = 0
     for k, m in r.get("shaped_baselines", {}).items():
         if isinstance(m, dict) and "residual_vibration_energy_J" in m:
             label = k.replace("ZVD all modes, ", "ZVD ").replace(", on time", "")  # ZVD spline
+            shaped_rows += 1
+            if m.get("ok") is False:
+                lines.append(f"{label:<12} {m.get('error') or 'simulation failed'}")
+                continue
             lines.append(
                 f"{label:<12} {_fmt(m['residual_vibration_energy_J']):>12} "
                 f"{_fmt(m['residual_elastic_energy_J']):>12} "
                 f"{_fmt(m['peak_residual_torque_Nm']):>12} {_fmt(m['tip_amplitude_mm']):>10}")
     if "shaped_baselines" in r:
-        lines.append(f"(ZVD: the spline or the cycloid, shortened by the shaper's "
-                     f"{r['shaped_baselines']['shaper_duration_s']:.3f} s and shaped for all "
-                     "modes at the target, arriving at T; not bound by the increment limits)")
+        delay = r["shaped_baselines"]["shaper_duration_s"]
+        if shaped_rows:
+            lines.append(f"(ZVD: the spline or the cycloid, shortened by the shaper's "
+                         f"{delay:.3f} s and shaped for all modes at the target, arriving at T; "
+                         "not bound by the increment limits)")
+        elif delay is None or not math.isfinite(delay):
+            lines.append("(ZVD: none: a mode at the target does not oscillate, K is below "
+                         "gravity's curvature)")
+        else:
+            lines.append(f"(ZVD: none: the all-mode shaper's {delay:.3f} s outlasts the move)")
     print("\n".join(lines))
     if "robustness" in r:
         rb = r["robustness"]
@@ -259,6 +279,14 @@ def _summary_optimize(r, out):
         print(f"flexjax: over {r['seed_summary']['n_seeds']} seeds, optimised/initial E_vib: "
               f"median {100 * q['median']:.3g}%, range {100 * q['min']:.3g}-{100 * q['max']:.3g}%; "
               f"all constraints satisfied: {r['seed_summary']['all_constraints_satisfied']}")
+    failed = [k for k, m in t.items() if m.get("ok") is False]
+    if failed:
+        print(f"flexjax: warning: numerical failure in the simulation of {', '.join(failed)} "
+              "(see above and result.json)", file=sys.stderr)
+    if t["optimized"].get("ok") is False:
+        print(f"flexjax: no optimum to report: the optimised trajectory's simulation failed; "
+              f"{r['evaluations']} simulations in {r['wall_time_s']:.1f} s -> {out}/result.json")
+        return
     ratio = r.get("vibration_energy_ratio")
     print(
         f"flexjax: optimised E_vib = {_fmt(100 * ratio if ratio is not None else None, '%')} of "

@@ -11,6 +11,7 @@ import os
 import time
 from typing import Any
 
+from flexjax.errors import ConfigError
 from flexjax.io import config as cfgmod
 
 #: What the paper reports (Cao et al. 2019, §IV), for the side-by-side tables.
@@ -56,7 +57,12 @@ def _run_online(loop, name: str, out: str) -> dict:
 
 def run_reproduce(out_dir: str, quick: bool = False, progress: bool = True) -> str:
     """Runs every experiment into ``out_dir`` and writes ``out_dir/REPORT.md``; returns its path."""
-    os.makedirs(out_dir, exist_ok=True)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ConfigError("--out", f"{out_dir} is a file, not a folder")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as err:
+        raise ConfigError("--out", f"cannot create {out_dir}: {err.strerror}") from None
     t_start = time.perf_counter()
     results: dict[str, Any] = {}
     seeds_a = [0, 1] if quick else list(range(8))

@@ -114,8 +114,10 @@ def load_robot(
     try:
         spec = mujoco.MjSpec.from_file(path)
     except Exception as err:  # MuJoCo raises ValueError with a multi-line message
-        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise ConfigError("robot.model", f"cannot load {path}: {first}") from None
+        # MuJoCo's first line may be a bare heading ("XML parse error 14:"): its lines joined.
+        text = "; ".join(line.strip() for line in str(err).strip().splitlines() if line.strip())
+        text = text.replace(":;", ":") or type(err).__name__
+        raise ConfigError("robot.model", f"cannot load {path}: {text}") from None
 
     all_joints = list(spec.joints)
     for j in all_joints:

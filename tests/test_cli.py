@@ -56,6 +56,12 @@ BAD = {
                    "constraints.max_increment_deg"),
     "swarm 0": (BASE + "[optimizer]\nswarm = 0\n", "optimizer.swarm"),
     "iterations < 1": (BASE + "[optimizer]\niterations = 0\n", "optimizer.iterations"),
+    "a simulation of too many steps": (BASE.replace("dt = 0.004", "dt = 1e-9"), "simulation.dt"),
+    "a settle window of too many steps": (BASE + "settle_s = 1e9\n", "simulation.settle_s"),
+    "excitation of a missing joint": (BASE + "[plant]\nexcitation_joints = [5]\n",
+                                      "plant.excitation_joints"),
+    "a joint excited twice": (BASE + "[plant]\nexcitation_joints = [2, 2]\n",
+                              "plant.excitation_joints"),
     "constraint on a missing joint": (
         BASE + "[constraints]\nmax_increment_deg = 2.0\njoints = [5]\n", "constraints.joints"),
     "unreachable circle": (
@@ -81,6 +87,50 @@ def test_bad_input_one_line_exit_2_nothing_left(case, command, tmp_path, capsys)
     assert len(err) == 1, err
     assert err[0].startswith(f"flexjax: error: {field}"), err[0]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["simulate", "optimize", "online"])
+def test_out_that_is_a_file_is_one_line_exit_2(command, tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("kept")
+    for out in (a_file, a_file / "below"):
+        code = main([command, QUICK if command != "online" else "paper_c", "--out", str(out),
+                     "--quiet", "--no-figures"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and err[0].startswith("flexjax: error: --out: "), err
+    assert a_file.read_text() == "kept"
+
+
+def test_numerical_failure_is_a_message_not_a_number(tmp_path, capsys):
+    """K far below gravity's curvature: every simulation diverges; the table gives the message
+    where the numbers would be, a warning goes to stderr, no optimum is claimed, exit 1."""
+    out = tmp_path / "out"
+    code = main(["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
+                 "--set", "optimizer.iterations=1",
+                 "--set", "robot.stiffness=[1e-9,1e-9,1e-9,1e-9]"])
+    captured = capsys.readouterr()
+    assert code == 1
+    rows = {line.split()[0]: line for line in captured.out.splitlines()[1:5]}
+    for name in ("initial", "quintic", "cycloid", "optimized"):
+        assert "numerical failure" in rows[name] and "e+" not in rows[name], rows[name]
+    assert "ZVD: none: a mode at the target does not oscillate" in captured.out
+    assert "optimised E_vib" not in captured.out and "no optimum to report" in captured.out
+    assert captured.err.strip().splitlines() == [
+        "flexjax: warning: numerical failure in the simulation of initial, quintic, cycloid, "
+        "optimized (see above and result.json)"]
+    result = json.loads((out / "result.json").read_text())
+    assert result["trajectories"]["optimized"]["ok"] is False
+    assert result["shaped_baselines"]["shaper_duration_s"] is None
+
+
+def test_online_run_that_fails_says_so_and_exits_1(tmp_path, capsys):
+    out = tmp_path / "out"
+    code = main(["online", "paper_c", "--out", str(out), "--no-figures",
+                 "--set", "online.sample_rate_hz=1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and err[0].startswith("flexjax: warning: "), err
+    assert "never fired" in err[0]
+    assert json.loads((out / "result.json").read_text())["ok"] is False
 
 
 def test_bench_unknown_name_one_line_exit_2(tmp_path, capsys):

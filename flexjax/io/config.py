@@ -313,6 +313,11 @@ def builtin_config_text(name: str) -> str:
     return (resources.files("flexjax") / BUILTIN_CONFIG_DIR / f"{name}.toml").read_text("utf-8")
 
 
+#: The most time steps one simulation may take (move plus settle window): 20 s at 4 µs. Its
+#: recorded run holds a few (steps, joints) float64 arrays, about 1 GB for 7 joints at this.
+MAX_STEPS = 5_000_000
+
+
 def load_config(path: str | os.PathLike[str] | None = None) -> Config:
     """Reads and validates a config.
 
@@ -389,7 +394,7 @@ def parse_config(data: Mapping[str, Any], base_dir: str | None = None) -> Config
     constraints = _parse_constraints(sections["constraints"], robot, task)
     checkpoint = _parse_checkpoint(sections["checkpoint"])
     online = _parse_online(sections["online"])
-    plant = _parse_plant(sections["plant"])
+    plant = _parse_plant(sections["plant"], robot.n_joints)
     batch = _parse_batch(sections["batch"], task, n)
 
     durations = [("task.duration_s", task.duration_s)] + [
@@ -398,6 +403,14 @@ def parse_config(data: Mapping[str, Any], base_dir: str | None = None) -> Config
         if b.duration_s is not None
     ]
     for field, duration in durations:
+        steps = (duration + simulation.settle_s) / simulation.dt
+        if steps > MAX_STEPS:
+            blame = "simulation.settle_s" if simulation.settle_s > duration else "simulation.dt"
+            raise ConfigError(
+                blame,
+                f"({field} + simulation.settle_s) / simulation.dt = {steps:.3g} steps of one "
+                f"simulation; at most {MAX_STEPS:,} (a larger dt or a shorter settle_s)",
+            )
         interval = duration / (task.waypoints + 1)
         if simulation.dt > interval:
             raise ConfigError(
@@ -770,7 +783,7 @@ def _parse_online(t: dict[str, Any]) -> OnlineConfig:
     return cfg
 
 
-def _parse_plant(t: dict[str, Any]) -> PlantConfig:
+def _parse_plant(t: dict[str, Any], n_joints: int) -> PlantConfig:
     p = "plant"
     _check_keys(t, p, PlantConfig)
     d = PlantConfig()
@@ -783,12 +796,12 @@ def _parse_plant(t: dict[str, Any]) -> PlantConfig:
         ),
         noise_std_Nm=_number(t, p, "noise_std_Nm", d.noise_std_Nm, ge=0.0),
         damping_ratio=_number(t, p, "damping_ratio", d.damping_ratio, ge=0.0, lt=1.0),
-        excitation_joints=_plant_joints(t.get("excitation_joints")),
+        excitation_joints=_plant_joints(t.get("excitation_joints"), n_joints),
         seed=_integer(t, p, "seed", d.seed, ge=0),
     )
 
 
-def _plant_joints(value: Any) -> tuple[int, ...] | None:
+def _plant_joints(value: Any, n_joints: int) -> tuple[int, ...] | None:
     if value is None:
         return None
     field = "plant.excitation_joints"
@@ -796,8 +809,11 @@ def _plant_joints(value: Any) -> tuple[int, ...] | None:
         raise ConfigError(field, "must be a non-empty list of 1-based joint indices")
     out = []
     for v in value:
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(field, f"joint indices are integers >= 1, got {_describe(v)}")
+        if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= n_joints:
+            raise ConfigError(field, f"joint indices are integers from 1 to {n_joints} (the "
+                              f"robot's joints), got {_describe(v)}")
+        if v in out:
+            raise ConfigError(field, f"lists joint {v} more than once")
         out.append(v)
     return tuple(out)
 

@@ -18,6 +18,8 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 
+from flexjax.errors import ConfigError
+
 
 def versions() -> dict[str, str]:
     """Versions of the software that produced a result, and the device it ran on."""
@@ -109,9 +111,14 @@ def output_dir(final: str, keep: Sequence[str] = ("checkpoints",)) -> Iterator[O
     """
     out = OutputDir(final)
     created = not os.path.exists(out.final)
+    if os.path.exists(out.final) and not os.path.isdir(out.final):
+        raise ConfigError("--out", f"{final} is a file, not a folder")
     if os.path.exists(out.staging):
         shutil.rmtree(out.staging)
-    os.makedirs(out.staging)
+    try:
+        os.makedirs(out.staging)
+    except OSError as err:  # a file on the way, no permission, read-only file system
+        raise ConfigError("--out", f"cannot create {final}: {err.strerror}") from None
     try:
         yield out
     except BaseException:

@@ -206,3 +206,14 @@ def test_endpoint_errors_gradient_finite_at_zero_distance(lbr4, lbr4_circle):
     )(exact)
     assert float(value) == 0.0
     assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_a_model_mujoco_cannot_parse_is_one_line_with_mujocos_reason(tmp_path):
+    bad = tmp_path / "arm.xml"
+    bad.write_text('<mujoco><worldbody><body name="a">\n<joint type="hinge"/>\n'
+                   "</worldbody></mujoco>\n")  # <body> never closed
+    with pytest.raises(ConfigError) as err:
+        load_robot(str(bad), stiffness=[100.0])
+    message = str(err.value)
+    assert "\n" not in message and message.startswith("robot.model: cannot load ")
+    assert "XML_ERROR_MISMATCHED_ELEMENT" in message and "Line number=" in message, message

@@ -120,6 +120,16 @@ class Checkpointer:
             self._manager.reload()
             return sorted(self._manager.all_steps())
 
+    def _resolve(self, step: int | None) -> int:
+        """`step`, or the latest for None; FileNotFoundError where there is no such step."""
+        if step is None:
+            step = self.latest_step()
+            if step is None:
+                raise FileNotFoundError(f"checkpoint: no checkpoint in {self.directory}")
+        elif int(step) not in self.all_steps():
+            raise FileNotFoundError(f"checkpoint: no step {step} in {self.directory}")
+        return int(step)
+
     def restore(self, step: int | None, like: Any) -> tuple[Any, dict[str, Any]]:
         """Read checkpoint `step` back into the structure of `like`.
 
@@ -135,19 +145,14 @@ class Checkpointer:
         Raises:
           FileNotFoundError: if `step` is None and nothing was saved, or `step` does not exist.
         """
-        if step is None:
-            step = self.latest_step()
-            if step is None:
-                raise FileNotFoundError(f"checkpoint: no checkpoint in {self.directory}")
-        elif int(step) not in self.all_steps():
-            raise FileNotFoundError(f"checkpoint: no step {step} in {self.directory}")
+        step = self._resolve(step)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
-        self._check_shapes(int(step), abstract)
+        self._check_shapes(step, abstract)
         args = ocp.args.Composite(
             **{_STATE: ocp.args.StandardRestore(abstract), _METADATA: ocp.args.JsonRestore()}
         )
         with _quiet_orbax():
-            restored = self._manager.restore(int(step), args=args)
+            restored = self._manager.restore(step, args=args)
         return restored[_STATE], dict(restored[_METADATA])
 
     def _check_shapes(self, step: int, abstract: Any) -> None:
@@ -176,15 +181,10 @@ class Checkpointer:
         Raises:
           FileNotFoundError: as `restore`.
         """
-        if step is None:
-            step = self.latest_step()
-            if step is None:
-                raise FileNotFoundError(f"checkpoint: no checkpoint in {self.directory}")
-        elif int(step) not in self.all_steps():
-            raise FileNotFoundError(f"checkpoint: no step {step} in {self.directory}")
+        step = self._resolve(step)
         args = ocp.args.Composite(**{_METADATA: ocp.args.JsonRestore()})
         with _quiet_orbax():
-            restored = self._manager.restore(int(step), args=args)
+            restored = self._manager.restore(step, args=args)
         return dict(restored[_METADATA])
 
     def close(self) -> None:

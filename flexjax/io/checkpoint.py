@@ -144,6 +144,7 @@ class Checkpointer:
 
         Raises:
           FileNotFoundError: if `step` is None and nothing was saved, or `step` does not exist.
+          ValueError: if a stored array's shape is not `like`'s (named, before reading).
         """
         step = self._resolve(step)
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)

@@ -432,6 +432,29 @@ def _restore_for_resume(checkpointer, state_shape, cfg: cfgmod.Config, seeds: li
                           f"({str(err).splitlines()[0]}); {hint}") from None
 
 
+def _device_memory_bytes() -> int | None:
+    """The default device's memory [bytes]: the GPU's limit, or this machine's RAM on a CPU."""
+    try:
+        stats = jax.devices()[0].memory_stats() or {}
+        if stats.get("bytes_limit"):
+            return int(stats["bytes_limit"])
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _check_swarm_fits(state_shape, n_seeds: int, swarm: int) -> None:
+    """A ConfigError where the swarm state alone outgrows the device (a mistyped swarm size
+    would otherwise run out of memory after minutes of compiling): the state (S, D) arrays,
+    counted three times (the state, its update and the uniform draws of one iteration)."""
+    need = 3 * sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(state_shape))
+    have = _device_memory_bytes()
+    if have is not None and need > have:
+        raise ConfigError("optimizer.swarm", f"{swarm} particles ({n_seeds} swarm(s)) need "
+                          f"about {need / 2**30:.3g} GiB for the swarm state alone; this "
+                          f"device has {have / 2**30:.3g} GiB")
+
+
 def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             resume: bool = False, progress: bool = True, stop_after: int | None = None,
             problems: rollout.Problem | None = None) -> dict:
@@ -463,6 +486,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     # One program for every chunk: ``chunk`` iterations, plus the initial evaluation in the first.
     init_j, advance_j = pso_programs(opt, task_axis, length=chunk + 1, n_seeds=len(seeds))
     state_shape = jax.eval_shape(init_j, keys)
+    _check_swarm_fits(state_shape, len(seeds), S)
     compile_time = 0.0
 
     checkpointer = None

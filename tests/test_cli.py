@@ -101,6 +101,16 @@ def test_out_that_is_a_file_is_one_line_exit_2(command, tmp_path, capsys):
     assert a_file.read_text() == "kept"
 
 
+def test_a_swarm_beyond_the_devices_memory_is_one_line_exit_2(tmp_path, capsys):
+    out = tmp_path / "out"
+    code = main(["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
+                 "--set", "optimizer.swarm=1000000000"])  # ~1 TiB of swarm state
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1, err
+    assert err[0].startswith("flexjax: error: optimizer.swarm: 1000000000 particles"), err[0]
+    assert "GiB for the swarm state alone" in err[0] and not out.exists()
+
+
 def test_numerical_failure_is_a_message_not_a_number(tmp_path, capsys):
     """K far below gravity's curvature: every simulation diverges; the table gives the message
     where the numbers would be, a warning goes to stderr, no optimum is claimed, exit 1."""

@@ -445,7 +445,7 @@ def _device_memory_bytes() -> int | None:
 
 def _check_swarm_fits(state_shape, n_seeds: int, swarm: int) -> None:
     """A ConfigError where the swarm state alone outgrows the device (a mistyped swarm size
-    would otherwise run out of memory after minutes of compiling): the state (S, D) arrays,
+    would otherwise run until the machine runs out of memory): the state's (S, D) arrays,
     counted three times (the state, its update and the uniform draws of one iteration)."""
     need = 3 * sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(state_shape))
     have = _device_memory_bytes()

@@ -228,6 +228,15 @@ def _summary_simulate(r, out):
         print(f"flexjax: warning: {r.get('error')}", file=sys.stderr)
 
 
+def _metrics_row(label: str, m: dict) -> str:
+    """One row of the optimize table; a failed simulation gets its message, not its numbers."""
+    if m.get("ok") is False:
+        return f"{label:<12} {m.get('error') or 'simulation failed'}"
+    return (f"{label:<12} {_fmt(m['residual_vibration_energy_J']):>12} "
+            f"{_fmt(m['residual_elastic_energy_J']):>12} "
+            f"{_fmt(m['peak_residual_torque_Nm']):>12} {_fmt(m['tip_amplitude_mm']):>10}")
+
+
 def _summary_optimize(r, out):
     t = r["trajectories"]
     lines = [f"{'trajectory':<12} {'E_vib [J]':>12} {'V_d [J]':>12} {'torque [Nm]':>12} "
@@ -237,26 +246,13 @@ def _summary_optimize(r, out):
         if "note" in m:
             lines.append(f"{k:<12} {m['note']}")
             continue
-        if m.get("ok") is False:  # no number for a failed simulation: its message instead
-            lines.append(f"{k:<12} {m.get('error') or 'simulation failed'}")
-            continue
-        lines.append(
-            f"{k:<12} {_fmt(m['residual_vibration_energy_J']):>12} "
-            f"{_fmt(m['residual_elastic_energy_J']):>12} {_fmt(m['peak_residual_torque_Nm']):>12} "
-            f"{_fmt(m['tip_amplitude_mm']):>10}"
-        )
+        lines.append(_metrics_row(k, m))
     shaped_rows = 0
     for k, m in r.get("shaped_baselines", {}).items():
         if isinstance(m, dict) and "residual_vibration_energy_J" in m:
             label = k.replace("ZVD all modes, ", "ZVD ").replace(", on time", "")  # ZVD spline
             shaped_rows += 1
-            if m.get("ok") is False:
-                lines.append(f"{label:<12} {m.get('error') or 'simulation failed'}")
-                continue
-            lines.append(
-                f"{label:<12} {_fmt(m['residual_vibration_energy_J']):>12} "
-                f"{_fmt(m['residual_elastic_energy_J']):>12} "
-                f"{_fmt(m['peak_residual_torque_Nm']):>12} {_fmt(m['tip_amplitude_mm']):>10}")
+            lines.append(_metrics_row(label, m))
     if "shaped_baselines" in r:
         delay = r["shaped_baselines"]["shaper_duration_s"]
         if shaped_rows:

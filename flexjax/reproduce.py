@@ -11,8 +11,8 @@ import os
 import time
 from typing import Any
 
-from flexjax.errors import ConfigError
 from flexjax.io import config as cfgmod
+from flexjax.io.results import make_out_dir
 
 #: What the paper reports (Cao et al. 2019, §IV), for the side-by-side tables.
 PAPER = {
@@ -57,12 +57,7 @@ def _run_online(loop, name: str, out: str) -> dict:
 
 def run_reproduce(out_dir: str, quick: bool = False, progress: bool = True) -> str:
     """Runs every experiment into ``out_dir`` and writes ``out_dir/REPORT.md``; returns its path."""
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise ConfigError("--out", f"{out_dir} is a file, not a folder")
-    try:
-        os.makedirs(out_dir, exist_ok=True)
-    except OSError as err:
-        raise ConfigError("--out", f"cannot create {out_dir}: {err.strerror}") from None
+    make_out_dir(out_dir)
     t_start = time.perf_counter()
     results: dict[str, Any] = {}
     seeds_a = [0, 1] if quick else list(range(8))

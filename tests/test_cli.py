@@ -101,6 +101,16 @@ def test_out_that_is_a_file_is_one_line_exit_2(command, tmp_path, capsys):
     assert a_file.read_text() == "kept"
 
 
+def test_reproduce_out_that_is_a_file_is_one_line_exit_2(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("kept")
+    for out in (a_file, a_file / "below"):
+        assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("flexjax: error: --out: "), err
+    assert a_file.read_text() == "kept"
+
+
 def test_a_swarm_beyond_the_devices_memory_is_one_line_exit_2(tmp_path, capsys):
     out = tmp_path / "out"
     code = main(["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",

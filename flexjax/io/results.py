@@ -100,6 +100,18 @@ class OutputDir:
         return self.final
 
 
+def make_out_dir(path: str, named: str | None = None) -> None:
+    """Creates folder `path` (and its parents), or a ConfigError ``--out`` naming `named`
+    (default `path`): a file in the way, no permission, a read-only file system."""
+    named = path if named is None else named
+    if os.path.exists(named) and not os.path.isdir(named):
+        raise ConfigError("--out", f"{named} is a file, not a folder")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as err:
+        raise ConfigError("--out", f"cannot create {named}: {err.strerror}") from None
+
+
 @contextlib.contextmanager
 def output_dir(final: str, keep: Sequence[str] = ("checkpoints",)) -> Iterator[OutputDir]:
     """Stages outputs and publishes them atomically-enough on success.
@@ -111,14 +123,9 @@ def output_dir(final: str, keep: Sequence[str] = ("checkpoints",)) -> Iterator[O
     """
     out = OutputDir(final)
     created = not os.path.exists(out.final)
-    if os.path.exists(out.final) and not os.path.isdir(out.final):
-        raise ConfigError("--out", f"{final} is a file, not a folder")
     if os.path.exists(out.staging):
         shutil.rmtree(out.staging)
-    try:
-        os.makedirs(out.staging)
-    except OSError as err:  # a file on the way, no permission, read-only file system
-        raise ConfigError("--out", f"cannot create {final}: {err.strerror}") from None
+    make_out_dir(out.staging, final)
     try:
         yield out
     except BaseException:

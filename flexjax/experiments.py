@@ -408,8 +408,9 @@ def _resume_fingerprint(cfg: cfgmod.Config) -> dict:
             for key, value in d[section].items() if (section, key) not in _RESUME_FREE}
 
 
-def _restore_for_resume(checkpointer, state_shape, cfg: cfgmod.Config, seeds: list[int]):
-    """The latest checkpoint's (state, metadata), or a ConfigError naming what differs."""
+def _restore_for_resume(checkpointer, state_shape, now: dict, seeds: list[int]):
+    """The latest checkpoint's (state, metadata), or a ConfigError naming what differs from
+    ``now`` (this run's `_resume_fingerprint`)."""
     hint = "resume with the config and seeds it was written with, or run without --resume"
     step = checkpointer.latest_step()
     meta = checkpointer.read_metadata(step)
@@ -417,7 +418,6 @@ def _restore_for_resume(checkpointer, state_shape, cfg: cfgmod.Config, seeds: li
         raise ConfigError("--resume", f"checkpoint has seeds {meta.get('seeds')}, not {seeds}")
     saved = meta.get("run")
     if saved is not None:
-        now = _resume_fingerprint(cfg)
         differ = [k for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
         if differ:
             k = differ[0]
@@ -496,8 +496,9 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
         from flexjax.io.checkpoint import Checkpointer
 
         checkpointer = Checkpointer(checkpoint_dir, keep=ck.keep)
+        fingerprint = _resume_fingerprint(opt.setup.cfg)
         if resume and checkpointer.latest_step() is not None:
-            state, meta = _restore_for_resume(checkpointer, state_shape, opt.setup.cfg, seeds)
+            state, meta = _restore_for_resume(checkpointer, state_shape, fingerprint, seeds)
             history = [list(h) for h in meta["history"]]
     if state is None:
         c0 = time.perf_counter()
@@ -531,7 +532,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             bar.update(n, best, steps * S * len(seeds) / max(dt, 1e-9))
             if checkpointer is not None and (done % every == 0 or done == o.iterations):
                 checkpointer.save(done, state, {"seeds": seeds, "history": history,
-                                                "run": _resume_fingerprint(opt.setup.cfg)})
+                                                "run": fingerprint})
             if stop_after is not None and done >= stop_after:
                 break
     finally:

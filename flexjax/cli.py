@@ -275,6 +275,8 @@ def _summary_optimize(r, out):
         print(f"flexjax: over {r['seed_summary']['n_seeds']} seeds, optimised/initial E_vib: "
               f"median {100 * q['median']:.3g}%, range {100 * q['min']:.3g}-{100 * q['max']:.3g}%; "
               f"all constraints satisfied: {r['seed_summary']['all_constraints_satisfied']}")
+    if r.get("resume_warning"):
+        print(f"flexjax: warning: {r['resume_warning']}", file=sys.stderr)
     failed = [k for k, m in t.items() if m.get("ok") is False]
     if failed:
         print(f"flexjax: warning: numerical failure in the simulation of {', '.join(failed)} "

@@ -408,6 +408,24 @@ def _resume_fingerprint(cfg: cfgmod.Config) -> dict:
             for key, value in d[section].items() if (section, key) not in _RESUME_FREE}
 
 
+def _ran_on(kernel: str) -> dict:
+    """Where a run's fitness is computed: a resume elsewhere continues the same swarm, but its
+    floating-point sums may differ in the last digits, so it need not end where an uninterrupted
+    run would."""
+    return {"kernel": kernel, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
+
+
+def _resume_warning(saved: dict | None, now: dict) -> str | None:
+    """One line naming what differs between the checkpoint's `_ran_on` and this run's, or None."""
+    if not saved:
+        return None
+    differ = [f"{k} {saved.get(k)} -> {now.get(k)}" for k in now if saved.get(k) != now.get(k)]
+    if not differ:
+        return None
+    return (f"resumed with {', '.join(differ)}: the rest of the run may differ in the last "
+            "digits from an uninterrupted run's")
+
+
 def _restore_for_resume(checkpointer, state_shape, now: dict, seeds: list[int]):
     """The latest checkpoint's (state, metadata), or a ConfigError naming what differs from
     ``now`` (this run's `_resume_fingerprint`)."""
@@ -469,7 +487,8 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
 
     Returns a dict with the final batched ``state`` (leading axis B), ``history`` (B, 1 + iters)
     best fitness per iteration (initial swarm first), ``evaluations`` (total), ``wall_time_s``,
-    ``run_time_s`` and ``compile_time_s``.
+    ``run_time_s``, ``compile_time_s`` and ``resume_warning`` (None, or one line where a resumed
+    run's kernel, device or JAX version differs from the checkpoint's).
     """
     seeds = [int(x) for x in seeds]
     o = opt.setup.cfg.optimizer
@@ -492,14 +511,17 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     checkpointer = None
     state = None
     history = [[] for _ in seeds]
+    resume_warning = None
     if checkpoint_dir is not None:
         from flexjax.io.checkpoint import Checkpointer
 
         checkpointer = Checkpointer(checkpoint_dir, keep=ck.keep)
         fingerprint = _resume_fingerprint(opt.setup.cfg)
+        ran_on = _ran_on(opt.kernel)
         if resume and checkpointer.latest_step() is not None:
             state, meta = _restore_for_resume(checkpointer, state_shape, fingerprint, seeds)
             history = [list(h) for h in meta["history"]]
+            resume_warning = _resume_warning(meta.get("ran_on"), ran_on)
     if state is None:
         c0 = time.perf_counter()
         init_c = init_j.lower(keys).compile()
@@ -532,7 +554,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             bar.update(n, best, steps * S * len(seeds) / max(dt, 1e-9))
             if checkpointer is not None and (done % every == 0 or done == o.iterations):
                 checkpointer.save(done, state, {"seeds": seeds, "history": history,
-                                                "run": fingerprint})
+                                                "run": fingerprint, "ran_on": ran_on})
             if stop_after is not None and done >= stop_after:
                 break
     finally:
@@ -549,6 +571,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
         "compile_time_s": compile_time,
         "iterations_done": done,
         "resumed_from_iteration": resumed_from,
+        "resume_warning": resume_warning,
     }
 
 
@@ -797,6 +820,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool,
         "wall_time_s": run["wall_time_s"],
         "compile_time_s": run["compile_time_s"],
         "resumed_from_iteration": run["resumed_from_iteration"],
+        **({"resume_warning": run["resume_warning"]} if run.get("resume_warning") else {}),
         "method": setup.cfg.optimizer.method,
         "dt_s": opt.problem.step,
         "kernel": opt.kernel,

@@ -326,3 +326,31 @@ def test_resume_with_another_config_is_one_line_naming_the_value(tmp_path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "the checkpoint does not fit this run" in err[0], err
     assert main(base + ["--resume", "--set", "optimizer.iterations=3"]) == 0  # may run longer
+
+
+def test_resume_on_another_device_warns_in_one_line(tmp_path, capsys):
+    """A run resumed where its fitness is computed differently (another kernel, card or JAX) goes
+    on, but need not end where the uninterrupted run ends: one warning line, kept in result.json;
+    resumed where it was written, no warning."""
+    from flexjax.io.checkpoint import Checkpointer
+
+    out = tmp_path / "run"
+    base = ["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
+            "--set", "optimizer.iterations=2"]
+    assert main(base) == 0
+    assert main(base + ["--resume", "--set", "optimizer.iterations=3"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert "resume_warning" not in json.loads((out / "result.json").read_text())
+    with Checkpointer(out / "checkpoints") as checkpointer:
+        step = checkpointer.latest_step()
+        meta = checkpointer.read_metadata(step)
+    kernel = meta["ran_on"]["kernel"]
+    meta["ran_on"].update(kernel="pallas", device="NVIDIA H100 80GB HBM3")
+    (out / "checkpoints" / str(step) / "metadata" / "metadata").write_text(json.dumps(meta))
+    assert main(base + ["--resume", "--set", "optimizer.iterations=4"]) == 0
+    err = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    assert len(err) == 1 and err[0].startswith("flexjax: warning: resumed with kernel pallas -> "
+                                               f"{kernel}, device NVIDIA H100 80GB HBM3 -> "), err
+    result = json.loads((out / "result.json").read_text())
+    assert result["resume_warning"] == err[0].removeprefix("flexjax: warning: ")
+    assert result["resumed_from_iteration"] == 3 and result["iterations"] == 4

@@ -39,7 +39,8 @@ _mass_and_curvature = rollout.one_shot_jit(_mass_and_curvature_of)
 
 def mode_frequencies(problem: rollout.Problem, q=None) -> tuple[np.ndarray, np.ndarray]:
     """Natural frequencies [Hz] and damping ratios of the link modes about the static
-    equilibrium at the target (or at motor angle ``q``), ascending; shapes (n,), (n,)."""
+    equilibrium at the target (or, given motor angles ``q`` (n,) [rad], at link angles
+    q − δ*, δ* the target's static deflection, not re-solved at q), ascending; shapes (n,), (n,)."""
     theta = np.asarray(problem.target if q is None else q, dtype=np.float64)
     q_eq = theta - np.asarray(problem.target_deflection, dtype=np.float64)
     m, curvature = _mass_and_curvature(problem.dynamics, q_eq)

@@ -63,9 +63,10 @@ def _axis_angle(axis: jax.Array, angle: jax.Array) -> jax.Array:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ChainModel:
-    """Arrays of a tree of rigid bodies with at most one hinge per body (world body excluded).
+    """Arrays of a tree of rigid bodies, one hinge per body (world body excluded).
 
-    nb bodies (world excluded), n hinge joints. Static structure lives in the meta fields.
+    nb = n bodies, one per hinge joint: `chain_model` folds bodies without a joint into their
+    parents (`_merge_fixed_bodies`). Static structure lives in the meta fields.
     """
 
     body_pos: jax.Array  # (nb, 3) body frame origin in parent frame [m]
@@ -73,13 +74,13 @@ class ChainModel:
     com: jax.Array  # (nb, 3) centre of mass in body frame [m]
     inertia: jax.Array  # (nb, 3, 3) rotational inertia about the COM, body frame [kg m²]
     mass: jax.Array  # (nb,) [kg]
-    axis: jax.Array  # (nb, 3) hinge axis in body frame (zeros where no joint)
+    axis: jax.Array  # (nb, 3) hinge axis in body frame
     anchor: jax.Array  # (nb, 3) hinge anchor in body frame [m]
     armature: jax.Array  # (n,) rotor inertia added to diag(M) [kg m²]
     gravity: jax.Array  # (3,) [m/s²]
     tip_pos: jax.Array  # (3,) tip point in the tip body's frame [m]
     parent: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))  # -1 = world
-    dof: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))  # -1 = welded
+    dof: tuple[int, ...] = dataclasses.field(metadata=dict(static=True))  # each body's joint
     tip_body: int = dataclasses.field(metadata=dict(static=True))  # index into the nb bodies
     n_joints: int = dataclasses.field(metadata=dict(static=True))
 
@@ -239,7 +240,8 @@ def _joint_body(cm: ChainModel) -> np.ndarray:
 
 
 def chain_terms(cm: ChainModel, q: jax.Array, qd: jax.Array):
-    """M(q) (n, n) and bias C(q, q̇) q̇ + g(q) (n,) [Nm], MuJoCo's ``qM`` and ``qfrc_bias``.
+    """M(q) (n, n) [kg m²] and bias C(q, q̇) q̇ + g(q) (n,) [Nm] of eq. (7), at q (n,) [rad] and
+    q̇ (n,) [rad/s]; equal to MuJoCo's ``mj_fullM`` and ``qfrc_bias``.
 
     Jacobian form: M = Σ_b m_b J_vᵀ J_v + J_ωᵀ I_b J_ω; the bias is the Newton–Euler joint torque
     with q̈ = 0 and the base accelerated by −gravity.
@@ -311,7 +313,7 @@ class Dynamics:
 
     Attributes:
       backend: "chain" or "mjx" (static).
-      model: the ChainModel or the mjx.Model.
+      model: the mjx.Model (backend "mjx"), else None.
       chain: a ChainModel always (tip kinematics use it with either backend).
     """
 
@@ -334,11 +336,13 @@ class Dynamics:
         return chain_potential(self.chain, q)
 
     def gravity_curvature(self, q: jax.Array) -> jax.Array:
-        """G(q) = ∂g/∂q = ∇²V_g (n, n) [Nm/rad], by forward-over-forward differentiation of the
-        (cheap, kinematics-only) potential."""
+        """G(q) = ∂g/∂q = ∇²V_g (n, n) [Nm/rad] at q (n,) [rad], by ``jax.hessian``
+        (forward-over-reverse) of the cheap, kinematics-only potential."""
         return jax.hessian(self.potential)(q)
 
     def tip_position(self, q: jax.Array) -> jax.Array:
+        """World position (3,) [m] of the tip point at link angles q (n,) [rad] (chain
+        kinematics, with either backend)."""
         return chain_tip_position(self.chain, q)
 
 

@@ -302,7 +302,8 @@ def gauss_step(
       newton_iterations: fixed count (static).
 
     Returns:
-      (new state, residual) where residual is max |r_i| [Nm] of the last Newton iteration.
+      (new state, residual) where residual () is max |r_i| [Nm] at the iterate entering the last
+      Newton iteration (before its correction; with one iteration, the predictor's).
     """
     stages = drive.pos.shape[0]
     tab = tableau_for_stages(stages)

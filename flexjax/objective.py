@@ -2,10 +2,11 @@
 
     F(x) = f(x) + K_penalty Σ_j [min(0, g_j(x))]²                                    (15)
 
-Constraints are passed as *margins*: one number per constraint, ≥ 0 when it is satisfied and
-< 0 when violated (how far inside the limit). The paper's g_j is sign(margin_j) (eqs. 25, 27),
-so its penalty is K_penalty × (number of violated constraints); `smooth_penalty` squares the
-violation itself instead, which has a gradient.
+Constraints are passed as *margins*: one number per constraint, ≥ 0 when it is satisfied and < 0
+when violated (how far inside the limit). The paper's g_j is sign(margin_j) (eq. 25 for the joint
+increments; §IV.B case 3, unnumbered, for the end-point errors), so its penalty is K_penalty ×
+(number of violated constraints); `smooth_penalty` squares the violation itself instead, which has a
+gradient.
 
 Case 4 of the paper (joint increments and Cartesian end-point errors together) writes the
 constraint as g_2 + g_3: with one satisfied (+1) and one violated (−1) the sum is 0 and the
@@ -15,7 +16,7 @@ violation goes unpunished. Here both families are penalised in full: concatenate
 The simulator-based objective f lives elsewhere; this module only scores constraints.
 
 References: Cao et al., "Trajectory Modified in Joint Space for Vibration Suppression of
-Manipulator", eqs. (15), (25)–(28); flexjax DESIGN §5.
+Manipulator", eqs. (15), (25), (26) and §IV.B cases 1–4; flexjax DESIGN §5.
 """
 
 from __future__ import annotations
@@ -29,7 +30,8 @@ import jax.numpy as jnp
 PAPER_PENALTY_WEIGHT = 100.0
 #: Paper's bound on each interpolation-point increment, 2° (eq. 25), in rad.
 PAPER_MAX_INCREMENT = math.radians(2.0)
-#: Paper's bound on each Cartesian control-point error, 10 mm (eq. 27), in m.
+#: Paper's bound on each Cartesian control-point error, 10 mm, in m (§IV.B case 3, unnumbered:
+#: g₃,ⱼ = sign(10 − |ΔP_err,j|)).
 PAPER_MAX_ENDPOINT_ERROR = 0.010
 
 
@@ -67,7 +69,7 @@ def sign_penalty(margins: jax.Array, weight=PAPER_PENALTY_WEIGHT) -> jax.Array:
     Returns:
       (...) penalty, to be added to the objective f.
 
-    References: Cao et al., eqs. (15), (25), (27).
+    References: Cao et al., eqs. (15), (25); §IV.B case 3.
     """
     margins = jnp.asarray(margins)
     g = jnp.sign(margins)
@@ -120,7 +122,7 @@ def increment_margins(increments: jax.Array, max_increment=PAPER_MAX_INCREMENT) 
 
 
 def endpoint_margins(errors: jax.Array, max_error=PAPER_MAX_ENDPOINT_ERROR) -> jax.Array:
-    """Margins of the Cartesian constraint |ΔP_err| ≤ max at each control point (case 3, eq. 27).
+    """Margins of the Cartesian constraint |ΔP_err| ≤ max at each control point (§IV.B case 3).
 
     Args:
       errors: (..., P) end-point position error [m] at each of P control points (a distance,
@@ -130,7 +132,7 @@ def endpoint_margins(errors: jax.Array, max_error=PAPER_MAX_ENDPOINT_ERROR) -> j
     Returns:
       (..., P) margins max − error [m].
 
-    References: Cao et al., eq. (27).
+    References: Cao et al., §IV.B case 3 (unnumbered).
     """
     errors = jnp.asarray(errors)
     if errors.ndim < 1:

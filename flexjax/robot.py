@@ -16,7 +16,7 @@ import numpy as np
 
 from flexjax.errors import ConfigError
 
-#: Built-in models: name -> (file, default stiffness [Nm/rad] per joint).
+#: Built-in models: name -> default stiffness K per joint [Nm/rad] (the file: `builtin_path`).
 BUILTIN_STIFFNESS: dict[str, tuple[float, ...]] = {
     "lbr4": (10000.0, 10000.0, 5000.0, 5000.0),
     "iiwa7dof": (10000.0, 10000.0, 5000.0, 5000.0, 2000.0, 2000.0, 2000.0),

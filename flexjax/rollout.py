@@ -50,23 +50,26 @@ class Problem:
     n_steps: int = dataclasses.field(metadata=dict(static=True))  # S
     n_settle: int = dataclasses.field(metadata=dict(static=True))  # steps after T
     newton_iterations: int = dataclasses.field(metadata=dict(static=True))
-    duration: float = dataclasses.field(metadata=dict(static=True))  # T [s]
+    duration: float = dataclasses.field(metadata=dict(static=True))  # arrival [s]: T (+ shaper)
 
     @property
     def stages(self) -> int:
-        """s, the integrator's stage count (2: GL2, order 4; 3: GL3, order 6)."""
+        """s, the integrator's stage count (2: GL2, order 4; 3: GL3, order 6; 4: GL4, order 8)."""
         return self.basis_pos.shape[1]
 
     @property
     def n_joints(self) -> int:
+        """n, the number of elastic joints."""
         return self.base_waypoints.shape[1]
 
     @property
     def n_waypoints(self) -> int:
+        """N, the interior waypoints (0 for the quintic and the cycloid)."""
         return self.base_waypoints.shape[0] - 2
 
     @property
     def target(self) -> jax.Array:
+        """(n,) the target waypoint B [rad]."""
         return self.base_waypoints[-1]
 
 

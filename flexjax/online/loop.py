@@ -137,7 +137,9 @@ class LoopResult(NamedTuple):
 
     record: LoopRecord
     trigger_times: jax.Array  # (max_triggers,), s: fire times, NaN-padded
-    trigger_status: jax.Array  # (max_triggers,), int32: DKA status / HELD / NOT_PLANNED, -1 pad
+    trigger_status: jax.Array  # (max_triggers,), int32: DKA status / HELD / NOT_PLANNED
+    # (entries past n_triggers are padded with -1, the NOT_PLANNED code: read only those whose
+    # trigger_times are finite)
     n_triggers: jax.Array  # (), int32: fires counted (may exceed max_triggers)
     plan: dka_mod.DKAPlan  # the plan in force at the end (status per joint)
     replanned: jax.Array  # (n,), bool: the joint ever left its initial trajectory
@@ -534,7 +536,9 @@ def evaluate_methods(setup: OnlineSetup) -> dict[str, Any]:
 
     Returns:
         A dict: ``results`` (method -> numpy `LoopResult`), ``shapers``, ``metrics``
-        (metric -> method -> value), ``interval_s``, ``errors`` (messages), ``wall_time_s``.
+        (metric -> method -> value), ``interval_s``, ``errors`` (messages), ``delays`` (method ->
+        arrival delay [s]: the shaper's duration, 0 for the unmodified run and DKA),
+        ``wall_time_s``.
     """
     stacked, shapers = method_params(setup)
     t0 = _time.perf_counter()

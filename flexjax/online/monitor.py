@@ -23,7 +23,7 @@ separation or a wider peak window would not help, because noise exceedances are 
 The amplitude of a vibration is not a property of one sample, so flexjax takes peaks of the
 *centred moving average* of ``tau_err`` over ``smooth_samples`` samples (default 3, i.e. 3 ms):
 it divides the noise sigma by sqrt(3), moving the threshold from 3.3 sigma to 5.8 sigma
-(exceedance probability 8e-9 per sample; no false fire in 10,000 records), and keeps 96.7 % of a
+(exceedance probability 8e-9 per sample; no false fire in 10,000 records), and keeps 96.1 % of a
 55 Hz oscillation's amplitude (99.97 % at 5 Hz). The centred window is linear-phase, so a peak
 stays at its sample. ``smooth_samples=1`` gives the raw definition. Below, tau_bar is the
 smoothed error and sigma_s = sigma / sqrt(smooth_samples) its noise.

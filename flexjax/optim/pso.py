@@ -348,8 +348,8 @@ def advance(
     the fitness is compiled once.
 
     Args:
-      n_steps: () int, 0 ≤ n_steps ≤ length (not checked on device: larger counts stop at
-        ``length`` entries of history but keep stepping).
+      n_steps: () int, 0 ≤ n_steps ≤ length (not checked on device: larger counts keep
+        stepping, each step past ``length`` overwriting the history's last entry).
       length: size of the history buffer (static Python int ≥ 1).
 
     Returns:

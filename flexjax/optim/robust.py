@@ -9,7 +9,8 @@ a vmap over particles, (M, S) simulations.
 
 Samples (``stiffness_samples``), fixed and seeded so the objective is deterministic, the
 nominal K first: the box's corners (M = 2ⁿ + 1), the half-fraction of them in which every pair
-of joints takes all four extreme combinations (M = 2ⁿ⁻¹ + 1: 9 for four joints), or a Latin
+of joints takes all four extreme combinations (M = 2ⁿ⁻¹ + 1: 9 for four joints; for n = 2 only
+the two diagonal corners), or a Latin
 hypercube whose levels include every joint's extremes (other M). The worst case of a
 trajectory tuned to fewer, interior samples is easily elsewhere: on experiment A a worst-of-9
 Latin-hypercube optimum left 2.8× the nominal optimum's worst E_vib over the 3⁴ grid.
@@ -75,11 +76,12 @@ def stiffness_samples(stiffness, rel: float, count: int, seed: int = 0,
       rel: relative half-width of the box, K ⊙ (1 ± rel).
       count: M ≥ 1 (1 gives the nominal K alone); ignored by ``corners`` / ``half-corners``.
       seed: numpy seed of the Latin hypercube's pairing.
-      scheme: ``corners`` (nominal + the 2ⁿ corners), ``half-corners`` (nominal + the 2ⁿ⁻¹
-        corners of the half-fraction design, in which every pair of joints takes all four
-        extreme combinations), ``lhs`` (nominal + a Latin hypercube of M − 1 points on the
-        levels linspace(−rel, rel, M − 1) of every joint, the pairing seeded), or ``auto``: the
-        corner design whose size is M (M = 2ⁿ + 1 or 2ⁿ⁻¹ + 1), else ``lhs``.
+      scheme: ``corners`` (nominal + the 2ⁿ corners), ``half-corners`` (nominal + the 2ⁿ⁻¹ corners
+        of the half-fraction design, in which every pair of joints takes all four extreme
+        combinations where n ≥ 3; for n = 2 only the two diagonal corners), ``lhs`` (nominal + a
+        Latin hypercube of M − 1 points on the levels linspace(−rel, rel, M − 1) of every joint, the
+        pairing seeded), or ``auto``: the corner design whose size is M (M = 2ⁿ + 1 or 2ⁿ⁻¹ + 1),
+        else ``lhs``.
 
     Returns:
       (M, n) numpy float64.
@@ -284,7 +286,9 @@ def energies_over_stiffness(problem: rollout.Problem, increments, stiffness,
 def stiffness_report(problem: rollout.Problem, increments, rel: float = 0.2, levels: int = 3,
                      extra=None, objective: str = "residual_vibration_energy") -> dict:
     """E_vib of a trajectory across the stiffness box K ⊙ (1 ± rel): the nominal value and the
-    worst, mean and median over the levelsⁿ grid (plus ``extra`` (M', n) stiffness rows).
+    worst, mean and median over the nominal K, the levelsⁿ grid and ``extra`` (M', n) stiffness
+    rows: n_samples = 1 + levelsⁿ + M' (for odd ``levels`` the grid's centre is the nominal
+    again, so it counts twice in the mean and median).
 
     Returns:
       dict with ``nominal_J``, ``worst_J``, ``mean_J``, ``median_J``, ``best_J``,

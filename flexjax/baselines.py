@@ -73,7 +73,9 @@ def zvd(frequency_hz: float, damping_ratio: float = 0.0) -> tuple[np.ndarray, np
 
 
 def convolve(*shapers) -> tuple[np.ndarray, np.ndarray]:
-    """The impulse sequence of shapers applied one after another (times sorted, merged)."""
+    """The impulse sequence of shapers applied one after another (times sorted, merged):
+    ``shapers`` are (times (mᵢ,) [s], amplitudes (mᵢ,)) pairs; returns times (k,) [s] and
+    amplitudes (k,), k ≤ Π mᵢ."""
     times, amps = np.zeros(1), np.ones(1)
     for t, a in shapers:
         times = (times[:, None] + np.asarray(t)[None, :]).reshape(-1)
@@ -94,7 +96,8 @@ def _zvd_of_modes(frequency_hz, damping_ratio, modes: str):
 
 def zvd_shaper(problem: rollout.Problem, modes: str = "first") -> tuple[np.ndarray, np.ndarray]:
     """ZVD for the lowest mode (``first``) or every mode convolved (``all``) of ``problem``'s arm
-    at its target; returns (times, amplitudes) for ``rollout.make_problem(shaper=...)``."""
+    at its target; returns (times (m,) [s], amplitudes (m,) summing to 1), m = 3 (``first``) or
+    up to 3ⁿ (``all``), for ``rollout.make_problem(shaper=...)``."""
     return _zvd_of_modes(*mode_frequencies(problem), modes)
 
 

@@ -86,10 +86,12 @@ class ChainModel:
 
 
 def chain_model(robot: Robot, dtype: Any = None) -> ChainModel:
-    """Builds the chain kernel's arrays from the compiled MuJoCo model of ``robot``.
+    """Builds the chain kernel's arrays from the compiled MuJoCo model of ``robot``, in
+    ``dtype`` (default: JAX's default float).
 
     Raises:
-      ValueError: if a body carries more than one joint (use the ``mjx`` backend then).
+      ValueError: if a body carries more than one joint (use the ``mjx`` backend then), a joint
+        is not a hinge, or the tip is fixed to the world.
     """
     m = robot.mj_model
     dtype = dtype or jnp.zeros(()).dtype
@@ -295,7 +297,8 @@ def chain_terms(cm: ChainModel, q: jax.Array, qd: jax.Array):
 
 
 def chain_potential(cm: ChainModel, q: jax.Array) -> jax.Array:
-    """Gravitational potential energy V_g(q) = −Σ_b m_b gᵀ c_b(q) [J] (zero at the world origin)."""
+    """Gravitational potential energy V_g(q) = −Σ_b m_b gᵀ c_b(q) () [J] at q (n,) [rad]
+    (zero at the world origin); its gradient is g(q) of eq. (7)."""
     pos, rot, _, _ = _forward_kinematics(cm, q)
     com_w = pos + _small.einsum("bij,bj->bi", rot, cm.com)
     return -jnp.sum(cm.mass * _small.einsum("bi,i->b", com_w, cm.gravity))
@@ -322,7 +325,8 @@ class Dynamics:
     chain: ChainModel
 
     def terms(self, q: jax.Array, qd: jax.Array):
-        """(M (n,n), bias (n,)) at joint angles q (n,) [rad] and rates qd (n,) [rad/s]."""
+        """(M (n, n) [kg m²], bias C q̇ + g (n,) [Nm]) of eq. (7) at joint angles q (n,) [rad]
+        and rates qd (n,) [rad/s]."""
         if self.backend == "chain":
             return chain_terms(self.chain, q, qd)
         return _mjx_terms(self.model, q, qd)
@@ -378,7 +382,8 @@ def _mjx_make_data(mx, dtype):
 
 
 def make_dynamics(robot: Robot, backend: str = "chain", dtype: Any = None) -> Dynamics:
-    """Dynamics for ``robot`` on the chosen backend ("chain" or "mjx")."""
+    """Dynamics for ``robot`` on the chosen backend ("chain" or "mjx"), its arrays in ``dtype``
+    (default: JAX's default float); a ValueError for another backend."""
     chain = chain_model(robot, dtype)
     if backend == "chain":
         return Dynamics("chain", None, chain)

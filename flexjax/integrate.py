@@ -213,6 +213,9 @@ def newton_factor(tab: ButcherTableau, h: float, mass, stiffness, damping) -> Ne
     P − iQ with P = M̄ + (α² − β²)h²K + αhD and Q = (2αβh²K + βhD) diagonal (the real 2n × 2n
     block [[P, Q], [−Q, P]] acting on (x, y) is P − iQ acting on x + iy). For s = 3, n = 4
     that is one real and one complex 4 × 4 LU instead of a 12 × 12 one.
+
+    Args: ``tab`` the s-stage tableau; h the step [s]; ``mass`` M̄ (n, n) [kg m²]; ``stiffness``
+    K (n,) [Nm/rad]; ``damping`` D (n,) [Nm s/rad].
     """
     _, _, blocks = _eigenbasis(tab)
     hk, hd = h * h * stiffness, h * damping
@@ -271,7 +274,8 @@ class StageDrive(NamedTuple):
 def initial_state(
     dyn: Dynamics, deflection: jax.Array, motor_pos: jax.Array, stages: int = 2
 ) -> DeflectionState:
-    """Carry for an arm at rest: δ̇ = 0, M̄ = M(θ − δ), for an integrator of ``stages`` stages."""
+    """Carry for an arm at rest: δ̇ = 0, M̄ = M(θ − δ), for an integrator of ``stages`` stages;
+    ``deflection`` δ (n,) [rad] and ``motor_pos`` θ (n,) [rad]; stage accelerations (s, n) zero."""
     q = motor_pos - deflection
     mass, _ = dyn.terms(q, jnp.zeros_like(q))
     n = deflection.shape[0]

@@ -52,9 +52,12 @@ class Robot:
 
     @property
     def n_joints(self) -> int:
+        """n, the number of elastic (actuated) joints."""
         return len(self.joint_names)
 
     def with_stiffness(self, stiffness: Sequence[float]) -> Robot:
+        """A copy with K replaced by ``stiffness`` (n,) [Nm/rad]; a ConfigError
+        (``robot.stiffness``) unless n finite values > 0."""
         k = _check_vector("robot.stiffness", stiffness, self.n_joints, positive=True)
         return dataclasses.replace(self, stiffness=k)
 
@@ -76,6 +79,7 @@ def _check_vector(field: str, value, n: int, positive: bool = False, nonneg: boo
 
 
 def builtin_path(name: str) -> str:
+    """Path of the packaged MJCF file ``models/<name>.xml`` of a built-in robot."""
     return str(resources.files("flexjax") / "models" / f"{name}.xml")
 
 

@@ -96,7 +96,10 @@ def make_problem(
       duration: T [s]; the step is T / round(T / dt) so that a step ends exactly at T.
       settle: window after T [s] over which the peak residual torque and tip amplitude are taken.
       kind: ``spline`` (paper IV.A), ``quintic`` or ``cycloid`` (baselines, DESIGN §4).
+      newton_iterations: simplified-Newton iterations per step (static; the stage Jacobian is
+        frozen at the step's start).
       dtype: float dtype of the device arrays (default: JAX's default float).
+      backend: dynamics backend, ``chain`` (flexjax's serial-chain kernel) or ``mjx``.
       stiffness: (n,) override of the robot's K [Nm/rad].
       shaper: optional input shaper ``(times (m,) [s], amplitudes (m,))``, times[0] = 0,
         amplitudes summing to 1, the same for every joint: the command becomes
@@ -358,8 +361,10 @@ def _scan(problem: Problem, w: jax.Array, record: bool, tip: bool, remat: bool =
 
 def metrics_at_arrival(problem: Problem, target, deflection, deflection_rate, torque_max,
                        tip_max, newton_residual) -> Metrics:
-    """``Metrics`` of one simulation from its state at T (δ, δ̇ (n,)) and the running maxima
-    over the steps; ``ok`` is every value finite and the Newton residual within tolerance."""
+    """``Metrics`` of one simulation from its state at T (δ (n,) [rad], δ̇ (n,) [rad/s]) and
+    the running maxima over the steps (torque_max () [Nm], tip_max () [m], newton_residual ()
+    [Nm]), at ``target`` (n,) [rad]; ``ok`` is every value finite and the Newton residual within
+    tolerance. V_d is eq. (12)."""
     k = problem.stiffness
     v_d = elastic_energy(k, deflection)
     e_vib = vibration_energy(problem.dynamics, k, target, deflection, deflection_rate,

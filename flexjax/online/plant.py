@@ -103,7 +103,8 @@ def _joint(x, like):
 
 
 def mass_matrix(robot, pos) -> np.ndarray:
-    """M(θ) (n, n) [kg m²] of ``robot`` (a `flexjax.robot.Robot`) from MuJoCo C, host side.
+    """M(θ) (n, n) [kg m²] of ``robot`` (a `flexjax.robot.Robot`) at ``pos`` θ (n,) [rad], from
+    MuJoCo C, host side.
 
     Setup-time helper: an eager JAX evaluation of a 7-joint chain costs seconds.
     """
@@ -119,7 +120,8 @@ def mass_matrix(robot, pos) -> np.ndarray:
 
 
 def nominal_frequency(robot, stiffness, pos) -> np.ndarray:
-    """Per-joint nominal natural frequency f_j = √(K_j / M_jj(θ)) / 2π (n,) [Hz], host side.
+    """Per-joint nominal natural frequency f_j = √(K_j / M_jj(θ)) / 2π (n,) [Hz] for K (n,)
+    [Nm/rad] at θ = ``pos`` (n,) [rad], host side.
 
     Exact for one joint; for a chain, the frequency of joint j with every other joint held, a
     decoupled estimate for tuning excitations and shapers.
@@ -129,7 +131,8 @@ def nominal_frequency(robot, stiffness, pos) -> np.ndarray:
 
 
 def damping_for_ratio(robot, stiffness, pos, damping_ratio) -> np.ndarray:
-    """Spring-parallel damping D_j = 2 ζ √(K_j M_jj(θ)) (n,) [Nm s/rad] for damping ratio ζ."""
+    """Spring-parallel damping D_j = 2 ζ √(K_j M_jj(θ)) (n,) [Nm s/rad] for damping ratio ζ,
+    stiffness K (n,) [Nm/rad] and motor angles ``pos`` θ (n,) [rad]."""
     mass = np.diag(mass_matrix(robot, pos))
     critical = 2.0 * np.sqrt(np.asarray(stiffness, np.float64) * mass)
     return np.asarray(damping_ratio, np.float64) * critical

@@ -51,7 +51,8 @@ def _ratio(damping_ratio):
 
 
 def identity_shaper(n_joints: int, dtype=None) -> Shaper:
-    """One unit impulse at t = 0: the unshaped command."""
+    """One unit impulse at t = 0: the unshaped command; a Shaper of (1, n) times [s] and
+    amplitudes."""
     dtype = jnp.result_type(float) if dtype is None else dtype
     return Shaper(jnp.zeros((1, n_joints), dtype), jnp.ones((1, n_joints), dtype))
 
@@ -62,6 +63,9 @@ def zv_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
     Args:
         frequency_hz: (n,) undamped natural frequency f_n per joint, Hz, > 0.
         damping_ratio: ζ in [0, 1), scalar or (n,).
+
+    Returns:
+        a Shaper of (2, n) times [s] and amplitudes (each column summing to 1).
     """
     f = jnp.asarray(frequency_hz, dtype=jnp.result_type(float))
     k, root = _ratio(damping_ratio)
@@ -73,7 +77,8 @@ def zv_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
 
 
 def zvd_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
-    """ZVD shaper (three impulses), arguments as :func:`zv_shaper`."""
+    """ZVD shaper (three impulses per joint: a Shaper of (3, n) times [s] and amplitudes),
+    arguments as :func:`zv_shaper`."""
     f = jnp.asarray(frequency_hz, dtype=jnp.result_type(float))
     k, root = _ratio(damping_ratio)
     k = jnp.broadcast_to(k, f.shape)

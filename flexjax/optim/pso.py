@@ -249,7 +249,8 @@ def init(
 
 
 def step(params: PSOParams, state: SwarmState, fitness_fn: FitnessFn) -> SwarmState:
-    """One synchronous CP-PSO iteration (eq. 14), then fitness and best updates.
+    """One synchronous CP-PSO iteration (velocity by eq. 14, position x ← x + v by eq. 13),
+    then fitness and best updates.
 
     A swarm from `init_unevaluated` (iteration −1) is not moved: this step evaluates its
     initial positions and keeps its key (the move is computed and discarded with ``where``, so

@@ -138,7 +138,8 @@ def make_stiffness_set(problem: rollout.Problem, stiffness) -> StiffnessSet:
 
 
 def with_sample(problem: rollout.Problem, stiffness, start_deflection, target_deflection):
-    """``problem`` with one stiffness sample (n,) and its static deflections."""
+    """``problem`` with one stiffness sample K (n,) [Nm/rad] and its static deflections at start
+    and target (n,) [rad]."""
     return dataclasses.replace(problem, stiffness=stiffness, start_deflection=start_deflection,
                                target_deflection=target_deflection)
 

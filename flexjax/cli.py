@@ -144,8 +144,12 @@ def _dispatch(args) -> int:
         return 0 if r.get("ok", True) else 1
     if cmd == "optimize":
         cfg, name = _load(args, "fast_a")
-        if args.seed is not None and args.seed < 0:
-            raise ConfigError("--seed", "must be an integer >= 0")
+        from flexjax.io.config import MAX_SEED
+
+        if args.seed is not None and not 0 <= args.seed <= MAX_SEED:
+            raise ConfigError("--seed", f"must be an integer from 0 to {MAX_SEED}")
+        if args.seed is not None and args.seeds is not None:
+            raise ConfigError("--seed", "give --seed or --seeds, not both")
         _enable_x64()
         from flexjax import experiments
 
@@ -194,21 +198,35 @@ def _dispatch(args) -> int:
     raise ConfigError("command", f"unknown command {cmd!r}")
 
 
+#: The most swarms one ``--seeds`` run may batch.
+MAX_SEEDS = 4096
+
+
 def _parse_seeds(text: str) -> list[int]:
     from flexjax.errors import ConfigError
+    from flexjax.io.config import MAX_SEED
 
     seeds: list[int] = []
+    too_many = ConfigError("--seeds", f"at most {MAX_SEEDS} seeds in one run")
     try:
         for part in text.split(","):
             if "-" in part:
                 lo, hi = (int(x) for x in part.split("-", 1))
+                if hi - lo + 1 > MAX_SEEDS:
+                    raise too_many
                 seeds.extend(range(lo, hi + 1))
             else:
                 seeds.append(int(part))
+    except ConfigError:
+        raise
     except ValueError:
         raise ConfigError("--seeds", f"expected e.g. 0-7 or 0,3,5, got {text!r}") from None
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         raise ConfigError("--seeds", "needs distinct integers >= 0")
+    if max(seeds) > MAX_SEED:
+        raise ConfigError("--seeds", f"seeds go up to {MAX_SEED}, got {max(seeds)}")
+    if len(seeds) > MAX_SEEDS:
+        raise too_many
     return seeds
 
 
@@ -217,6 +235,11 @@ def _fmt(x, unit=""):
 
 
 def _summary_simulate(r, out):
+    if not r.get("ok", True):
+        print(f"flexjax: {r['trajectory']} trajectory: no metrics, the simulation failed "
+              f"-> {out}/result.json")
+        print(f"flexjax: warning: {r.get('error')}", file=sys.stderr)
+        return
     print(
         f"flexjax: {r['trajectory']} trajectory: "
         f"V_d = {_fmt(r['residual_elastic_energy_J'], ' J')}, "
@@ -224,8 +247,6 @@ def _summary_simulate(r, out):
         f"peak residual torque = {_fmt(r['peak_residual_torque_Nm'], ' Nm')}, "
         f"tip amplitude = {_fmt(r['tip_amplitude_mm'], ' mm')} -> {out}/result.json"
     )
-    if not r.get("ok", True):
-        print(f"flexjax: warning: {r.get('error')}", file=sys.stderr)
 
 
 def _metrics_row(label: str, m: dict) -> str:

@@ -43,10 +43,12 @@ class Setup:
     waypoints: np.ndarray  # (N+2, n) [rad] initial waypoints
     control_points: np.ndarray | None  # (P, 3) [m] Cartesian control positions (circle tasks)
     dtype: Any
+    task: cfgmod.TaskConfig  # the task set up: cfg.task, or one of [[batch.tasks]]
 
     @property
     def duration(self) -> float:
-        return self.cfg.task.duration_s
+        """T [s], the task's move time."""
+        return self.task.duration_s
 
 
 def make_setup(cfg: cfgmod.Config, task: cfgmod.TaskConfig | None = None) -> Setup:
@@ -57,6 +59,7 @@ def make_setup(cfg: cfgmod.Config, task: cfgmod.TaskConfig | None = None) -> Set
     """
     r = cfg.robot
     robot = load_robot(r.model, r.stiffness, r.damping, r.joints, r.tip)
+    cfgmod.constraint_joint_indices(cfg, robot.joint_names)  # names of a model file, checked here
     task = task or cfg.task
     dtype = jnp.float64 if cfg.simulation.dtype == "float64" else jnp.float32
     control_points = None
@@ -83,7 +86,7 @@ def make_setup(cfg: cfgmod.Config, task: cfgmod.TaskConfig | None = None) -> Set
         w = traj.initial_waypoints(
             np.deg2rad(task.start_deg), np.deg2rad(task.target_deg), task.waypoints
         )
-    return Setup(cfg, robot, w, control_points, dtype)
+    return Setup(cfg, robot, w, control_points, dtype, task)
 
 
 def make_problem(setup: Setup, kind: str = "spline", stiffness=None) -> rollout.Problem:
@@ -103,7 +106,9 @@ def make_problem(setup: Setup, kind: str = "spline", stiffness=None) -> rollout.
 
 
 def metrics_dict(m: rollout.Metrics) -> dict[str, Any]:
-    """Metrics in SI units with names carrying the unit; failures as null plus a message."""
+    """Metrics in SI units with names carrying the unit; failures as null plus a message (every
+    metric of a failed simulation is null: a diverged Newton iteration leaves finite numbers
+    that mean nothing; ``newton_residual_Nm`` stays, where finite, as the diagnosis)."""
     ok = bool(m.ok)
     out = {
         "residual_elastic_energy_J": float(m.residual_elastic_energy),
@@ -120,7 +125,8 @@ def metrics_dict(m: rollout.Metrics) -> dict[str, Any]:
             f"{float(m.newton_residual):.3g} Nm above the tolerance)" if finite else
             "numerical failure: non-finite result (Newton divergence or NaN)")
         for k in list(out):
-            if isinstance(out[k], float) and not math.isfinite(out[k]):
+            if isinstance(out[k], float) and (k != "newton_residual_Nm"
+                                              or not math.isfinite(out[k])):
                 out[k] = None
     return out
 
@@ -603,9 +609,10 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
     """
     if seed is not None:
         cfg = cfgmod.with_overrides(cfg, {"optimizer.seed": seed})
-    seeds = [cfg.optimizer.seed] if seeds is None else list(seeds)
     if cfg.batch.tasks:
+        _check_batchable(cfg, resume, seeds)
         return run_optimize_tasks(cfg, out_dir, progress=progress)
+    seeds = [cfg.optimizer.seed] if seeds is None else list(seeds)
     setup = make_setup(cfg)
     ckdir = os.path.join(os.path.abspath(out_dir), "checkpoints")
     if resume and not os.path.isdir(ckdir):
@@ -640,6 +647,23 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
             prepared = baselines_.result() if baselines_ is not None else None
             result = evaluate_and_write(out, opt, run, figures, prepared)
     return result
+
+
+def _check_batchable(cfg: cfgmod.Config, resume: bool, seeds) -> None:
+    """A ConfigError for what a batch of tasks ([[batch.tasks]]) does not do, rather than
+    running without it: one CP-PSO swarm per task, seeded with optimizer.seed, the nominal
+    objective, no checkpoints."""
+    why = "a batch of tasks ([[batch.tasks]]) runs"
+    if resume:
+        raise ConfigError("--resume", f"{why} without checkpoints: run it again without --resume")
+    if seeds is not None:
+        raise ConfigError("--seeds", f"{why} one swarm per task, seeded with optimizer.seed "
+                          "(or --seed)")
+    if cfg.optimizer.method != "cp-pso":
+        raise ConfigError("optimizer.method", f"{why} cp-pso only, not {cfg.optimizer.method!r}")
+    if cfg.optimizer.robust:
+        raise ConfigError("optimizer.robust_stiffness_rel", f"{why} the nominal objective only: "
+                          "set it to 0 or run the tasks one by one")
 
 
 def stack_problems(problems: list[rollout.Problem]) -> rollout.Problem:
@@ -692,7 +716,8 @@ def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) 
                 "optimized": fin,
                 "vibration_energy_ratio": (
                     fin["residual_vibration_energy_J"] / ini["residual_vibration_energy_J"]
-                    if ini["residual_vibration_energy_J"] else None),
+                    if ini["residual_vibration_energy_J"]
+                    and fin["residual_vibration_energy_J"] is not None else None),
                 "waypoint_increments_deg": np.degrees(best[i]),
                 "fitness": float(np.asarray(state.global_best_fitness)[i]),
                 "fitness_history": run["history"][i],

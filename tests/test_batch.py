@@ -16,7 +16,7 @@ def _config(tasks):
         "robot": {"model": "lbr4"},
         "task": {"start_deg": tasks[0][0], "target_deg": tasks[0][1], "duration_s": 0.5,
                  "waypoints": 3},
-        "simulation": {"dt": 0.01, "settle_s": 0.1, "newton_iterations": 1},
+        "simulation": {"dt": 0.01, "settle_s": 0.1, "newton_iterations": 2},
         "optimizer": {"swarm": 4, "iterations": 2, "chunk": 2, "seed": 3},
         "constraints": {"max_increment_deg": 2.0},
     }
@@ -36,6 +36,7 @@ def test_64_task_batch_matches_each_task_alone(tmp_path):
         alone = experiments.run_optimize(_config([tasks[i]]), str(tmp_path / f"alone{i}"),
                                          progress=False, figures=False)
         row = batch["tasks"][i]
+        assert row["initial"]["ok"] and row["optimized"]["ok"], row  # numbers, not failures
         np.testing.assert_allclose(row["waypoint_increments_deg"],
                                    alone["waypoint_increments_deg"], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(row["optimized"]["residual_vibration_energy_J"],

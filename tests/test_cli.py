@@ -15,6 +15,7 @@ import pytest
 
 from flexjax.cli import main
 from flexjax.io.results import read_trajectory_csv
+from flexjax.robot import builtin_path
 
 QUICK = "quick_a"
 
@@ -64,6 +65,14 @@ BAD = {
                               "plant.excitation_joints"),
     "constraint on a missing joint": (
         BASE + "[constraints]\nmax_increment_deg = 2.0\njoints = [5]\n", "constraints.joints"),
+    "constraint on a joint a model file lacks": (
+        BASE.replace('model = "lbr4"',
+                     f'model = "{builtin_path("lbr4")}"\nstiffness = [1e4, 1e4, 5e3, 5e3]')
+        + '[constraints]\nmax_increment_deg = 2.0\njoints = ["zzz"]\n', "constraints.joints"),
+    "too many waypoints": (BASE.replace("waypoints = 4", "waypoints = 100000"), "task.waypoints"),
+    "a batch task of another duration": (
+        BASE + "[[batch.tasks]]\nstart_deg = [0, 0, 0, 0]\ntarget_deg = [1, 1, 1, 1]\n"
+        "duration_s = 3.0\n", "batch.tasks[0].duration_s"),
     "unreachable circle": (
         BASE.replace("start_deg = [-48.2, -20.4, 42.8, 66.9]\n", "")
         .replace("target_deg = [-40.7, -33.1, 70.1, 62.5]\n", "")
@@ -146,7 +155,7 @@ def test_numerical_failure_is_a_message_not_a_number(tmp_path, capsys):
 def test_online_run_that_fails_says_so_and_exits_1(tmp_path, capsys):
     out = tmp_path / "out"
     code = main(["online", "paper_c", "--out", str(out), "--no-figures",
-                 "--set", "online.sample_rate_hz=1"])
+                 "--set", "online.sample_rate_hz=5", "--set", "online.tau_limit_Nm=1e6"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and err[0].startswith("flexjax: warning: "), err
     assert "never fired" in err[0]
@@ -354,3 +363,36 @@ def test_resume_on_another_device_warns_in_one_line(tmp_path, capsys):
     result = json.loads((out / "result.json").read_text())
     assert result["resume_warning"] == err[0].removeprefix("flexjax: warning: ")
     assert result["resumed_from_iteration"] == 3 and result["iterations"] == 4
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--seed", "3", "--seeds", "0-1"], "--seed: give --seed or --seeds, not both"),
+    (["--seed", str(2**32)], "--seed: must be an integer from 0 to 4294967295"),
+    (["--seeds", "0-100000000"], "--seeds: at most 4096 seeds in one run"),
+    (["--seeds", f"0,{2**32}"], "--seeds: seeds go up to 4294967295, got 4294967296"),
+])
+def test_seed_options_out_of_range_are_one_line(tmp_path, capsys, args, words):
+    """A seed past 2**32 - 1 would alias another (JAX keeps 32 bits), a huge --seeds range
+    used to hang building keys: one line each, nothing written."""
+    out = tmp_path / "out"
+    assert main(["optimize", QUICK, "--out", str(out), "--quiet", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0] == f"flexjax: error: {words}", err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--resume"], "--resume"),
+    (["--seeds", "0-1"], "--seeds"),
+    (["--set", 'optimizer.method="hybrid"'], "optimizer.method"),
+    (["--set", "optimizer.robust_stiffness_rel=0.2", "--set", "optimizer.robust_samples=5"],
+     "optimizer.robust_stiffness_rel"),
+])
+def test_batch_refuses_what_it_does_not_do(tmp_path, capsys, args, field):
+    """A batch of tasks runs plain CP-PSO, one swarm per task, without checkpoints; each of
+    these options was once silently ignored."""
+    out = tmp_path / "out"
+    assert main(["optimize", "batch_a", "--out", str(out), "--quiet", *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"flexjax: error: {field}: a batch of tasks"), err
+    assert not out.exists()

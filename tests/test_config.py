@@ -217,7 +217,7 @@ def test_tasks_lists_task_then_batch():
             batch={
                 "tasks": [
                     {"start_deg": [0, 0, 0, 0], "target_deg": [1, 1, 1, 1]},
-                    {"start_deg": [0, 0, 0, 0], "target_deg": [2, 2, 2, 2], "duration_s": 3.0},
+                    {"start_deg": [0, 0, 0, 0], "target_deg": [2, 2, 2, 2], "duration_s": 20.0},
                 ]
             }
         )
@@ -225,7 +225,16 @@ def test_tasks_lists_task_then_batch():
     tasks = cfg.tasks()
     assert len(tasks) == 3 and tasks[0] == cfg.task
     assert tasks[1].target_deg == (1.0,) * 4 and tasks[1].duration_s == cfg.task.duration_s
-    assert tasks[2].duration_s == 3.0 and tasks[2].waypoints == cfg.task.waypoints
+    assert tasks[2].duration_s == 20.0 and tasks[2].waypoints == cfg.task.waypoints
+
+
+def test_batch_task_with_another_duration_is_refused():
+    """The tasks of a batch are simulated step for step in one call: a task of another
+    duration would be run at task.duration_s (it once was, silently)."""
+    err = _error(_minimal(batch={"tasks": [
+        {"start_deg": [0] * 4, "target_deg": [1] * 4},
+        {"start_deg": [0] * 4, "target_deg": [2] * 4, "duration_s": 3.0}]}))
+    assert err.field == "batch.tasks[1].duration_s" and "task.duration_s = 20 s" in err.message
 
 
 def test_constraint_joint_indices():
@@ -362,9 +371,20 @@ def test_batch_task_wrong_length():
     assert _error(data).field == "batch.tasks[0].target_deg"
 
 
-@pytest.mark.parametrize("waypoints", [0, -2, 2.5, 3.0, "4", True])
+@pytest.mark.parametrize("waypoints", [0, -2, 2.5, 3.0, "4", True, C.MAX_WAYPOINTS + 1])
 def test_bad_waypoints(waypoints):
     assert _error(_minimal(task={"waypoints": waypoints})).field == "task.waypoints"
+
+
+def test_circle_bounds_and_unused_angles():
+    assert C.parse_config(_circle(control_points=C.MAX_WAYPOINTS + 1)).task.waypoints == 1000
+    err = _error(_circle(control_points=C.MAX_WAYPOINTS + 2))
+    assert err.field == "task.circle.control_points"
+    for key in ("start_deg", "target_deg"):  # taken from the IK, so a given one would be ignored
+        data = _circle()
+        data["task"][key] = [0.0] * 4
+        err = _error(data)
+        assert err.field == f"task.{key}" and "omit it" in err.message
 
 
 @pytest.mark.parametrize(
@@ -399,6 +419,11 @@ def test_endpoint_bound_requires_circle():
         ({"penalty": -1.0}, "optimizer.penalty"),
         ({"penalty_kind": "hard"}, "optimizer.penalty_kind"),
         ({"seed": -1}, "optimizer.seed"),
+        ({"seed": 2**32}, "optimizer.seed"),  # JAX's 32-bit key would make it seed 0
+        ({"c1": 1e300, "c2": 1e300}, "optimizer.c1"),
+        ({"c1": 2.05, "c2": 10.5}, "optimizer.c2"),
+        ({"robust_stiffness_rel": 0.2}, "optimizer.robust_samples"),  # 1 sample: nominal
+        ({"robust_samples": 9}, "optimizer.robust_stiffness_rel"),  # no spread: nominal
         ({"objective": "energy"}, "optimizer.objective"),
         ({"search_deg": 0.0}, "optimizer.search_deg"),
         ({"velocity_clamp_deg": -1.0}, "optimizer.velocity_clamp_deg"),
@@ -451,6 +476,7 @@ def test_bad_simulation(simulation, field):
         ("online", {"mode": "all"}, "online.mode"),
         ("online", {"sample_rate_hz": -1.0}, "online.sample_rate_hz"),
         ("plant", {"noise_std_Nm": -0.1}, "plant.noise_std_Nm"),
+        ("plant", {"seed": 2**32}, "plant.seed"),
         ("plant", {"excitation_cycles_per_rad": 0.0}, "plant.excitation_cycles_per_rad"),
     ],
 )

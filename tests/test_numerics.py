@@ -43,7 +43,14 @@ def test_divergence_reported_as_failure_in_result_json(tmp_path, capsys):
     r = json.loads((out / "result.json").read_text())
     assert code == 1
     assert r["ok"] is False and "Newton" in r["error"]
-    assert "warning" in capsys.readouterr().err
+    for key in ("residual_elastic_energy_J", "residual_vibration_energy_J",
+                "peak_residual_torque_Nm", "tip_amplitude_mm"):
+        assert r[key] is None, key  # the diverged run's finite numbers mean nothing
+    assert r["newton_residual_Nm"] > 0  # the diagnosis stays
+    captured = capsys.readouterr()
+    assert "no metrics, the simulation failed" in captured.out and "E_vib =" not in captured.out
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("flexjax: warning: numerical failure"), err
 
 
 def test_rematerialised_gradient_equals_plain_gradient():

@@ -265,6 +265,50 @@ def test_experiment_c_shapers_arrive_late_by_their_duration(experiment_c):
         assert math.isfinite(result["peak_abs_torque_error_after_trigger_Nm"][name])
 
 
+def test_experiment_c_in_float32_matches_float64(experiment_c):
+    """The product path in float32 (the ZV/ZVD shapers once came back in float64 under x64 and
+    broke the loop's scan): every run fires on the same peak of the oscillation (within a
+    quarter period: round-off moves the maximum of the smoothed error along its flat top by a
+    few samples), with the same peak errors within 5 %."""
+    result, _ = experiment_c
+    cfg = paper_c_config()
+    cfg = dataclasses.replace(cfg, simulation=dataclasses.replace(cfg.simulation,
+                                                                  dtype="float32"))
+    setup = online_loop.make_online_setup(cfg)
+    assert setup.params.start.dtype == jnp.float32
+    ev = online_loop.evaluate_methods(setup)
+    assert not ev["errors"], ev["errors"]
+    assert ev["results"]["dka"].record.pos.dtype == np.float32
+    fires = ev["metrics"]["monitor_fire_times_s"]
+    quarter_period = 0.25 / float(np.max(setup.frequency_hz))
+    for name in online_loop.METHODS:
+        assert abs(fires[name][0] - result["monitor_fire_times_s"][name][0]) < quarter_period
+        peak = ev["metrics"]["peak_abs_torque_error_after_trigger_Nm"][name]
+        assert peak == pytest.approx(result["peak_abs_torque_error_after_trigger_Nm"][name],
+                                     rel=0.05), name
+
+
+@pytest.mark.parametrize("override, field, words", [
+    ({"task": None}, "task.circle", "point-to-point"),
+    ({"robot.damping": [200.0]}, "robot.damping", "overdamped"),
+    ({"online.sample_rate_hz": 0.01}, "online.sample_rate_hz", "at least 100"),
+    ({"online.sample_rate_hz": 1e9}, "online.sample_rate_hz", "at most"),
+])
+def test_online_setups_it_cannot_run_are_config_errors(override, field, words):
+    """Each of these once ended in a traceback (NaN damping, NaN shaper times) or ran out of
+    memory; now a ConfigError naming the field, before anything is simulated."""
+    from flexjax.errors import ConfigError
+    from flexjax.io import config as cfgmod
+
+    if "task" in override:
+        cfg = load_config("paper_b_case1")
+    else:
+        cfg = cfgmod.with_overrides(paper_c_config(), override)
+    with pytest.raises(ConfigError) as info:
+        online_loop.make_online_setup(cfg)
+    assert info.value.field == field and words in info.value.message, str(info.value)
+
+
 def test_noise_alone_never_fires_and_empty_interval_is_reported():
     """Without transmission error the torque error is sensor noise plus a tiny rigid-model
     mismatch: the monitor never fires, and the metrics say so instead of a silent number."""

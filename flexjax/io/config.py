@@ -316,6 +316,10 @@ def builtin_config_text(name: str) -> str:
 #: The most time steps one simulation may take (move plus settle window): 20 s at 4 µs. Its
 #: recorded run holds a few (steps, joints) float64 arrays, about 1 GB for 7 joints at this.
 MAX_STEPS = 5_000_000
+#: The largest PRNG seed: JAX's 32-bit keys keep the low 32 bits only (2**32 would be seed 0).
+MAX_SEED = 2**32 - 1
+#: The most interior waypoints of a task (each is N·n search dimensions for the optimiser).
+MAX_WAYPOINTS = 1000
 
 
 def load_config(path: str | os.PathLike[str] | None = None) -> Config:
@@ -611,8 +615,12 @@ def _parse_task(t: dict[str, Any], robot: RobotConfig, n: int) -> TaskConfig:
         for key, value in (("start_deg", start), ("target_deg", target)):
             if value is None:
                 raise ConfigError(f"task.{key}", f"required unless [task.circle] is given: {what}")
-        waypoints = _integer(t, "task", "waypoints", 10, ge=1)
+        waypoints = _integer(t, "task", "waypoints", 10, ge=1, le=MAX_WAYPOINTS)
     else:
+        for key, value in (("start_deg", start), ("target_deg", target)):
+            if value is not None:
+                raise ConfigError(f"task.{key}", "not used with [task.circle] (the move starts "
+                                  "and ends at the IK solution of control point 0): omit it")
         derived = circle.control_points - 1
         waypoints = _integer(t, "task", "waypoints", derived, ge=1)
         if waypoints != derived:
@@ -636,7 +644,8 @@ def _parse_circle(t: dict[str, Any], robot: RobotConfig) -> CircleConfig:
     )
     height = _number(t, p, "height_m", CircleConfig.height_m)
     radius = _number(t, p, "radius_m", CircleConfig.radius_m, gt=0.0)
-    points = _integer(t, p, "control_points", CircleConfig.control_points, ge=3)
+    points = _integer(t, p, "control_points", CircleConfig.control_points, ge=3,
+                      le=MAX_WAYPOINTS + 1)
     circle = CircleConfig(
         center_m=(center[0], center[1]), height_m=height, radius_m=radius, control_points=points
     )
@@ -686,11 +695,11 @@ def _parse_optimizer(t: dict[str, Any]) -> OptimizerConfig:
         method=_choice(t, p, "method", d.method, _METHODS),
         iterations=_integer(t, p, "iterations", d.iterations, ge=1),
         swarm=_integer(t, p, "swarm", d.swarm, ge=1),
-        c1=_number(t, p, "c1", d.c1, ge=0.0),
-        c2=_number(t, p, "c2", d.c2, ge=0.0),
+        c1=_number(t, p, "c1", d.c1, ge=0.0, le=10.0),
+        c2=_number(t, p, "c2", d.c2, ge=0.0, le=10.0),
         penalty=_number(t, p, "penalty", d.penalty, ge=0.0),
         penalty_kind=_choice(t, p, "penalty_kind", d.penalty_kind, _PENALTY_KINDS),
-        seed=_integer(t, p, "seed", d.seed, ge=0),
+        seed=_integer(t, p, "seed", d.seed, ge=0, le=MAX_SEED),
         objective=_choice(t, p, "objective", d.objective, _OBJECTIVES),
         search_deg=_number(t, p, "search_deg", d.search_deg, gt=0.0),
         velocity_clamp_deg=_number(t, p, "velocity_clamp_deg", d.velocity_clamp_deg, gt=0.0),
@@ -706,6 +715,12 @@ def _parse_optimizer(t: dict[str, Any]) -> OptimizerConfig:
         robust_samples=_integer(t, p, "robust_samples", d.robust_samples, ge=1),
         robust_mode=_choice(t, p, "robust_mode", d.robust_mode, _ROBUST_MODES),
     )
+    if cfg.robust_stiffness_rel > 0 and cfg.robust_samples == 1:
+        raise ConfigError("optimizer.robust_samples", "must be > 1 with optimizer."
+                          "robust_stiffness_rel > 0 (one sample is the nominal objective)")
+    if cfg.robust_samples > 1 and cfg.robust_stiffness_rel == 0:
+        raise ConfigError("optimizer.robust_stiffness_rel", "must be > 0 with optimizer."
+                          "robust_samples > 1 (no spread samples the nominal K only)")
     if cfg.method in ("cp-pso", "hybrid") and not cfg.c1 + cfg.c2 > 4.0:
         raise ConfigError(
             "optimizer.c1",
@@ -797,7 +812,7 @@ def _parse_plant(t: dict[str, Any], n_joints: int) -> PlantConfig:
         noise_std_Nm=_number(t, p, "noise_std_Nm", d.noise_std_Nm, ge=0.0),
         damping_ratio=_number(t, p, "damping_ratio", d.damping_ratio, ge=0.0, lt=1.0),
         excitation_joints=_plant_joints(t.get("excitation_joints"), n_joints),
-        seed=_integer(t, p, "seed", d.seed, ge=0),
+        seed=_integer(t, p, "seed", d.seed, ge=0, le=MAX_SEED),
     )
 
 
@@ -843,6 +858,10 @@ def _parse_batch(t: dict[str, Any], task: TaskConfig, n: int) -> BatchConfig:
         duration = None
         if entry.get("duration_s") is not None:
             duration = _number(entry, p, "duration_s", 0.0, gt=0.0)
+            if duration != task.duration_s:
+                raise ConfigError(f"{p}.duration_s", f"must equal task.duration_s = "
+                                  f"{task.duration_s:g} s (the tasks of a batch are simulated "
+                                  f"in one call, step for step), got {duration:g}")
         tasks.append(BatchTask(vectors["start_deg"], vectors["target_deg"], duration))
     return BatchConfig(tasks=tuple(tasks))
 

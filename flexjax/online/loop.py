@@ -48,6 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexjax.dynamics import Dynamics, make_dynamics
+from flexjax.errors import ConfigError
 from flexjax.integrate import GAUSS_LEGENDRE_2, DeflectionState, StageDrive, gl2_step
 from flexjax.online import dka as dka_mod
 from flexjax.online import plant as plant_mod
@@ -359,6 +360,9 @@ run_batch = jax.jit(_run_batch, static_argnums=0)
 
 #: Time simulated after T with the target held [s] (experiment C: to T + 2 s).
 SETTLE_AFTER_S = 2.0
+#: The fewest control cycles a move may take: the monitor counts peaks over several cycles of
+#: the vibration and DKA's three sections (eqs. 17-24) each need samples of their own.
+MIN_SAMPLES_PER_MOVE = 100
 #: Time the link must stay in the settling band, and the final window of the output error [s].
 SETTLE_HOLD_S = 0.5
 
@@ -408,19 +412,32 @@ def make_online_setup(
         mode: monitor mode (default ``cfg.online.mode``).
         seed: noise seed (default ``cfg.plant.seed``, else 0).
     """
+    from flexjax.io.config import MAX_STEPS
     from flexjax.robot import load_robot
 
+    task, online, pc = cfg.task, cfg.online, cfg.plant
+    if task.circle is not None:
+        raise ConfigError("task.circle", "flexjax online runs a point-to-point move "
+                          "(task.start_deg to task.target_deg), not a [task.circle] task")
+    duration = float(task.duration_s)
+    h = 1.0 / float(online.sample_rate_hz)
+    n_samples = int(round((duration + settle_s) / h)) + 1
+    if n_samples > MAX_STEPS:
+        raise ConfigError("online.sample_rate_hz", f"{online.sample_rate_hz:g} Hz gives "
+                          f"{n_samples} samples over the move and its {settle_s:g} s settle "
+                          f"window; at most {MAX_STEPS}")
+    if duration / h < MIN_SAMPLES_PER_MOVE:
+        raise ConfigError("online.sample_rate_hz", f"{online.sample_rate_hz:g} Hz gives "
+                          f"{duration / h:.3g} samples in the {duration:g} s move; the monitor "
+                          f"and DKA need at least {MIN_SAMPLES_PER_MOVE} "
+                          f"(>= {MIN_SAMPLES_PER_MOVE / duration:g} Hz)")
     r = cfg.robot
     robot = load_robot(r.model, r.stiffness, r.damping, r.joints, r.tip)
     dtype = jnp.float64 if cfg.simulation.dtype == "float64" else jnp.float32
     dyn = make_dynamics(robot, "chain", dtype)
     n = robot.n_joints
-    task, online, pc = cfg.task, cfg.online, cfg.plant
     start = np.deg2rad(np.asarray(task.start_deg, np.float64))
     target = np.deg2rad(np.asarray(task.target_deg, np.float64))
-    duration = float(task.duration_s)
-    h = 1.0 / float(online.sample_rate_hz)
-    n_samples = int(round((duration + settle_s) / h)) + 1
 
     stiffness = np.asarray(robot.stiffness, np.float64)
     mass = plant_mod.mass_matrix(robot, start)
@@ -442,6 +459,12 @@ def make_online_setup(
             pc.noise_std_Nm, excited=excited, dtype=dtype,
         )
     zeta = np.asarray(plant.damping, np.float64) / critical
+    if np.any(zeta >= 1.0):
+        j = int(np.argmax(zeta))
+        raise ConfigError("robot.damping", f"joint {j + 1} is overdamped at the start "
+                          f"(damping ratio {zeta[j]:.3g} >= 1: D >= 2 sqrt(K M_jj) = "
+                          f"{critical[j]:.3g} Nm s/rad): it does not vibrate, and the ZV/ZVD "
+                          "shapers compared against DKA need a ratio < 1")
     static = LoopStatic(
         n_samples=n_samples,
         sample_time=h,

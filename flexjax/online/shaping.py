@@ -44,8 +44,15 @@ class Shaper(NamedTuple):
     amplitudes: jax.Array  # (m, n), 1: impulse amplitudes, summing to 1 over m
 
 
-def _ratio(damping_ratio):
-    zeta = jnp.asarray(damping_ratio)
+def _floats(x):
+    """``x`` as a JAX array in its own float dtype (float32 stays float32 under x64), or in the
+    default float for integers and Python numbers."""
+    x = jnp.asarray(x)
+    return x if jnp.issubdtype(x.dtype, jnp.floating) else x.astype(jnp.result_type(float))
+
+
+def _ratio(damping_ratio, dtype):
+    zeta = jnp.asarray(damping_ratio, dtype)
     root = jnp.sqrt(1.0 - zeta * zeta)
     return jnp.exp(-zeta * jnp.pi / root), root
 
@@ -67,8 +74,8 @@ def zv_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
     Returns:
         a Shaper of (2, n) times [s] and amplitudes (each column summing to 1).
     """
-    f = jnp.asarray(frequency_hz, dtype=jnp.result_type(float))
-    k, root = _ratio(damping_ratio)
+    f = _floats(frequency_hz)
+    k, root = _ratio(damping_ratio, f.dtype)
     k = jnp.broadcast_to(k, f.shape)
     half_period = 0.5 / (f * root)  # T_d / 2
     times = jnp.stack([jnp.zeros_like(f), half_period])
@@ -79,8 +86,8 @@ def zv_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
 def zvd_shaper(frequency_hz, damping_ratio=0.0) -> Shaper:
     """ZVD shaper (three impulses per joint: a Shaper of (3, n) times [s] and amplitudes),
     arguments as :func:`zv_shaper`."""
-    f = jnp.asarray(frequency_hz, dtype=jnp.result_type(float))
-    k, root = _ratio(damping_ratio)
+    f = _floats(frequency_hz)
+    k, root = _ratio(damping_ratio, f.dtype)
     k = jnp.broadcast_to(k, f.shape)
     half_period = 0.5 / (f * root)
     times = jnp.stack([jnp.zeros_like(f), half_period, 2.0 * half_period])

@@ -81,6 +81,14 @@ BAD = {
         "control_points = 12\n",
         "task.circle",
     ),
+    "a circle out of the plane of the joints kept": (  # was a traceback (IK posture length)
+        BASE.replace('model = "lbr4"', 'model = "lbr4"\njoints = ["joint2", "joint4"]')
+        .replace("start_deg = [-48.2, -20.4, 42.8, 66.9]\n", "")
+        .replace("target_deg = [-40.7, -33.1, 70.1, 62.5]\n", "")
+        .replace("waypoints = 4\n", "")
+        + "[task.circle]\ncenter_m = [0.7, 0.0]\nradius_m = 0.2\nheight_m = 0.36\n",
+        "task.circle",
+    ),
 }
 
 

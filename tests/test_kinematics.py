@@ -146,6 +146,24 @@ def test_ik_redundant_iiwa7dof(paper_circle):
     assert np.rad2deg(np.abs(np.diff(waypoints, axis=0))).max() < _MAX_NEIGHBOUR_JUMP_DEG
 
 
+def test_circle_on_the_joints_kept_starts_from_their_posture(paper_circle):
+    """robot.joints = three of lbr4's four (joint 3 welded at 0): the IK starts from the
+    default posture of the joints kept (it once got all four angles, a traceback) and its
+    waypoints put the tip on every control point, checked against MuJoCo C."""
+    from flexjax import experiments
+    from flexjax.io.config import parse_config
+
+    circle = {"center_m": list(paper_circle.center_m), "radius_m": paper_circle.radius_m,
+              "height_m": paper_circle.height_m, "control_points": paper_circle.control_points}
+    cfg = parse_config({"robot": {"model": "lbr4", "joints": ["joint1", "joint2", "joint4"]},
+                        "task": {"duration_s": 2.0, "circle": circle}})
+    setup = experiments.make_setup(cfg)
+    assert setup.waypoints.shape == (13, 3)
+    errors = np.linalg.norm(_mujoco_tips(setup.robot, setup.waypoints[:-1])
+                            - setup.control_points, axis=-1)
+    assert errors.max() < _IK_TOLERANCE
+
+
 def test_unreachable_circle_raises_config_error(lbr4, paper_circle):
     _, dyn = lbr4
     circle = dataclasses.replace(paper_circle, radius_m=2.0)

@@ -292,10 +292,14 @@ def _summary_optimize(r, out):
               + "; ".join(f"{k} {_fmt(v['worst_J'])} / {_fmt(v['nominal_J'])} J"
                           for k, v in rb["trajectories"].items()))
     if "seed_summary" in r:
-        q = r["seed_summary"]["vibration_energy_ratio"]
-        print(f"flexjax: over {r['seed_summary']['n_seeds']} seeds, optimised/initial E_vib: "
-              f"median {100 * q['median']:.3g}%, range {100 * q['min']:.3g}-{100 * q['max']:.3g}%; "
-              f"all constraints satisfied: {r['seed_summary']['all_constraints_satisfied']}")
+        s = r["seed_summary"]
+        q = s["vibration_energy_ratio"]
+        failed = f" ({s['failed']} seed(s) failed to simulate)" if s.get("failed") else ""
+        ratios = ("no ratio: no seed's simulation succeeded" if q["median"] is None else
+                  f"median {100 * q['median']:.3g}%, range {100 * q['min']:.3g}-"
+                  f"{100 * q['max']:.3g}%")
+        print(f"flexjax: over {s['n_seeds']} seeds, optimised/initial E_vib: {ratios}{failed}; "
+              f"all constraints satisfied: {s['all_constraints_satisfied']}")
     if r.get("resume_warning"):
         print(f"flexjax: warning: {r['resume_warning']}", file=sys.stderr)
     failed = [k for k, m in t.items() if m.get("ok") is False]

@@ -915,14 +915,18 @@ def _seed_table(opt, run, positions, fitness, table):
     rows = []
     for b, sd in enumerate(run["seeds"]):
         rep = constraint_report(opt, positions[b])
-        e, v = float(m.residual_vibration_energy[b]), float(m.residual_elastic_energy[b])
+        ok = bool(m.ok[b])  # a failed simulation's numbers mean nothing: null, as metrics_dict
+        e = float(m.residual_vibration_energy[b]) if ok else None
+        v = float(m.residual_elastic_energy[b]) if ok else None
+        e0, v0 = init["residual_vibration_energy_J"], init["residual_elastic_energy_J"]
         rows.append({
             "seed": sd,
             "fitness": float(fitness[b]),
+            "ok": ok,
             "residual_vibration_energy_J": e,
             "residual_elastic_energy_J": v,
-            "vibration_energy_ratio": e / init["residual_vibration_energy_J"],
-            "elastic_energy_ratio": v / init["residual_elastic_energy_J"],
+            "vibration_energy_ratio": e / e0 if e is not None and e0 else None,
+            "elastic_energy_ratio": v / v0 if v is not None and v0 else None,
             "max_abs_increment_deg": float(np.degrees(np.abs(positions[b]).max())),
             **rep,
             "fitness_history": run["history"][b],
@@ -931,12 +935,14 @@ def _seed_table(opt, run, positions, fitness, table):
 
 
 def _seed_summary(rows):
-    out = {"n_seeds": len(rows)}
+    """Median and range over the seeds whose values exist (``failed``: the seeds without)."""
+    out = {"n_seeds": len(rows), "failed": sum(1 for r in rows if not r["ok"])}
     for key in ("vibration_energy_ratio", "elastic_energy_ratio", "residual_vibration_energy_J",
                 "residual_elastic_energy_J"):
-        vals = np.array([r[key] for r in rows], dtype=np.float64)
-        out[key] = {"median": float(np.median(vals)), "min": float(vals.min()),
-                    "max": float(vals.max())}
+        vals = np.array([r[key] for r in rows if r[key] is not None], dtype=np.float64)
+        out[key] = ({"median": float(np.median(vals)), "min": float(vals.min()),
+                     "max": float(vals.max())} if vals.size else
+                    {"median": None, "min": None, "max": None})
     out["all_constraints_satisfied"] = all(r["constraints_satisfied"] for r in rows)
     return out
 

@@ -404,3 +404,32 @@ def test_batch_refuses_what_it_does_not_do(tmp_path, capsys, args, field):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(f"flexjax: error: {field}: a batch of tasks"), err
     assert not out.exists()
+
+
+def test_seeds_summary_counts_failed_seeds_and_claims_no_ratio_without_numbers(tmp_path, capsys):
+    """--seeds reports each seed; a seed whose simulation failed has null energies and ratios
+    (once the diverged numbers, or NaN medians) and the summary says how many failed."""
+    out = tmp_path / "ok"
+    assert main(["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
+                 "--seeds", "0-1", "--set", "optimizer.iterations=2"]) == 0
+    result = json.loads((out / "result.json").read_text())
+    rows, summary = result["seeds"], result["seed_summary"]
+    assert [r["seed"] for r in rows] == [0, 1] and all(r["ok"] for r in rows)
+    assert summary["n_seeds"] == 2 and summary["failed"] == 0
+    ratios = [r["vibration_energy_ratio"] for r in rows]
+    assert summary["vibration_energy_ratio"] == {"median": float(np.median(ratios)),
+                                                 "min": min(ratios), "max": max(ratios)}
+    assert "flexjax: over 2 seeds, optimised/initial E_vib: median " in capsys.readouterr().out
+
+    out = tmp_path / "failed"
+    assert main(["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
+                 "--seeds", "0-1", "--set", "optimizer.iterations=1",
+                 "--set", "robot.stiffness=[1e-9,1e-9,1e-9,1e-9]"]) == 1
+    result = json.loads((out / "result.json").read_text())
+    for r in result["seeds"]:
+        assert not r["ok"] and r["residual_vibration_energy_J"] is None, r
+        assert r["vibration_energy_ratio"] is None
+    assert result["seed_summary"]["failed"] == 2
+    assert result["seed_summary"]["vibration_energy_ratio"]["median"] is None
+    assert ("flexjax: over 2 seeds, optimised/initial E_vib: no ratio: no seed's simulation "
+            "succeeded (2 seed(s) failed to simulate)") in capsys.readouterr().out

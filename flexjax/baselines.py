@@ -65,8 +65,13 @@ def mode_frequencies(problem: rollout.Problem, q=None) -> tuple[np.ndarray, np.n
 def zvd(frequency_hz: float, damping_ratio: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """ZVD impulses (times (3,) [s], amplitudes (3,)) for one mode: ``shaping.zvd_shaper``'s,
     as float64 numpy (amplitudes renormalised so they sum to 1 in float64 whatever JAX's
-    default float)."""
-    s = shaping.zvd_shaper(np.array([float(frequency_hz)]), float(damping_ratio))
+    default float); a ValueError unless f > 0 finite and 0 <= ζ < 1 (no oscillation, no shaper)."""
+    f, zeta = float(frequency_hz), float(damping_ratio)
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"frequency_hz: must be a finite number > 0 [Hz], got {frequency_hz!r}")
+    if not 0 <= zeta < 1:
+        raise ValueError(f"damping_ratio: must be in [0, 1), got {damping_ratio!r}")
+    s = shaping.zvd_shaper(np.array([f]), zeta)
     times = np.asarray(s.times, np.float64)[:, 0]
     amps = np.asarray(s.amplitudes, np.float64)[:, 0]
     return times, amps / amps.sum()

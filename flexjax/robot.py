@@ -134,7 +134,14 @@ def load_robot(
     if joints is None:
         active = hinge_names
     else:
+        if isinstance(joints, str):
+            raise ConfigError("robot.joints", f"must be a list of joint names, got {joints!r}")
         active = list(joints)
+        if not active:
+            raise ConfigError("robot.joints", "must name at least one hinge joint")
+        if len(set(active)) != len(active):
+            twice = next(j for j in active if active.count(j) > 1)
+            raise ConfigError("robot.joints", f"lists {twice!r} more than once")
         for jn in active:
             if jn not in hinge_names:
                 raise ConfigError(

@@ -118,6 +118,7 @@ def make_problem(
     tableau = TABLEAUS[integrator]
     dtype = dtype or jnp.zeros(()).dtype
     w = np.asarray(waypoints, dtype=np.float64)
+    _check_problem_args(robot, w, duration, dt, settle, newton_iterations, dtype, stiffness)
     if shaper is None:
         delays, weights = np.zeros(1), np.ones(1)
     else:
@@ -160,6 +161,46 @@ def make_problem(
         newton_iterations=int(newton_iterations),
         duration=arrival,
     )
+
+
+def _check_problem_args(robot, w, duration, dt, settle, newton_iterations, dtype, stiffness):
+    """A ValueError naming the argument of `make_problem` that cannot give a simulation (each
+    of these once ran: a step longer than the move was clamped to one step, a negative settle
+    window ended the scan before T, both with ok = True)."""
+    import math
+
+    from flexjax.io.config import MAX_STEPS
+
+    n = robot.n_joints
+    if w.ndim != 2 or w.shape[0] < 2 or w.shape[1] != n:
+        raise ValueError(f"waypoints: need shape (N+2, {n}) (start, N interior waypoints, target; "
+                         f"one column per joint of the robot), got {w.shape}")
+
+    def number(name, value, ok, what):
+        try:
+            x = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"{name}: must be a number {what}, got {value!r}") from None
+        if not (math.isfinite(x) and ok(x)):
+            raise ValueError(f"{name}: must be a finite number {what}, got {value!r}")
+        return x
+
+    t = number("duration", duration, lambda x: x > 0, "> 0 [s]")
+    number("dt", dt, lambda x: 0 < x <= t, f"in (0, duration = {t:g}] [s]")
+    number("settle", settle, lambda x: x >= 0, ">= 0 [s]")
+    if (t + float(settle)) / float(dt) > MAX_STEPS:
+        raise ValueError(f"dt: (duration + settle) / dt = {(t + float(settle)) / float(dt):.3g} "
+                         f"steps; at most {MAX_STEPS}")
+    if isinstance(newton_iterations, bool) or not isinstance(newton_iterations, (int, np.integer)) \
+            or newton_iterations < 1:
+        raise ValueError(f"newton_iterations: must be an integer >= 1, got {newton_iterations!r}")
+    if jnp.dtype(dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise ValueError(f"dtype: must be float32 or float64, got {jnp.dtype(dtype).name}")
+    if stiffness is not None:
+        k = np.asarray(stiffness, dtype=np.float64)
+        if k.shape != (n,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
+            raise ValueError(f"stiffness: must be {n} finite values > 0 [Nm/rad], one per joint, "
+                             f"got {np.asarray(stiffness).tolist()}")
 
 
 def _basis(kind: str, times: np.ndarray, duration: float, n_waypoints: int) -> traj.Basis:

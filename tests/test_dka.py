@@ -439,7 +439,18 @@ def test_planner_backends_on_random_and_infeasible_inputs(backend):
         statuses.update(want.status.tolist())
     assert statuses == {dka.OK, dka.ZERO_VELOCITY, dka.TOO_LITTLE_TIME, dka.BAD_INPUT}
     feasible = np.setdiff1d(np.arange(1001), bad)[:7]
-    bad_factor = dka.DKAPlanner(7, k_v=1.5, backend=backend)(*state[:, feasible])
+    # The planner refuses factors outside eqs. (17)-(21) when built; its compiled kernel still
+    # reports them per joint, as dka_plan does, when called with them.
+    with pytest.raises(ValueError, match="k_v, k_t1, k_t2"):
+        dka.DKAPlanner(7, k_v=1.5, backend=backend)
+    inputs = np.ascontiguousarray(state[:, feasible])
+    if backend == "numba":
+        from flexjax.online._dka_host import host_kernel
+
+        packed = host_kernel()(inputs, 1.5, 0.2, 0.2, 0.05, 1e-9)
+    else:
+        packed = jax.jit(lambda x: dka._packed_plan(x, (1.5, 0.2, 0.2), 0.05, 1e-9))(inputs)
+    bad_factor = dka.PackedPlan(np.asarray(packed)).to_plan()
     assert np.all(bad_factor.status == dka.BAD_FACTOR)
     assert bad_factor.overall_status == dka.BAD_FACTOR
 

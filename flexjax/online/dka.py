@@ -49,6 +49,7 @@ References:
 from __future__ import annotations
 
 import importlib.util
+import math
 from fractions import Fraction
 from typing import NamedTuple
 
@@ -234,6 +235,14 @@ def _feasibility(t_sd0, t_end, pos0, vel0, acc0, target, k_v, k_t1, k_t2, min_ti
     return status.astype(jnp.int32)
 
 
+def _check_limits(min_time, min_speed) -> None:
+    for name, value, ok, what in (("min_time", min_time, lambda x: x > 0, "> 0 [s]"),
+                                  ("min_speed", min_speed, lambda x: x >= 0, ">= 0 [rad/s]")):
+        if isinstance(value, (int, float, np.number)) and not (math.isfinite(value)
+                                                                and ok(value)):
+            raise ValueError(f"{name}: must be a finite number {what}, got {value!r}")
+
+
 def dka_plan(
     t_sd0,
     T,
@@ -270,7 +279,12 @@ def dka_plan(
 
     References:
         Cao et al. 2019, eqs. (17)-(24); junction positions: see the module docstring.
+
+    Raises:
+        ValueError: for a ``min_time`` not > 0 or a ``min_speed`` not >= 0 (Python numbers;
+            a plan with no time left would divide by zero, or run its sections backwards).
     """
+    _check_limits(min_time, min_speed)
     pos0 = jnp.asarray(pos0)
     dtype = jnp.result_type(pos0.dtype, float)
     shape = pos0.shape
@@ -534,9 +548,19 @@ class DKAPlanner:
         dtype=np.float64,
         backend: str = "auto",
     ):
+        if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)) \
+                or n_joints < 1:
+            raise ValueError(f"n_joints: must be an integer >= 1, got {n_joints!r}")
         self.n_joints = int(n_joints)
         self.factors = (float(k_v), float(k_t1), float(k_t2))
+        if not (0 < self.factors[0] <= 1 and self.factors[1] > 0 and self.factors[2] > 0
+                and self.factors[1] + self.factors[2] < 1):
+            raise ValueError(f"k_v, k_t1, k_t2: need 0 < k_v <= 1, k_t1 > 0, k_t2 > 0 and "
+                             f"k_t1 + k_t2 < 1 (eqs. 17-21), got {k_v}, {k_t1}, {k_t2}")
         self.min_time, self.min_speed = float(min_time), float(min_speed)
+        _check_limits(self.min_time, self.min_speed)
+        if np.dtype(dtype) not in (np.dtype(np.float32), np.dtype(np.float64)):
+            raise ValueError(f"dtype: must be float32 or float64, got {np.dtype(dtype).name}")
         self.dtype = np.dtype(jax.dtypes.canonicalize_dtype(dtype))
         if backend not in ("auto", "numba", "xla"):
             raise ValueError(f"backend must be 'auto', 'numba' or 'xla', not {backend!r}")
@@ -563,15 +587,30 @@ class DKAPlanner:
         self._compiled(self._inputs)
 
     def replan(self, t_sd0, T, pos0, vel0, acc0, target) -> PackedPlan:
-        """The low-latency call: numpy inputs (times scalar or (n,), states (n,)) to the packed
-        (31, n) numpy plan, wrapped in a :class:`PackedPlan` whose fields are views taken on
-        access. One copy in, one compiled call, no per-field work."""
+        """The low-latency call: numpy inputs (times scalar or (n,), states (n,); a scalar or a
+        length-1 array broadcasts to every joint, numpy's rule) to the packed (31, n) numpy
+        plan, wrapped in a :class:`PackedPlan` whose fields are views taken on access. One copy
+        in, one compiled call, no per-field work; another shape is a ValueError naming it."""
         inputs = self._inputs
-        inputs[0], inputs[1] = t_sd0, T
-        inputs[2], inputs[3], inputs[4], inputs[5] = pos0, vel0, acc0, target
+        try:
+            inputs[0], inputs[1] = t_sd0, T
+            inputs[2], inputs[3], inputs[4], inputs[5] = pos0, vel0, acc0, target
+        except (ValueError, TypeError):  # checked only when the copy fails: no cost otherwise
+            self._raise_bad_input(t_sd0, T, pos0, vel0, acc0, target)
         # Refilling the buffer next call is safe even if jax aliased it: np.asarray waits for
         # the result, and the computation reads its input only before producing it.
         return PackedPlan(np.asarray(self._compiled(inputs)))
+
+    def _raise_bad_input(self, *args):
+        names = ("t_sd0", "T", "pos0", "vel0", "acc0", "target")
+        for name, x in zip(names, args):
+            try:
+                np.broadcast_to(np.asarray(x, dtype=self.dtype), (self.n_joints,))
+            except (ValueError, TypeError):
+                shape = np.shape(x) if isinstance(x, (list, tuple, np.ndarray)) else repr(x)
+                raise ValueError(f"{name}: must be a number or ({self.n_joints},) numbers, "
+                                 f"got {shape}") from None
+        raise ValueError("replan: inputs must be numbers or (n,) arrays")  # not reached
 
     def __call__(self, t_sd0, T, pos0, vel0, acc0, target) -> DKAPlan:
         """Plans from numpy inputs (times scalar or (n,), states (n,)); returns numpy fields.

@@ -81,10 +81,14 @@ def constriction(c1: float, c2: float) -> float:
       φ (Python float); 0.7298 for c1 = c2 = 2.05.
 
     Raises:
-      ValueError: if C = c1 + c2 ≤ 4 (φ is then complex or the swarm does not converge).
+      ValueError: if c1 or c2 is negative or not finite, or C = c1 + c2 ≤ 4 (φ is then
+        complex or the swarm does not converge).
 
     References: Cao et al., eq. (14); Clerc & Kennedy 2002.
     """
+    for name, x in (("c1", c1), ("c2", c2)):
+        if not (math.isfinite(float(x)) and float(x) >= 0):
+            raise ValueError(f"pso: {name} must be a finite number >= 0, got {x!r}")
     c = float(c1) + float(c2)
     if not c > 4.0:
         raise ValueError(f"pso: c1 + c2 must exceed 4 for the constriction factor, got {c}")
@@ -120,10 +124,13 @@ def make_params(
       PSOParams with c1, c2 of shape () and lower, upper, v_max of shape (D,).
 
     Raises:
-      ValueError: if c1 + c2 ≤ 4, the box is empty, v_max ≤ 0 or shapes disagree.
+      ValueError: if c1 + c2 ≤ 4, the box is empty or not finite, v_max ≤ 0, shapes disagree
+        or ``dtype`` is not floating.
     """
     constriction(c1, c2)
     dtype = jnp.dtype(dtype) if dtype is not None else jnp.zeros(()).dtype
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"pso: dtype must be a floating dtype, got {dtype.name}")
     # Checked on host values: this is configuration, not traced code.
     lower_np = np.asarray(lower, dtype)
     upper_np = np.asarray(upper, dtype)
@@ -134,6 +141,11 @@ def make_params(
         raise ValueError("pso: at least one of lower, upper must be a (D,) vector")
     lower_np = np.broadcast_to(lower_np, shape)
     upper_np = np.broadcast_to(upper_np, shape)
+    if shape[0] == 0:
+        raise ValueError("pso: the search box needs at least one dimension (D >= 1)")
+    if not (np.all(np.isfinite(lower_np)) and np.all(np.isfinite(upper_np))):
+        raise ValueError("pso: lower and upper must be finite (the swarm is drawn uniformly in "
+                         "the box)")
     if not np.all(upper_np > lower_np):
         raise ValueError("pso: the search box must satisfy upper > lower in every dimension")
     if v_max is None:

@@ -212,6 +212,8 @@ def _parse_seeds(text: str) -> list[int]:
         for part in text.split(","):
             if "-" in part:
                 lo, hi = (int(x) for x in part.split("-", 1))
+                if hi < lo:
+                    raise ConfigError("--seeds", f"the range {part!r} runs backwards")
                 if hi - lo + 1 > MAX_SEEDS:
                     raise too_many
                 seeds.extend(range(lo, hi + 1))

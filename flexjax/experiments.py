@@ -69,11 +69,12 @@ def make_setup(cfg: cfgmod.Config, task: cfgmod.TaskConfig | None = None) -> Set
 
         dyn = make_dynamics(robot, "chain", jnp.float64)
         posture = kinematics.DEFAULT_IK_POSTURE.get(robot.name)
-        if posture is None:
+        every = robot.model_joint_names
+        if posture is not None and len(posture) != robot.n_joints and len(posture) == len(every):
+            # robot.joints: the posture of the joints kept
+            posture = [posture[every.index(j)] for j in robot.joint_names]
+        if posture is None or len(posture) != robot.n_joints:
             posture = np.zeros(robot.n_joints)
-        elif len(posture) != robot.n_joints:  # robot.joints: the posture of the joints kept
-            every = load_robot(r.model, None, None, None, r.tip).joint_names
-            posture = np.asarray([posture[every.index(j)] for j in robot.joint_names])
         w, control_points = kinematics.circle_waypoints(dyn, task.circle, np.asarray(posture))
         w = np.asarray(w, dtype=np.float64)
         control_points = np.asarray(control_points, dtype=np.float64)

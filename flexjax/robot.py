@@ -39,6 +39,8 @@ class Robot:
       damping: (n,) spring-parallel damping D [Nm s/rad] acting on (θ̇ − q̇).
       tip_site: id of the tip site in ``mj_model``, or -1 to use the last body's frame.
       tip_body: id of the body carrying the tip.
+      model_joint_names: every hinge joint of the model file, in its order (the active ones and
+        those ``joints`` locked).
     """
 
     name: str
@@ -49,6 +51,7 @@ class Robot:
     damping: np.ndarray
     tip_site: int
     tip_body: int
+    model_joint_names: tuple[str, ...] = ()
 
     @property
     def n_joints(self) -> int:
@@ -194,6 +197,7 @@ def load_robot(
         damping=d,
         tip_site=int(sid),
         tip_body=int(tip_body),
+        model_joint_names=tuple(hinge_names),
     )
 
 

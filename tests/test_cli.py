@@ -69,6 +69,11 @@ BAD = {
         BASE.replace('model = "lbr4"',
                      f'model = "{builtin_path("lbr4")}"\nstiffness = [1e4, 1e4, 5e3, 5e3]')
         + '[constraints]\nmax_increment_deg = 2.0\njoints = ["zzz"]\n', "constraints.joints"),
+    "a joint constrained twice, by name and by index, on a model file": (
+        BASE.replace('model = "lbr4"',
+                     f'model = "{builtin_path("lbr4")}"\nstiffness = [1e4, 1e4, 5e3, 5e3]')
+        + '[constraints]\nmax_increment_deg = 2.0\njoints = ["joint1", 1]\n',
+        "constraints.joints"),
     "too many waypoints": (BASE.replace("waypoints = 4", "waypoints = 100000"), "task.waypoints"),
     "a batch task of another duration": (
         BASE + "[[batch.tasks]]\nstart_deg = [0, 0, 0, 0]\ntarget_deg = [1, 1, 1, 1]\n"
@@ -378,6 +383,7 @@ def test_resume_on_another_device_warns_in_one_line(tmp_path, capsys):
     (["--seed", str(2**32)], "--seed: must be an integer from 0 to 4294967295"),
     (["--seeds", "0-100000000"], "--seeds: at most 4096 seeds in one run"),
     (["--seeds", f"0,{2**32}"], "--seeds: seeds go up to 4294967295, got 4294967296"),
+    (["--seeds", "0,7-3"], "--seeds: the range '7-3' runs backwards"),  # was dropped silently
 ])
 def test_seed_options_out_of_range_are_one_line(tmp_path, capsys, args, words):
     """A seed past 2**32 - 1 would alias another (JAX keeps 32 bits), a huge --seeds range

@@ -424,6 +424,8 @@ def test_endpoint_bound_requires_circle():
         ({"c1": 2.05, "c2": 10.5}, "optimizer.c2"),
         ({"robust_stiffness_rel": 0.2}, "optimizer.robust_samples"),  # 1 sample: nominal
         ({"robust_samples": 9}, "optimizer.robust_stiffness_rel"),  # no spread: nominal
+        ({"robust_stiffness_rel": 0.2, "robust_samples": C.MAX_ROBUST_SAMPLES + 1},
+         "optimizer.robust_samples"),
         ({"objective": "energy"}, "optimizer.objective"),
         ({"search_deg": 0.0}, "optimizer.search_deg"),
         ({"velocity_clamp_deg": -1.0}, "optimizer.velocity_clamp_deg"),

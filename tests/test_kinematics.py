@@ -162,6 +162,14 @@ def test_circle_on_the_joints_kept_starts_from_their_posture(paper_circle):
     errors = np.linalg.norm(_mujoco_tips(setup.robot, setup.waypoints[:-1])
                             - setup.control_points, axis=-1)
     assert errors.max() < _IK_TOLERANCE
+    # The same arm from its MJCF file (stiffness given for the three joints kept): the same
+    # waypoints (the file's stiffness once had to be given for all four).
+    from flexjax.robot import builtin_path
+
+    cfg = parse_config({"robot": {"model": builtin_path("lbr4"), "stiffness": [1e4, 1e4, 5e3],
+                                  "joints": ["joint1", "joint2", "joint4"]},
+                        "task": {"duration_s": 2.0, "circle": circle}})
+    np.testing.assert_array_equal(experiments.make_setup(cfg).waypoints, setup.waypoints)
 
 
 def test_unreachable_circle_raises_config_error(lbr4, paper_circle):

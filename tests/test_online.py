@@ -293,6 +293,7 @@ def test_experiment_c_in_float32_matches_float64(experiment_c):
     ({"robot.damping": [200.0]}, "robot.damping", "overdamped"),
     ({"online.sample_rate_hz": 0.01}, "online.sample_rate_hz", "at least 100"),
     ({"online.sample_rate_hz": 1e9}, "online.sample_rate_hz", "at most"),
+    ({"online.sample_rate_hz": 1.7e308}, "online.sample_rate_hz", "at most"),  # h underflows
 ])
 def test_online_setups_it_cannot_run_are_config_errors(override, field, words):
     """Each of these once ended in a traceback (NaN damping, NaN shaper times) or ran out of

@@ -318,6 +318,8 @@ def builtin_config_text(name: str) -> str:
 MAX_STEPS = 5_000_000
 #: The largest PRNG seed: JAX's 32-bit keys keep the low 32 bits only (2**32 would be seed 0).
 MAX_SEED = 2**32 - 1
+#: The most stiffness samples of the robust objective (each multiplies every fitness call).
+MAX_ROBUST_SAMPLES = 1024
 #: The most interior waypoints of a task (each is N·n search dimensions for the optimiser).
 MAX_WAYPOINTS = 1000
 
@@ -534,9 +536,12 @@ def constraint_joint_indices(cfg: Config, joint_names: Sequence[str]) -> tuple[i
     n = len(joint_names)
     if cfg.constraints.joints is None:
         return tuple(range(n))
-    return tuple(
+    out = tuple(
         _joint_index("constraints.joints", j, n, tuple(joint_names)) for j in cfg.constraints.joints
     )
+    if len(set(out)) != len(out):  # e.g. a name and the index of the same joint
+        raise ConfigError("constraints.joints", "lists a joint more than once")
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -712,7 +717,8 @@ def _parse_optimizer(t: dict[str, Any]) -> OptimizerConfig:
         robust_stiffness_rel=_number(
             t, p, "robust_stiffness_rel", d.robust_stiffness_rel, ge=0.0, le=0.9
         ),
-        robust_samples=_integer(t, p, "robust_samples", d.robust_samples, ge=1),
+        robust_samples=_integer(t, p, "robust_samples", d.robust_samples, ge=1,
+                                le=MAX_ROBUST_SAMPLES),
         robust_mode=_choice(t, p, "robust_mode", d.robust_mode, _ROBUST_MODES),
     )
     if cfg.robust_stiffness_rel > 0 and cfg.robust_samples == 1:
@@ -861,7 +867,7 @@ def _parse_batch(t: dict[str, Any], task: TaskConfig, n: int) -> BatchConfig:
             if duration != task.duration_s:
                 raise ConfigError(f"{p}.duration_s", f"must equal task.duration_s = "
                                   f"{task.duration_s:g} s (the tasks of a batch are simulated "
-                                  f"in one call, step for step), got {duration:g}")
+                                  f"in one call, step for step), got {duration!r}")
         tasks.append(BatchTask(vectors["start_deg"], vectors["target_deg"], duration))
     return BatchConfig(tasks=tuple(tasks))
 
@@ -906,15 +912,18 @@ def _describe(value: Any) -> str:
 
 
 def _bounds_text(gt=None, ge=None, lt=None, le=None) -> str:
+    def show(x):  # integers in full (a seed bound of 4294967295, not 4.29497e+09)
+        return str(x) if isinstance(x, int) else f"{x:g}"
+
     parts = []
     if gt is not None:
-        parts.append(f"> {gt:g}")
+        parts.append(f"> {show(gt)}")
     if ge is not None:
-        parts.append(f">= {ge:g}")
+        parts.append(f">= {show(ge)}")
     if lt is not None:
-        parts.append(f"< {lt:g}")
+        parts.append(f"< {show(lt)}")
     if le is not None:
-        parts.append(f"<= {le:g}")
+        parts.append(f"<= {show(le)}")
     return " and ".join(parts)
 
 
@@ -945,7 +954,7 @@ def _number(t: Mapping[str, Any], prefix: str, key: str, default: float, **bound
     bound = _bounds_text(**bounds)
     x = _as_float(field, value, f"a number {bound}".strip())
     if not _in_bounds(x, **bounds):
-        raise ConfigError(field, f"must be {bound}, got {x:g}")
+        raise ConfigError(field, f"must be {bound}, got {x!r}")
     return x
 
 

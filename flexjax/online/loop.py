@@ -421,11 +421,12 @@ def make_online_setup(
                           "(task.start_deg to task.target_deg), not a [task.circle] task")
     duration = float(task.duration_s)
     h = 1.0 / float(online.sample_rate_hz)
-    n_samples = int(round((duration + settle_s) / h)) + 1
-    if n_samples > MAX_STEPS:
+    samples = (duration + settle_s) * float(online.sample_rate_hz)  # not / h: h may underflow
+    if not samples < MAX_STEPS:
         raise ConfigError("online.sample_rate_hz", f"{online.sample_rate_hz:g} Hz gives "
-                          f"{n_samples} samples over the move and its {settle_s:g} s settle "
+                          f"{samples:.3g} samples over the move and its {settle_s:g} s settle "
                           f"window; at most {MAX_STEPS}")
+    n_samples = int(round((duration + settle_s) / h)) + 1
     if duration / h < MIN_SAMPLES_PER_MOVE:
         raise ConfigError("online.sample_rate_hz", f"{online.sample_rate_hz:g} Hz gives "
                           f"{duration / h:.3g} samples in the {duration:g} s move; the monitor "

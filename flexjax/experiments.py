@@ -624,6 +624,9 @@ def run_optimize(cfg: cfgmod.Config, out_dir: str, seed: int | None = None, resu
     method = cfg.optimizer.method
     if method != "cp-pso" and resume:
         raise ConfigError("--resume", f"only cp-pso runs are checkpointed, not {method!r}")
+    if method == "gradient" and len(seeds) > 1:
+        raise ConfigError("--seeds", "the gradient method starts from the initial trajectory "
+                          "and draws nothing at random: every seed gives the same result")
     problem = make_problem(setup, "spline")
     with contextlib.ExitStack() as stack:
         # The baselines do not depend on the optimum: evaluated beside the optimiser (and the

@@ -150,11 +150,14 @@ def _seed_lines(r) -> str:
     if not s:
         return ""
     q, v = s["vibration_energy_ratio"], s["elastic_energy_ratio"]
+    if q["median"] is None or v["median"] is None:
+        return f"Over {s['n_seeds']} seeds: no ratio, no seed's simulation succeeded.\n"
+    failed = f" ({s['failed']} seed(s) failed to simulate)" if s.get("failed") else ""
     return (
         f"Over {s['n_seeds']} seeds: optimised / initial E_vib median {100 * q['median']:.3g}% "
         f"(range {100 * q['min']:.3g}–{100 * q['max']:.3g}%); V_d ratio median "
         f"{100 * v['median']:.3g}% (range {100 * v['min']:.3g}–{100 * v['max']:.3g}%); every "
-        f"seed within the constraints: {s['all_constraints_satisfied']}.\n"
+        f"seed within the constraints: {s['all_constraints_satisfied']}{failed}.\n"
     )
 
 

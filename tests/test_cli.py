@@ -439,3 +439,15 @@ def test_seeds_summary_counts_failed_seeds_and_claims_no_ratio_without_numbers(t
     assert result["seed_summary"]["vibration_energy_ratio"]["median"] is None
     assert ("flexjax: over 2 seeds, optimised/initial E_vib: no ratio: no seed's simulation "
             "succeeded (2 seed(s) failed to simulate)") in capsys.readouterr().out
+
+
+def test_seeds_with_the_deterministic_gradient_method_are_refused(tmp_path, capsys):
+    """Every seed of the gradient method gives the same run: a median and range over them
+    would report a spread that does not exist."""
+    out = tmp_path / "out"
+    assert main(["optimize", QUICK, "--out", str(out), "--quiet", "--seeds", "0-1",
+                 "--set", 'optimizer.method="gradient"',
+                 "--set", 'optimizer.penalty_kind="smooth"']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("flexjax: error: --seeds: the gradient method"), err
+    assert not out.exists()

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from flexjax import rollout
+from flexjax.errors import check_number
 from flexjax.online import shaping
 
 SHAPED_MODES = ("first", "all")
@@ -66,11 +67,8 @@ def zvd(frequency_hz: float, damping_ratio: float = 0.0) -> tuple[np.ndarray, np
     """ZVD impulses (times (3,) [s], amplitudes (3,)) for one mode: ``shaping.zvd_shaper``'s,
     as float64 numpy (amplitudes renormalised so they sum to 1 in float64 whatever JAX's
     default float); a ValueError unless f > 0 finite and 0 <= ζ < 1 (no oscillation, no shaper)."""
-    f, zeta = float(frequency_hz), float(damping_ratio)
-    if not (math.isfinite(f) and f > 0):
-        raise ValueError(f"frequency_hz: must be a finite number > 0 [Hz], got {frequency_hz!r}")
-    if not 0 <= zeta < 1:
-        raise ValueError(f"damping_ratio: must be in [0, 1), got {damping_ratio!r}")
+    f = check_number("frequency_hz", frequency_hz, lambda x: x > 0, "> 0 [Hz]")
+    zeta = check_number("damping_ratio", damping_ratio, lambda x: 0 <= x < 1, "in [0, 1)")
     s = shaping.zvd_shaper(np.array([f]), zeta)
     times = np.asarray(s.times, np.float64)[:, 0]
     amps = np.asarray(s.amplitudes, np.float64)[:, 0]

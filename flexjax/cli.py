@@ -206,23 +206,19 @@ def _parse_seeds(text: str) -> list[int]:
     from flexjax.errors import ConfigError
     from flexjax.io.config import MAX_SEED
 
-    seeds: list[int] = []
     too_many = ConfigError("--seeds", f"at most {MAX_SEEDS} seeds in one run")
-    try:
-        for part in text.split(","):
-            if "-" in part:
-                lo, hi = (int(x) for x in part.split("-", 1))
-                if hi < lo:
-                    raise ConfigError("--seeds", f"the range {part!r} runs backwards")
-                if hi - lo + 1 > MAX_SEEDS:
-                    raise too_many
-                seeds.extend(range(lo, hi + 1))
-            else:
-                seeds.append(int(part))
-    except ConfigError:
-        raise
+    try:  # each part as (lo, hi), a single seed as (s, s)
+        ranges = [tuple(int(x) for x in part.split("-", 1)) if "-" in part else (int(part),) * 2
+                  for part in text.split(",")]
     except ValueError:
         raise ConfigError("--seeds", f"expected e.g. 0-7 or 0,3,5, got {text!r}") from None
+    seeds: list[int] = []
+    for part, (lo, hi) in zip(text.split(","), ranges):
+        if hi < lo:
+            raise ConfigError("--seeds", f"the range {part!r} runs backwards")
+        if hi - lo + 1 > MAX_SEEDS:
+            raise too_many
+        seeds.extend(range(lo, hi + 1))
     if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
         raise ConfigError("--seeds", "needs distinct integers >= 0")
     if max(seeds) > MAX_SEED:

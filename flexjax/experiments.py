@@ -425,12 +425,17 @@ def _ran_on(kernel: str) -> dict:
     return {"kernel": kernel, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
 
 
+def _differing(saved: dict, now: dict) -> list:
+    """The keys whose values differ between a checkpoint's record and this run's (``now``'s
+    keys in order, then those only the checkpoint has)."""
+    keys = list(now) + [k for k in saved if k not in now]
+    return [k for k in keys if saved.get(k) != now.get(k)]
+
+
 def _resume_warning(saved: dict | None, now: dict) -> str | None:
     """One line naming what differs between the checkpoint's `_ran_on` and this run's, or None."""
-    if not saved:
-        return None
-    differ = [f"{k} {saved.get(k)} -> {now.get(k)}" for k in now if saved.get(k) != now.get(k)]
-    if not differ:
+    differ = [f"{k} {saved.get(k)} -> {now.get(k)}" for k in _differing(saved or {}, now)]
+    if not saved or not differ:
         return None
     return (f"resumed with {', '.join(differ)}: the rest of the run may differ in the last "
             "digits from an uninterrupted run's")
@@ -446,7 +451,7 @@ def _restore_for_resume(checkpointer, state_shape, now: dict, seeds: list[int]):
         raise ConfigError("--resume", f"checkpoint has seeds {meta.get('seeds')}, not {seeds}")
     saved = meta.get("run")
     if saved is not None:
-        differ = [k for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+        differ = sorted(_differing(saved, now))
         if differ:
             k = differ[0]
             raise ConfigError("--resume", f"the checkpoint was written with {k} = "

@@ -167,23 +167,13 @@ def _check_problem_args(robot, w, duration, dt, settle, newton_iterations, dtype
     """A ValueError naming the argument of `make_problem` that cannot give a simulation (each
     of these once ran: a step longer than the move was clamped to one step, a negative settle
     window ended the scan before T, both with ok = True)."""
-    import math
-
+    from flexjax.errors import check_number as number
     from flexjax.io.config import MAX_STEPS
 
     n = robot.n_joints
     if w.ndim != 2 or w.shape[0] < 2 or w.shape[1] != n:
         raise ValueError(f"waypoints: need shape (N+2, {n}) (start, N interior waypoints, target; "
                          f"one column per joint of the robot), got {w.shape}")
-
-    def number(name, value, ok, what):
-        try:
-            x = float(value)
-        except (TypeError, ValueError):
-            raise ValueError(f"{name}: must be a number {what}, got {value!r}") from None
-        if not (math.isfinite(x) and ok(x)):
-            raise ValueError(f"{name}: must be a finite number {what}, got {value!r}")
-        return x
 
     t = number("duration", duration, lambda x: x > 0, "> 0 [s]")
     number("dt", dt, lambda x: 0 < x <= t, f"in (0, duration = {t:g}] [s]")

@@ -49,13 +49,14 @@ References:
 from __future__ import annotations
 
 import importlib.util
-import math
 from fractions import Fraction
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from flexjax.errors import check_number
 
 __all__ = [
     "OK",
@@ -238,9 +239,8 @@ def _feasibility(t_sd0, t_end, pos0, vel0, acc0, target, k_v, k_t1, k_t2, min_ti
 def _check_limits(min_time, min_speed) -> None:
     for name, value, ok, what in (("min_time", min_time, lambda x: x > 0, "> 0 [s]"),
                                   ("min_speed", min_speed, lambda x: x >= 0, ">= 0 [rad/s]")):
-        if isinstance(value, (int, float, np.number)) and not (math.isfinite(value)
-                                                                and ok(value)):
-            raise ValueError(f"{name}: must be a finite number {what}, got {value!r}")
+        if isinstance(value, (int, float, np.number)):  # traced values are the caller's
+            check_number(name, value, ok, what)
 
 
 def dka_plan(

@@ -178,8 +178,9 @@ class FlexjaxBatch:
       dt: requested step [s] (flexjax uses T / round(T / dt)).
       settle: window after T [s]; 0 for the simulation alone (what the peers compute).
       integrator: ``gl2`` or ``gl3`` (``rollout.make_problem``).
-      kernel: ``"scan"`` (the vmapped XLA scan), ``"llvm"`` (the CPU lane kernel) or ``"auto"``
-        (resolved as ``simulation.kernel``: ``experiments.resolve_kernel``).
+      kernel: ``"scan"`` (the vmapped XLA scan), ``"llvm"`` (the CPU lane kernel),
+        ``"pallas"`` / ``"pallas-stages"`` (the Pallas kernel's two layouts) or ``"auto"``
+        (resolved as ``simulation.kernel``: ``experiments.resolve_kernel``, without a batch).
     """
 
     def __init__(self, robot, waypoints, duration: float, dt: float, newton: int, dtype: str,
@@ -205,8 +206,16 @@ class FlexjaxBatch:
             problem = self.problem
             self._fn = jax.jit(
                 lambda _p, x: cpu_kernel.simulate_batch_cpu(problem, x, tip=False))
+        elif kernel in ("pallas", "pallas-stages"):  # "auto" on a GPU
+            from flexjax import lanes
+
+            problem = self.problem
+            layout = "stages" if kernel == "pallas-stages" else "lanes"
+            self._fn = jax.jit(lambda _p, x: lanes.simulate_batch_pallas(
+                problem, x, tip=False, layout=layout))
         else:
-            raise ValueError(f"kernel must be 'scan' or 'llvm', got {kernel!r}")
+            raise ValueError(f"kernel must be 'scan', 'llvm', 'pallas' or 'pallas-stages', "
+                             f"got {kernel!r}")
         self.compiled = None
         self.compile_s = None
 

@@ -210,7 +210,10 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
                  ["run", "iterations run", "run [s]", "200 iterations [s]", "compile [s]"],
                  rows)]
     flat = pso.get("per_iteration_vs_swarm_fast_a")
-    if flat:
+    if flat and len(flat) == 1:  # one swarm size: a time, but no flatness to speak of
+        parts.append(f"Per-iteration time (`fast_a`, 10 iterations): "
+                     f"{flat[0]['s_per_iteration']:.4f} s at {flat[0]['swarm']:,} particles.")
+    elif flat:
         ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
         last = flat[-1]["swarm"]
         name = ("gpu_per_iteration_flatness" if last >= 4096
@@ -225,7 +228,8 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
                      common.md_table(["swarm", "s / iteration"],
                                      [[r["swarm"], f"{r['s_per_iteration']:.4f}"]
                                       for r in flat]) +
-                     f"\n\n{last:,} particles take {ratio:.2f}× the time of one (target: "
+                     f"\n\n{last:,} particles take {ratio:.2f}× the time of "
+                     f"{flat[0]['swarm']:,} (target: "
                      "within 2× up to 4,096" + ("" if last >= 4096 else
                                                "; 4,096 not reached in this call") + ").")
     return parts, records
@@ -287,6 +291,11 @@ def main(argv=None) -> int:
     kernels = ("pallas", "pallas-stages", "llvm")
     kernel_runs = [(r.get("kernel") if r.get("kernel") in kernels else "scan", r)
                    for r in (pso, stages_run, llvm_pso) if r]
+    if baseline is not None and all(k != "scan" for k, _ in kernel_runs):
+        # the scan's run of this call is recorded too (suffixed "_scan" unless it is the fastest):
+        # a kernel's records must not hide that the scan met a target they miss
+        kernel_runs.append(("scan", baseline))
+        baseline = None
     kernel_runs.sort(key=lambda kr: _wall(kr[1]))  # the fastest first: it names the records
     for i, (k, r) in enumerate(kernel_runs):
         parts_k, records_k = _expa_part(

@@ -41,6 +41,14 @@ CALL_NOTES = {
     "gpu_h100_s4": "The only call of this session that got a machine (of 13 calls, 4 found no "
                    "machine to start, 7 were refused without a try after those, 1 lost its "
                    "machine mid-call).",
+    "gpu_h200_s21": "Two calls, each on a fresh H200 (06:17 and 06:57 UTC; of 11 calls, 8 "
+                    "found no machine or were refused, and one got an H100: "
+                    "`benchmarks/gpu_h100_s21/`): the first ran the stages llvm, "
+                    "expa_llvm, expa and pallas, the second expa_stages, expa_pallas and the "
+                    "default `flexjax optimize` (`opt_auto.log`: 74.9 s, compile 72.1 s, with "
+                    "`\"auto\"` then resolved to `\"pallas-stages\"`). The llvm stage wrote no "
+                    "JSON: it did not finish its first compile within its 170 s. expa_stages "
+                    "and expa_pallas reached no swarm-size point after their 80-s compiles.",
 }
 
 
@@ -145,7 +153,7 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
         f"meeting the accuracy: {kernel_name}, {best['sims_per_s']:.0f} sims/s at "
         f"{best['batch']:,}, "
         f"{best['sims_per_s'] / base['sims_per_s']:.1f}× the scan; target 10⁵ sims/s "
-        f"{'met' if best['sims_per_s'] >= 1e5 else 'missed'}.**")
+        f"{'met' if best['sims_per_s'] >= 1e5 else 'missed'} on this card.**")
     return "\n\n".join(lines), records, best
 
 

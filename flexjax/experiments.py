@@ -241,42 +241,22 @@ def _endpoint_fn(setup: Setup):
     return errors
 
 
-#: The largest batch for which ``"auto"`` on a GPU picks the Pallas kernel's stages layout: at
-#: 4,096 lanes it ran 1.72× the lanes layout's speed, at 65,536 the lanes layout ran 1.51× the
-#: stages' (H200, session 21: benchmarks/RESULTS.md, "GPU: session 21").
-STAGES_MAX_BATCH = 4096
+def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
+    """``simulation.kernel`` as run. ``"auto"`` is ``"llvm"`` (the compiled lane program, several
+    times the vmapped scan's speed on a CPU: benchmarks/RESULTS.md) where JAX runs on the CPU
+    and the kernel supports the problem (chain dynamics, a concrete model, every primitive of
+    its lane program: ``cpu_kernel.supports``), else ``"scan"``.
 
-
-def resolve_kernel(kernel: str, problem: rollout.Problem, batch: int | None = None) -> str:
-    """``simulation.kernel`` as run. ``"auto"`` is:
-
-    * ``"llvm"`` (the compiled lane program, several times the vmapped scan's speed on a CPU:
-      benchmarks/RESULTS.md) where JAX runs on the CPU and the kernel supports the problem
-      (chain dynamics, a concrete model, every primitive of its lane program:
-      ``cpu_kernel.supports``);
-    * on a GPU, the Pallas kernel where the problem has the chain dynamics and a concrete model:
-      ``"pallas-stages"`` for a batch (swarm) of at most :data:`STAGES_MAX_BATCH` lanes, else
-      ``"pallas"`` (session 21, H200, float64 20-s ``lbr4`` simulations at the 12.5-ms gl3
-      step: 306,715 and 786,308 sims/s at batches 4,096 and 65,536, against the vmapped scan's
-      9,335 at 65,536, so 33× and 84×);
-    * else ``"scan"``.
-
-    Args:
-      kernel: the configured ``simulation.kernel``.
-      problem: the problem the kernel would run.
-      batch: simulations per kernel call (the swarm size), or None where unknown (the lanes
-        layout).
-    """
+    On a GPU the Pallas kernels stay opt-in (session 21, H200, benchmarks/RESULTS.md): they
+    simulate 33-84× faster than the scan (experiment A at paper scale: 2.7 s with
+    ``"pallas-stages"`` against the scan's 31.3 s), but the CP-PSO program holding them took
+    72-81 s to compile against the scan's 5.5 s, so a single run, the default one included,
+    ends sooner with the scan (paper scale: 83.3 s against 36.8 s in all)."""
     if kernel != "auto":
         return kernel
-    if problem.dynamics.backend != "chain":
-        return "scan"
-    backend = jax.default_backend()
-    if backend == "cpu" and cpu_kernel.supports(problem):
+    if (jax.default_backend() == "cpu" and problem.dynamics.backend == "chain"
+            and cpu_kernel.supports(problem)):
         return "llvm"
-    if backend == "gpu" and lanes.model_is_concrete(problem):
-        return ("pallas-stages" if batch is not None and batch <= STAGES_MAX_BATCH
-                else "pallas")
     return "scan"
 
 
@@ -324,7 +304,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
 
     at_arrival = energy_field in rollout.AT_ARRIVAL
 
-    kernel = resolve_kernel(cfg.simulation.kernel, problem, o.swarm)
+    kernel = resolve_kernel(cfg.simulation.kernel, problem)
     if kernel != "scan" and problem.dynamics.backend != "chain":
         raise ConfigError("simulation.kernel", f"{kernel!r} needs the 'chain' dynamics backend")
     if kernel == "llvm" and jax.default_backend() not in ("cpu", "gpu"):

@@ -98,23 +98,15 @@ def test_auto_kernel_falls_back_to_the_scan_where_a_primitive_has_no_instruction
     assert experiments.resolve_kernel("auto", p) == "scan"
 
 
-def test_auto_kernel_on_a_gpu_is_the_pallas_kernel_by_batch(monkeypatch):
-    """On a GPU, "auto" is the Pallas kernel (measured 33-84× the vmapped scan there): the
-    stages layout up to STAGES_MAX_BATCH lanes, the lanes layout above or where the batch is
-    unknown; the mjx backend, which the kernel cannot fold in, keeps the scan."""
+def test_auto_kernel_on_a_gpu_is_the_scan(monkeypatch):
+    """On a GPU, "auto" keeps the scan (the Pallas kernels' CP-PSO program compiles 13-15× as
+    long: experiments.resolve_kernel); the CPU kernel is never picked off the CPU."""
     from flexjax import experiments
 
     p = _problem()
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    top = experiments.STAGES_MAX_BATCH
-    assert experiments.resolve_kernel("auto", p, 64) == "pallas-stages"
-    assert experiments.resolve_kernel("auto", p, top) == "pallas-stages"
-    assert experiments.resolve_kernel("auto", p, top + 1) == "pallas"
-    assert experiments.resolve_kernel("auto", p) == "pallas"
-    assert experiments.resolve_kernel("scan", p, 64) == "scan"
-    robot = fj.load_robot("lbr4", joints=("joint1", "joint2"))
-    mjx = fj.make_problem(robot, p.base_waypoints, 0.5, dt=0.01, backend="mjx")
-    assert experiments.resolve_kernel("auto", mjx, 64) == "scan"
+    assert experiments.resolve_kernel("auto", p) == "scan"
+    assert experiments.resolve_kernel("pallas-stages", p) == "pallas-stages"
 
 
 def test_llvm_kernel_by_name_off_cpu_and_cuda_is_a_config_error(monkeypatch):

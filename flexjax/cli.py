@@ -300,6 +300,13 @@ def _summary_optimize(r, out):
               f"all constraints satisfied: {s['all_constraints_satisfied']}")
     if r.get("resume_warning"):
         print(f"flexjax: warning: {r['resume_warning']}", file=sys.stderr)
+    sc = r.get("step_check")
+    if sc and sc["ok"] is False:
+        print(f"flexjax: warning: halving simulation.dt changes V_d or E_vib by "
+              f"{100 * sc['max_rel_change']:.2g}% (more than "
+              f"{100 * sc['tolerance_rel']:.2g}%): the step {1e3 * sc['dt_s']:g} ms does not "
+              "resolve these energies; use a smaller simulation.dt (result.json: step_check)",
+              file=sys.stderr)
     failed = [k for k, m in t.items() if m.get("ok") is False]
     if failed:
         print(f"flexjax: warning: numerical failure in the simulation of {', '.join(failed)} "

@@ -781,7 +781,8 @@ def evaluate_baselines(setup: Setup, problem: rollout.Problem, cancelled=lambda:
     ``cancelled()`` is asked between simulations; once true, the evaluation stops with
     :class:`_Cancelled`. Returns a dict: ``problems`` (label -> Problem), ``runs`` (label ->
     (Metrics, Rollout)), ``closed`` (:func:`_closed`), ``shaped`` (``baselines.ShapedBaselines``
-    or None) and ``shaped_report`` (the ``shaped_baselines`` entry of result.json, or None).
+    or None), ``shaped_report`` (the ``shaped_baselines`` entry of result.json, or None) and
+    ``step_checker`` (:func:`step_checker`).
     """
     closed = _closed(setup)
     problems = {"initial": problem}
@@ -801,8 +802,65 @@ def evaluate_baselines(setup: Setup, problem: rollout.Problem, cancelled=lambda:
         if cancelled():
             raise _Cancelled()
         report = _shaped_baselines(shaped)
+    if cancelled():
+        raise _Cancelled()
+    checker = step_checker(setup, problem)
     return {"problems": problems, "runs": runs, "closed": closed, "shaped": shaped,
-            "shaped_report": report}
+            "shaped_report": report, "step_checker": checker}
+
+
+#: The largest relative change of V_d or E_vib at arrival, for the initial and the optimised
+#: trajectory, when the step is halved that :func:`step_check` accepts: the accuracy target of
+#: the speed benchmarks (0.5 % of a tight-tolerance reference, benchmarks/RESULTS.md). For the
+#: order-4 and order-6 Gauss–Legendre steps the change is close to the step's own error.
+STEP_CHECK_TOLERANCE = 0.005
+
+
+def step_checker(setup: Setup, problem: rollout.Problem):
+    """The compiled simulation of two trajectories (the initial one and the optimum) at half
+    ``problem``'s step, to arrival: (2, N, n) waypoint increments [rad] -> ``Metrics`` with (2,)
+    fields. Compiled ahead, so :func:`evaluate_baselines` can build it beside the optimiser."""
+    s = setup.cfg.simulation
+    half = rollout.motion_only(rollout.make_problem(
+        setup.robot, setup.waypoints, setup.duration, dt=problem.step / 2, settle=0.0,
+        newton_iterations=s.newton_iterations, dtype=setup.dtype, integrator=s.integrator))
+    x = jax.ShapeDtypeStruct((2, problem.n_waypoints, problem.n_joints), setup.dtype)
+    # a program run once: the one-shot compile (on a CPU 1.9 s instead of 5.0 s for fast_a)
+    fn = jax.jit(jax.vmap(lambda inc: rollout.simulate(half, inc, tip=False)),
+                 compiler_options=rollout.one_shot_options())
+    return fn.lower(x).compile()
+
+
+def step_check(checker, problem: rollout.Problem, runs: dict, best) -> dict:
+    """Whether the step resolves the reported energies: the initial and optimised trajectories
+    simulated again at half the step (``checker``: :func:`step_checker`), and the relative
+    change of V_d (eq. 12) and E_vib at arrival against ``runs`` (label -> (Metrics, Rollout) at
+    the step) — the ``step_check`` entry of result.json. ``ok`` is null where a simulation
+    failed, else whether every change is at most :data:`STEP_CHECK_TOLERANCE`."""
+    dtype = problem.stiffness.dtype
+    labels = ("initial", "optimized")
+    m_half = jax.device_get(checker(jnp.stack([jnp.zeros(np.shape(best), dtype),
+                                               jnp.asarray(best, dtype)])))
+    fields = {"residual_elastic_energy": "residual_elastic_energy_rel_change",
+              "residual_vibration_energy": "residual_vibration_energy_rel_change"}
+    table, worst, failed = {}, 0.0, []
+    for i, label in enumerate(labels):
+        m = runs[label][0]
+        if not (bool(m.ok) and bool(m_half.ok[i])):
+            failed.append(label)
+            table[label] = dict.fromkeys(fields.values())
+            continue
+        row = {}
+        for field, key in fields.items():
+            full, fine = float(getattr(m, field)), float(getattr(m_half, field)[i])
+            row[key] = abs(full - fine) / abs(fine) if fine else None
+            worst = max(worst, row[key] or 0.0)
+        table[label] = row
+    return {"dt_s": problem.step, "half_dt_s": problem.step / 2,
+            "tolerance_rel": STEP_CHECK_TOLERANCE, "trajectories": table,
+            "max_rel_change": None if failed else worst,
+            "ok": None if failed else worst <= STEP_CHECK_TOLERANCE,
+            **({"failed": failed} if failed else {})}
 
 
 @contextlib.contextmanager
@@ -880,6 +938,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool,
                                                      jnp.asarray(setup.control_points)))
         result["endpoint_errors_mm"] = 1e3 * errs
         result["max_endpoint_error_mm"] = float(1e3 * errs.max())
+    result["step_check"] = step_check(prepared["step_checker"], opt.problem, runs, best)
     init_e = table["initial"]["residual_vibration_energy_J"]
     opt_e = table["optimized"]["residual_vibration_energy_J"]
     if init_e and opt_e is not None:

@@ -451,3 +451,50 @@ def test_seeds_with_the_deterministic_gradient_method_are_refused(tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("flexjax: error: --seeds: the gradient method"), err
     assert not out.exists()
+
+
+def test_step_check_compares_the_energies_at_half_the_step(tmp_path, capsys):
+    """result.json's step_check: the initial and optimised trajectories' V_d and E_vib against
+    an independent simulation at half the step (the config's arm and waypoints, settle 0, no
+    motion_only); at a step that does not resolve them (20 ms here) it is not ok and says so on
+    stderr, while the run still ends normally."""
+    import jax.numpy as jnp
+
+    import flexjax as fj
+    from flexjax import experiments
+    from flexjax.io import config as cfgmod
+
+    for dt, ok in ((None, True), (0.02, False)):
+        out = tmp_path / f"out{dt}"
+        over = [] if dt is None else ["--set", f"simulation.dt={dt}"]
+        assert main(["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
+                     "--set", "optimizer.iterations=1", *over]) == 0
+        err = capsys.readouterr().err.strip().splitlines()
+        r = json.loads((out / "result.json").read_text())
+        sc = r["step_check"]
+        assert sc["ok"] is ok and sc["half_dt_s"] == pytest.approx(r["dt_s"] / 2)
+        cfg = cfgmod.load_config(QUICK)
+        if dt is not None:
+            cfg = cfgmod.with_overrides(cfg, {"simulation.dt": dt})
+        setup = experiments.make_setup(cfg)
+        s = cfg.simulation
+        half = fj.make_problem(setup.robot, setup.waypoints, setup.duration, dt=r["dt_s"] / 2,
+                               settle=0.0, newton_iterations=s.newton_iterations,
+                               integrator=s.integrator, dtype=jnp.float64)
+        best = np.radians(np.asarray(r["waypoint_increments_deg"]))
+        worst = 0.0
+        for label, inc in (("initial", np.zeros_like(best)), ("optimized", best)):
+            m = fj.simulate(half, jnp.asarray(inc), tip=False)
+            for key, field in (("residual_vibration_energy_J", "residual_vibration_energy"),
+                               ("residual_elastic_energy_J", "residual_elastic_energy")):
+                fine = float(getattr(m, field))
+                change = abs(r["trajectories"][label][key] - fine) / abs(fine)
+                assert sc["trajectories"][label][f"{field}_rel_change"] == pytest.approx(
+                    change, rel=1e-6, abs=1e-12)
+                worst = max(worst, change)
+        assert sc["max_rel_change"] == pytest.approx(worst, rel=1e-6)
+        assert (worst <= experiments.STEP_CHECK_TOLERANCE) is ok
+        warned = [e for e in err if "halving simulation.dt" in e]
+        assert len(warned) == (0 if ok else 1), err
+        if not ok:
+            assert "use a smaller simulation.dt" in warned[0] and "20 ms" in warned[0]

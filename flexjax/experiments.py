@@ -819,8 +819,11 @@ STEP_CHECK_TOLERANCE = 0.005
 def step_checker(setup: Setup, problem: rollout.Problem):
     """The compiled simulation of two trajectories (the initial one and the optimum) at half
     ``problem``'s step, to arrival: (2, N, n) waypoint increments [rad] -> ``Metrics`` with (2,)
-    fields. Compiled ahead, so :func:`evaluate_baselines` can build it beside the optimiser."""
+    fields. Compiled ahead, so :func:`evaluate_baselines` can build it beside the optimiser.
+    None where half the step would take more than ``config.MAX_STEPS`` steps."""
     s = setup.cfg.simulation
+    if setup.duration / (problem.step / 2) > cfgmod.MAX_STEPS:
+        return None
     half = rollout.motion_only(rollout.make_problem(
         setup.robot, setup.waypoints, setup.duration, dt=problem.step / 2, settle=0.0,
         newton_iterations=s.newton_iterations, dtype=setup.dtype, integrator=s.integrator))
@@ -836,7 +839,12 @@ def step_check(checker, problem: rollout.Problem, runs: dict, best) -> dict:
     simulated again at half the step (``checker``: :func:`step_checker`), and the relative
     change of V_d (eq. 12) and E_vib at arrival against ``runs`` (label -> (Metrics, Rollout) at
     the step) — the ``step_check`` entry of result.json. ``ok`` is null where a simulation
-    failed, else whether every change is at most :data:`STEP_CHECK_TOLERANCE`."""
+    failed or the check did not run (``checker`` None), else whether every change is at most
+    :data:`STEP_CHECK_TOLERANCE`."""
+    if checker is None:
+        return {"dt_s": problem.step, "half_dt_s": problem.step / 2, "ok": None,
+                "note": f"not run: half the step would take more than {cfgmod.MAX_STEPS:,} "
+                        "steps"}
     dtype = problem.stiffness.dtype
     labels = ("initial", "optimized")
     m_half = jax.device_get(checker(jnp.stack([jnp.zeros(np.shape(best), dtype),

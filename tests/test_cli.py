@@ -498,3 +498,18 @@ def test_step_check_compares_the_energies_at_half_the_step(tmp_path, capsys):
         assert len(warned) == (0 if ok else 1), err
         if not ok:
             assert "use a smaller simulation.dt" in warned[0] and "20 ms" in warned[0]
+
+
+def test_step_check_that_cannot_run_says_so(monkeypatch):
+    """Half a step that would exceed the step limit: no check, a null ok and the reason, not an
+    error after the optimisation."""
+    from flexjax import experiments
+    from flexjax.io import config as cfgmod
+
+    setup = experiments.make_setup(cfgmod.load_config(QUICK))
+    problem = experiments.make_problem(setup)
+    # this run's step count is the most allowed, so half the step is over the limit
+    monkeypatch.setattr(cfgmod, "MAX_STEPS", round(setup.duration / problem.step))
+    assert experiments.step_checker(setup, problem) is None
+    sc = experiments.step_check(None, problem, {}, None)
+    assert sc["ok"] is None and sc["note"].startswith("not run: half the step would take")

@@ -15,9 +15,11 @@
 #   llvm     bench_gpu_peers.py: the NVPTX-compiled lane program (flexjax.gpu_kernel, session 13),
 #            threads per block LLVM_BLOCKS, against the vmapped scan at the largest batch
 #   expa_llvm  bench_gpu.py's experiment A with it (simulation.kernel = "llvm")
-#   compile_parts  bench_gpu_compile_parts.py: the Pallas fitness's compile split into the fitness
-#            (closed over, problem as argument) and the simulation alone (fitness's problem,
-#            bench_gpu_peers.py's problem), each in a fresh process (session 21: the fitness > 65 s)
+#   compile_parts  bench_gpu_compile_parts.py: the Pallas fitness's compile split into the whole
+#            CP-PSO loop, the fitness (closed over, problem as argument) and the simulation alone
+#            (fitness's problem, bench_gpu_peers.py's problem), each in a fresh process (session
+#            21: the fitness > 65 s; session 22, deviceless on the CPU: the lane inputs' stack
+#            fused with M̄'s expressions, fixed by a barrier)
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -50,7 +52,7 @@ for stage in ${STAGES:-solver scaling expa}; do
               --png $OUT/scaling_gpu.png 2>&1 | log scaling.log ;;
     compile_parts) timeout ${T_PARTS:-300} python3 benchmarks/bench_gpu_compile_parts.py \
               --config ${PARTS_CONFIG:-paper_a} --kernel ${PARTS_KERNEL:-pallas-stages} \
-              --parts ${PARTS:-peers,simulate,closed} --timeout ${PARTS_TIMEOUT:-90} \
+              --parts ${PARTS:-advance,closed,simulate} --timeout ${PARTS_TIMEOUT:-90} \
               --json $OUT/compile_parts.json 2>&1 | log compile_parts.log ;;
     expa) expa dot pso_dot ;;
     expa_ew) expa elementwise pso_elementwise ;;

@@ -687,7 +687,10 @@ def run_program(problem: rollout.Problem, increments: jax.Array, tip: bool, st: 
     static = [problem.target_deflection[j] for j in range(n)]
     start = [problem.start_deflection[j] for j in range(n)]
     carry0 = lanes._initial_carry(st, wl, start, full)
-    carry_in = jnp.stack([full(x) for x in jax.tree_util.tree_leaves(carry0)])  # (C, B)
+    # Barrier: unfused, the stack's concatenate fusion emits each leaf's expression on its own,
+    # M̄'s shared subexpressions again for every entry (lanes.simulate_batch_pallas has why).
+    leaves = jax.lax.optimization_barrier([full(x) for x in jax.tree_util.tree_leaves(carry0)])
+    carry_in = jnp.stack(leaves)  # (C, B)
     lane_rows = [x for row in wl for x in row]
     if tip:
         lane_rows += [full(x) for x in lanes._tip_star(st, wl, static)]

@@ -251,7 +251,9 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
     simulate 33-84× faster than the scan (experiment A at paper scale: 2.7 s with
     ``"pallas-stages"`` against the scan's 31.3 s), but the CP-PSO program holding them took
     72-81 s to compile against the scan's 5.5 s, so a single run, the default one included,
-    ends sooner with the scan (paper scale: 83.3 s against 36.8 s in all)."""
+    ended sooner with the scan (paper scale: 83.3 s against 36.8 s in all). That compile is
+    fixed (a barrier in ``lanes.simulate_batch_pallas``: compiled for an H100 without a GPU,
+    7.7 s against 63.0 s) but not yet measured on a GPU, so the scan stays the default there."""
     if kernel != "auto":
         return kernel
     if (jax.default_backend() == "cpu" and problem.dynamics.backend == "chain"

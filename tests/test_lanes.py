@@ -201,6 +201,55 @@ def test_pallas_kernel_reports_divergence_as_not_ok():
     assert not bool(out.ok[1]) and bool(out.ok[0]) == bool(ref.ok[0])
 
 
+# What may stand between a kernel's lane-input array and the barrier: moves of data, no arithmetic.
+_DATA_MOVES = {"pjit", "jit", "stack", "concatenate", "pad", "reshape", "broadcast_in_dim",
+               "squeeze", "expand_dims", "convert_element_type", "transpose"}
+
+
+def _input_origins(fn, x, kernel_primitive, operand=0):
+    """The primitives whose results reach input ``operand`` of the ``kernel_primitive``
+    equation of ``jax.make_jaxpr(fn)(x)`` through data moves alone (into inner jaxprs too)."""
+    from jax.extend import core
+
+    def origins(jaxpr, var, outer):
+        """``outer(i)``: the origins of the caller's value bound to ``jaxpr``'s input i."""
+        if isinstance(var, core.Literal):
+            return set()
+        if var in jaxpr.invars:
+            return outer(jaxpr.invars.index(var))
+        eqn = next(e for e in jaxpr.eqns if var in e.outvars)
+        name = eqn.primitive.name
+        if name not in _DATA_MOVES:
+            return {name}
+        if name in ("pjit", "jit"):
+            inner = eqn.params["jaxpr"].jaxpr
+            return origins(inner, inner.outvars[eqn.outvars.index(var)],
+                           lambda i: origins(jaxpr, eqn.invars[i], outer))
+        return set().union(*(origins(jaxpr, v, outer) for v in eqn.invars))
+
+    jaxpr = jax.make_jaxpr(fn)(x).jaxpr
+    kernel = [e for e in jaxpr.eqns if e.primitive.name == kernel_primitive]
+    assert len(kernel) == 1, [e.primitive.name for e in jaxpr.eqns]
+    return origins(jaxpr, kernel[0].invars[operand], lambda i: {"input"})
+
+
+def test_kernels_lane_inputs_are_stacked_after_a_barrier():
+    """The Pallas kernel's and the CPU kernel's per-lane inputs (waypoints, M̄ of the first
+    step) reach the kernel through an optimisation barrier and data moves only: fused into the
+    stack, M̄'s expressions were emitted once per entry (6.4 MB of PTX for lbr4, 435 s of
+    ptxas in a deviceless H100 compile; benchmarks/bench_gpu_compile_parts.py)."""
+    from flexjax import cpu_kernel
+
+    p = _problem("gl3")
+    x = _increments(p, 4)
+    got = _input_origins(lambda v: lanes.simulate_batch_pallas(p, v, block=4, interpret=False),
+                         x, "pallas_call")
+    assert got == {"optimization_barrier"}
+    if cpu_kernel.supports(p):
+        got = _input_origins(lambda v: cpu_kernel.simulate_batch_cpu(p, v), x, "ffi_call")
+        assert got == {"optimization_barrier"}
+
+
 def test_bad_block_is_refused():
     p = _problem("gl2")
     with pytest.raises(ValueError, match="power of two"):

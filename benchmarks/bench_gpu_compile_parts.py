@@ -183,6 +183,20 @@ def _run(part: str, args, source: str, label: str) -> dict:
     return row
 
 
+def _context(out: dict, common) -> str:
+    """The run's host, versions, date and load (as the JSON keeps them; older JSONs kept no
+    date or load: their file's time stands in, said so)."""
+    vs = ", ".join(f"{k} {v}" for k, v in (out.get("versions") or common.versions()).items())
+    if "date" in out:
+        la = "; ".join("/".join(f"{x:.2f}" for x in load) for load in out["load_average"])
+        when = f"Date: {out['date']}. Load average (1/5/15 min) at start and end: {la}."
+    else:
+        when = (f"Date: {out.get('file_time', 'not recorded')} (the JSON's file time: this run "
+                "kept no date or load average).")
+    said = "Versions" if "versions" in out else "Versions when recorded (the run kept none)"
+    return f"Host: {out.get('host', common.device())}. {said}: {vs}. {when}"
+
+
 def report(out: dict) -> tuple[str, list[dict]]:
     """RESULTS.md's section and results.json's records of a run (``out``: the JSON written)."""
     sys.path.insert(0, HERE)
@@ -221,6 +235,7 @@ def report(out: dict) -> tuple[str, list[dict]]:
                 target=device, config=out["config"], overrides=out.get("overrides", {}),
                 note=f"the whole CP-PSO loop (one seed) compiled for {device} on this CPU "
                      "(XLA deviceless AOT, autotuning skipped), fresh process each"))
+            records[-1]["date"] = out.get("date") or out.get("file_time") or records[-1]["date"]
     where = "deviceless, for an NVIDIA H100, on this CPU" if out["deviceless"] else "on this device"
     text = "\n".join([
         f"## CP-PSO compile with a lane kernel, {where} (`bench_gpu_compile_parts.py`)",
@@ -235,7 +250,7 @@ def report(out: dict) -> tuple[str, list[dict]]:
                         + ([f"{base} compile s", f"{base} largest PTX", "ratio"] if base else []),
                         rows),
         "",
-        common.context_line([common.load_average()]),
+        _context(out, common),
     ])
     return text, records
 
@@ -260,7 +275,17 @@ def main(argv=None) -> int:
     if args.from_json:
         with open(args.from_json) as f:
             out = json.load(f)
+        if "date" not in out and "file_time" not in out:
+            import datetime
+
+            mtime = os.path.getmtime(args.from_json)
+            out["file_time"] = datetime.datetime.fromtimestamp(
+                mtime, datetime.UTC).isoformat(timespec="seconds")
         return _finish(out, args)
+    sys.path.insert(0, HERE)
+    import _common as common
+
+    start_load = common.load_average()
     rows = []
     with tempfile.TemporaryDirectory() as old:
         sources = [(ROOT, "working tree")]
@@ -273,7 +298,9 @@ def main(argv=None) -> int:
                 rows.append(row)
     out = {"config": args.config, "overrides": _overrides(args.set), "kernel": args.kernel,
            "deviceless": args.deviceless, "baseline": args.baseline,
-           "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows}
+           "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
+           "host": common.device(), "versions": common.versions(), "date": common.now(),
+           "load_average": [start_load, common.load_average()]}
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=2)

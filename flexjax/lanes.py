@@ -926,11 +926,14 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     if tip:
         rows_in += [jnp.broadcast_to(jnp.asarray(x, dtype), (padded,))
                     for x in _tip_star(st, wl_all, static_all)]
-    # The barrier keeps XLA from fusing M̄'s expressions into the stack: a concatenate fusion
-    # emits each operand's expression on its own, M(q)'s shared subexpressions again for every
-    # entry, and for lbr4 that was 6.4 MB of PTX that ptxas took minutes over (the Pallas
-    # fitness's 72-81 s GPU compile; benchmarks/bench_gpu_compile_parts.py --deviceless).
-    rows_in = jax.lax.optimization_barrier(rows_in)
+    if not interpret:
+        # The barrier keeps XLA:GPU from fusing M̄'s expressions into the stack: a concatenate
+        # fusion emits each operand's expression on its own, M(q)'s shared subexpressions again
+        # for every entry, and for lbr4 at a swarm of 64 that was 3.6-6.6 MB of PTX that ptxas
+        # took minutes over (the 72-81 s GPU compile of session 21;
+        # benchmarks/bench_gpu_compile_parts.py --deviceless). Interpreted, there is no stack
+        # to guard.
+        rows_in = jax.lax.optimization_barrier(rows_in)
     lanes_in = _pad_to_pow2(jnp.stack(rows_in))  # (rows, padded)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
     if layout == "stages":

@@ -234,10 +234,10 @@ def _input_origins(fn, x, kernel_primitive, operand=0):
 
 
 def test_kernels_lane_inputs_are_stacked_after_a_barrier():
-    """The Pallas kernel's and the CPU kernel's per-lane inputs (waypoints, M̄ of the first
-    step) reach the kernel through an optimisation barrier and data moves only: fused into the
-    stack, M̄'s expressions were emitted once per entry (6.4 MB of PTX for lbr4, 435 s of
-    ptxas in a deviceless H100 compile; benchmarks/bench_gpu_compile_parts.py)."""
+    """On a GPU the Pallas kernel's and the LLVM GPU kernel's per-lane inputs (waypoints, M̄ of
+    the first step) reach the kernel through an optimisation barrier and data moves only: fused
+    into the stack, M̄'s expressions were emitted once per entry (6.6 MB of PTX for lbr4, 472 s
+    of compile in a deviceless H100 compile; benchmarks/bench_gpu_compile_parts.py)."""
     from flexjax import cpu_kernel
 
     p = _problem("gl3")
@@ -245,8 +245,11 @@ def test_kernels_lane_inputs_are_stacked_after_a_barrier():
     got = _input_origins(lambda v: lanes.simulate_batch_pallas(p, v, block=4, interpret=False),
                          x, "pallas_call")
     assert got == {"optimization_barrier"}
-    if cpu_kernel.supports(p):
-        got = _input_origins(lambda v: cpu_kernel.simulate_batch_cpu(p, v), x, "ffi_call")
+    if cpu_kernel.supports(p):  # the GPU kernel's call (traced only), which shares the stack
+        st = lanes._Setup(p, True, loop=False, layout="lanes")
+        prog, target = cpu_kernel._compiled_program(st, p, p.stiffness.dtype, 1)
+        got = _input_origins(lambda v: cpu_kernel.run_program(p, v, True, st, prog, target, 1,
+                                                              gpu=True), x, "ffi_call")
         assert got == {"optimization_barrier"}
 
 

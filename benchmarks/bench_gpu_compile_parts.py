@@ -13,9 +13,10 @@ GPU or driver): XLA:GPU's whole pipeline, the Triton kernel and ptxas included, 
 autotuning (which runs candidate kernels on a device) is skipped. ``--dump`` reports the largest
 PTX module ptxas is given and its kernels (``--xla_dump_to``). ``--baseline REV`` runs every part
 also with ``flexjax/`` as of git revision REV, in the same run. Session 22 (this 2-core CPU,
-deviceless, fast_a, pallas-stages, float64): the simulation alone took 435 s to compile, 6.4 MB
-of PTX in one XLA loop fusion (the stack of the kernel's lane inputs with M̄'s expressions fused
-into it); with an optimisation barrier before the stack, 9.8 s.
+deviceless, fast_a, pallas-stages, float64, benchmarks/RESULTS.md): the CP-PSO loop took 63.0 s
+to compile and the simulation alone 343 s, 3.6 and 6.5 MB of PTX in one XLA loop fusion (the
+stack of the kernel's lane inputs with M̄'s expressions fused into it); with an optimisation
+barrier before the stack, 7.7 s and 6.9 s.
 
 Usage::
 
@@ -36,6 +37,7 @@ import argparse
 import glob
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -168,14 +170,19 @@ def _run(part: str, args, source: str, label: str) -> dict:
     with tempfile.TemporaryDirectory() as dump:
         if args.dump:
             env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_dump_to={dump}".strip()
+        # cwd = the source: ``python -c`` puts the cwd first on sys.path, before PYTHONPATH. A
+        # session of its own, so that a timeout also stops the ptxas the child started.
+        proc = subprocess.Popen([sys.executable, "-c", CHILD, args.config, args.kernel, part,
+                                 "1" if args.deviceless else "0"], cwd=source, env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
         try:
-            # cwd = the source: ``python -c`` puts the cwd first on sys.path, before PYTHONPATH
-            out = subprocess.run([sys.executable, "-c", CHILD, args.config, args.kernel, part,
-                                  "1" if args.deviceless else "0"], cwd=source,
-                                 capture_output=True, text=True, timeout=args.timeout, env=env)
-            row = (json.loads(out.stdout.strip().splitlines()[-1]) if out.returncode == 0
-                   else {"part": part, "error": _error_line(out.stderr)})
+            stdout, stderr = proc.communicate(timeout=args.timeout)
+            row = (json.loads(stdout.strip().splitlines()[-1]) if proc.returncode == 0
+                   else {"part": part, "error": _error_line(stderr)})
         except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
             row = {"part": part, "error": f"not compiled within {args.timeout:g} s"}
         if args.dump:
             row.update(_largest_ptx(dump))

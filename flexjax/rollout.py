@@ -174,6 +174,10 @@ def _check_problem_args(robot, w, duration, dt, settle, newton_iterations, dtype
     if w.ndim != 2 or w.shape[0] < 2 or w.shape[1] != n:
         raise ValueError(f"waypoints: need shape (N+2, {n}) (start, N interior waypoints, target; "
                          f"one column per joint of the robot), got {w.shape}")
+    if not np.all(np.isfinite(w)):
+        bad = tuple(int(i) for i in np.argwhere(~np.isfinite(w))[0])
+        raise ValueError(f"waypoints: must be finite joint angles [rad], got {w[bad]} at row "
+                         f"{bad[0]}, joint {bad[1]}")
 
     t = number("duration", duration, lambda x: x > 0, "> 0 [s]")
     number("dt", dt, lambda x: 0 < x <= t, f"in (0, duration = {t:g}] [s]")

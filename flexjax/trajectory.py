@@ -148,6 +148,9 @@ def initial_waypoints(start, target, n_waypoints: int) -> np.ndarray:
             f"start and target must be (n_joints,) vectors of equal length, "
             f"got {start.shape} and {target.shape}"
         )
+    for name, v in (("start", start), ("target", target)):
+        if not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} must be finite joint angles [rad], got {v.tolist()}")
     _, n = _check_grid(1.0, n_waypoints)
     s = np.arange(n + 2, dtype=np.float64) / (n + 1)
     blend = 3.0 * s**2 - 2.0 * s**3

@@ -42,6 +42,8 @@ def lbr4():
     ({"waypoints": np.zeros((12, 3))}, "waypoints: "),  # 3 joints for a 4-joint arm
     ({"waypoints": A}, "waypoints: "),  # one row, no start/target pair
     ({"waypoints": np.zeros((0, 4))}, "waypoints: "),
+    ({"waypoints": np.where(np.eye(12, 4) > 0, np.nan, 0.0)}, "waypoints: "),  # NaN ran, ok False
+    ({"waypoints": np.full((12, 4), np.inf)}, "waypoints: "),
 ])
 def test_make_problem_names_the_bad_argument(lbr4, kwargs, starts):
     args = {"waypoints": fj.initial_waypoints(A, B, 10), "duration": 2.0, **kwargs}

@@ -249,6 +249,15 @@ def test_initial_waypoints():
     assert np.all(np.diff(w[:, 0]) > 0) and np.all(np.diff(w[:, 1]) < 0)
 
 
+@pytest.mark.parametrize("start, target, name", [
+    ([0.0, np.nan], [1.0, -1.0], "start"),  # gave NaN waypoints and a RuntimeWarning
+    ([0.0, 1.0], [np.inf, -1.0], "target"),
+])
+def test_initial_waypoints_refuse_non_finite_ends(start, target, name):
+    with pytest.raises(ValueError, match=f"^{name} must be finite"):
+        tr.initial_waypoints(np.array(start), np.array(target), 3)
+
+
 def test_waypoints_from_increments():
     base = tr.initial_waypoints(np.zeros(2), np.ones(2), 3)
     increments = np.random.default_rng(10).normal(size=(4, 3, 2))

@@ -20,6 +20,9 @@
 #            (fitness's problem, bench_gpu_peers.py's problem), each in a fresh process (session
 #            21: the fitness > 65 s; session 22, deviceless on the CPU: the lane inputs' stack
 #            fused with M̄'s expressions, fixed by a barrier)
+#   optimize  the default `flexjax optimize` (fast_a) with each of OPT_KERNELS (default "scan
+#            pallas-stages pallas"), cold (FLEXJAX_CACHE_DIR empty) then warm, wall time of the whole
+#            run: the figures that decide simulation.kernel = "auto" on a GPU
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -70,6 +73,24 @@ for stage in ${STAGES:-solver scaling expa}; do
     expa_llvm) expa dot pso_llvm --kernel llvm ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \
               --json $OUT/compile.json 2>&1 | log compile.log ;;
+    optimize) for k in ${OPT_KERNELS:-scan pallas-stages pallas}; do
+                for run in cold warm; do
+                  cache=""; [ $run = warm ] && cache=$OUT/opt_cache_$k
+                  [ $run = cold ] && rm -rf $OUT/opt_cache_$k
+                  t0=$(python3 -c "import time; print(time.time())")
+                  FLEXJAX_CACHE_DIR=$cache timeout ${T_OPT:-120} python3 -m flexjax optimize \
+                    --set simulation.kernel=$k --out $OUT/opt_${k}_$run --quiet --no-figures \
+                    > $OUT/opt_${k}_$run.log 2>&1
+                  rc=$?
+                  echo "optimize $k $run rc=$rc wall_s=$(python3 -c "import time; print(f'{time.time() - $t0:.1f}')")" \
+                    | tee -a $OUT/gpu.txt
+                  # the warm run reads the cache a cold run with caching wrote: fill it first
+                  [ $run = cold ] && FLEXJAX_CACHE_DIR=$OUT/opt_cache_$k timeout ${T_OPT:-120} \
+                    python3 -m flexjax optimize --set simulation.kernel=$k --out $OUT/opt_fill \
+                    --quiet --no-figures > /dev/null 2>&1
+                done
+              done
+              rm -rf $OUT/opt_cache_* $OUT/opt_fill ;;
   esac
 done
 echo "== end $(date +%T)" | tee -a $OUT/gpu.txt

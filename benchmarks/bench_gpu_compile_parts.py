@@ -44,6 +44,8 @@ import tempfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+import _common as common  # noqa: E402
 
 #: An H100 SXM (80 GB HBM3, 132 SMs, CUDA 12.8) as XLA's GPU target config (the text format of
 #: ``xla.gpu.GpuTargetConfigProto``, xla/tools/hlo_opt/gpu_specs): what the deviceless compile
@@ -190,7 +192,14 @@ def _run(part: str, args, source: str, label: str) -> dict:
     return row
 
 
-def _context(out: dict, common) -> str:
+def _tag(out: dict) -> str:
+    """What sets a run apart beyond its config and kernel, for section and record names:
+    ``_dt0.0125``-style overrides, and ``_xla_flags`` where XLA_FLAGS were set."""
+    over = "".join(f"_{k.split('.')[-1]}{v}" for k, v in out.get("overrides", {}).items())
+    return over + ("_xla_flags" if out.get("xla_flags") else "")
+
+
+def _context(out: dict) -> str:
     """The run's host, versions, date and load (as the JSON keeps them; older JSONs kept no
     date or load: their file's time stands in, said so)."""
     vs = ", ".join(f"{k} {v}" for k, v in (out.get("versions") or common.versions()).items())
@@ -206,16 +215,13 @@ def _context(out: dict, common) -> str:
 
 def report(out: dict) -> tuple[str, list[dict]]:
     """RESULTS.md's section and results.json's records of a run (``out``: the JSON written)."""
-    sys.path.insert(0, HERE)
-    import _common as common
-
     rows, records = [], []
     by, seen = {}, {}
     for r in out["rows"]:  # a part named twice is run twice: a row per run
         k = seen[(r["part"], r["flexjax"])] = seen.get((r["part"], r["flexjax"]), 0) + 1
         by.setdefault(r["part"] + (f" (run {k})" if k > 1 else ""), {})[r["flexjax"]] = r
     base = out.get("baseline")
-    over = "".join(f"_{k.split('.')[-1]}{v}" for k, v in out.get("overrides", {}).items())
+    over = _tag(out)
 
     def cell(r):
         if r is None:
@@ -257,7 +263,7 @@ def report(out: dict) -> tuple[str, list[dict]]:
                         + ([f"{base} compile s", f"{base} largest PTX", "ratio"] if base else []),
                         rows),
         "",
-        _context(out, common),
+        _context(out),
     ])
     return text, records
 
@@ -289,9 +295,6 @@ def main(argv=None) -> int:
             out["file_time"] = datetime.datetime.fromtimestamp(
                 mtime, datetime.UTC).isoformat(timespec="seconds")
         return _finish(out, args)
-    sys.path.insert(0, HERE)
-    import _common as common
-
     start_load = common.load_average()
     rows = []
     with tempfile.TemporaryDirectory() as old:
@@ -318,13 +321,8 @@ def _finish(out: dict, args) -> int:
     text, records = report(out)
     print(text)
     if args.record:
-        sys.path.insert(0, HERE)
-        import _common as common
-
         tag = "deviceless" if out["deviceless"] else "device"
-        over = "".join(f"_{k.split('.')[-1]}{v}" for k, v in out.get("overrides", {}).items())
-        over += "_xla_flags" if out.get("xla_flags") else ""
-        common.update_results_md(f"compile_parts_{tag}_{out['config']}{over}_{out['kernel']}",
+        common.update_results_md(f"compile_parts_{tag}_{out['config']}{_tag(out)}_{out['kernel']}",
                                  text)
         if records:
             common.update_results_json(records)

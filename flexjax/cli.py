@@ -207,13 +207,14 @@ def _parse_seeds(text: str) -> list[int]:
     from flexjax.io.config import MAX_SEED
 
     too_many = ConfigError("--seeds", f"at most {MAX_SEEDS} seeds in one run")
+    parts = text.split(",")
     try:  # each part as (lo, hi), a single seed as (s, s)
         ranges = [tuple(int(x) for x in part.split("-", 1)) if "-" in part else (int(part),) * 2
-                  for part in text.split(",")]
+                  for part in parts]
     except ValueError:
         raise ConfigError("--seeds", f"expected e.g. 0-7 or 0,3,5, got {text!r}") from None
     seeds: list[int] = []
-    for part, (lo, hi) in zip(text.split(","), ranges):
+    for part, (lo, hi) in zip(parts, ranges):
         if hi < lo:
             raise ConfigError("--seeds", f"the range {part!r} runs backwards")
         if hi - lo + 1 > MAX_SEEDS:

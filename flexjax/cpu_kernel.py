@@ -687,13 +687,8 @@ def run_program(problem: rollout.Problem, increments: jax.Array, tip: bool, st: 
     static = [problem.target_deflection[j] for j in range(n)]
     start = [problem.start_deflection[j] for j in range(n)]
     carry0 = lanes._initial_carry(st, wl, start, full)
-    leaves = [full(x) for x in jax.tree_util.tree_leaves(carry0)]
-    if gpu:
-        # On a GPU the stack's concatenate fusion would emit each leaf's expression on its own,
-        # M̄'s shared subexpressions again for every entry (lanes.simulate_batch_pallas has the
-        # figures). XLA:CPU does not fuse so; there the program stays as it was, to the bit.
-        leaves = jax.lax.optimization_barrier(leaves)
-    carry_in = jnp.stack(leaves)  # (C, B)
+    carry_in = lanes.stack_lane_rows([full(x) for x in jax.tree_util.tree_leaves(carry0)],
+                                     gpu)  # (C, B)
     lane_rows = [x for row in wl for x in row]
     if tip:
         lane_rows += [full(x) for x in lanes._tip_star(st, wl, static)]

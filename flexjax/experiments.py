@@ -93,14 +93,17 @@ def make_setup(cfg: cfgmod.Config, task: cfgmod.TaskConfig | None = None) -> Set
     return Setup(cfg, robot, w, control_points, dtype, task)
 
 
-def make_problem(setup: Setup, kind: str = "spline", stiffness=None) -> rollout.Problem:
+def make_problem(setup: Setup, kind: str = "spline", stiffness=None, dt: float | None = None,
+                 settle: float | None = None) -> rollout.Problem:
+    """The setup's task as a ``rollout.Problem``, at the config's step and settle window unless
+    ``dt`` [s] or ``settle`` [s] are given."""
     s = setup.cfg.simulation
     return rollout.make_problem(
         setup.robot,
         setup.waypoints,
         setup.duration,
-        dt=s.dt,
-        settle=s.settle_s,
+        dt=s.dt if dt is None else dt,
+        settle=s.settle_s if settle is None else settle,
         kind=kind,
         newton_iterations=s.newton_iterations,
         dtype=setup.dtype,
@@ -441,8 +444,10 @@ def _differing(saved: dict, now: dict) -> list:
 
 def _resume_warning(saved: dict | None, now: dict) -> str | None:
     """One line naming what differs between the checkpoint's `_ran_on` and this run's, or None."""
-    differ = [f"{k} {saved.get(k)} -> {now.get(k)}" for k in _differing(saved or {}, now)]
-    if not saved or not differ:
+    if not saved:
+        return None
+    differ = [f"{k} {saved.get(k)} -> {now.get(k)}" for k in _differing(saved, now)]
+    if not differ:
         return None
     return (f"resumed with {', '.join(differ)}: the rest of the run may differ in the last "
             "digits from an uninterrupted run's")
@@ -823,12 +828,9 @@ def step_checker(setup: Setup, problem: rollout.Problem):
     ``problem``'s step, to arrival: (2, N, n) waypoint increments [rad] -> ``Metrics`` with (2,)
     fields. Compiled ahead, so :func:`evaluate_baselines` can build it beside the optimiser.
     None where half the step would take more than ``config.MAX_STEPS`` steps."""
-    s = setup.cfg.simulation
     if setup.duration / (problem.step / 2) > cfgmod.MAX_STEPS:
         return None
-    half = rollout.motion_only(rollout.make_problem(
-        setup.robot, setup.waypoints, setup.duration, dt=problem.step / 2, settle=0.0,
-        newton_iterations=s.newton_iterations, dtype=setup.dtype, integrator=s.integrator))
+    half = rollout.motion_only(make_problem(setup, dt=problem.step / 2, settle=0.0))
     x = jax.ShapeDtypeStruct((2, problem.n_waypoints, problem.n_joints), setup.dtype)
     # a program run once: the one-shot compile (on a CPU 1.9 s instead of 5.0 s for fast_a)
     fn = jax.jit(jax.vmap(lambda inc: rollout.simulate(half, inc, tip=False)),

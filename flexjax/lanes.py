@@ -867,6 +867,19 @@ def _pow2(x: int) -> int:
     return 1 << max(0, int(x - 1).bit_length())
 
 
+def stack_lane_rows(rows, gpu: bool):
+    """``jnp.stack(rows)``: a kernel's per-lane inputs as one (rows, B) array; on a GPU
+    (``gpu``) behind an optimisation barrier. Unguarded, XLA:GPU fuses the rows' expressions
+    (M̄ of the first step) into the stack, and a concatenate fusion emits each operand's
+    expression on its own, M(q)'s shared subexpressions again for every entry: for lbr4 at a
+    swarm of 64, 3.6-6.6 MB of PTX that ptxas took minutes over (the 72-81 s GPU compile of
+    session 21; benchmarks/bench_gpu_compile_parts.py --deviceless). XLA:CPU does not fuse so,
+    and there the program stays as it was, to the bit."""
+    if gpu:
+        rows = jax.lax.optimization_barrier(rows)
+    return jnp.stack(rows)
+
+
 def _pad_to_pow2(x):
     """Zero-padded along its first axis to a power-of-two length (Triton's block sizes)."""
     return jnp.pad(x, ((0, _pow2(x.shape[0]) - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
@@ -926,15 +939,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     if tip:
         rows_in += [jnp.broadcast_to(jnp.asarray(x, dtype), (padded,))
                     for x in _tip_star(st, wl_all, static_all)]
-    if not interpret:
-        # The barrier keeps XLA:GPU from fusing M̄'s expressions into the stack: a concatenate
-        # fusion emits each operand's expression on its own, M(q)'s shared subexpressions again
-        # for every entry, and for lbr4 at a swarm of 64 that was 3.6-6.6 MB of PTX that ptxas
-        # took minutes over (the 72-81 s GPU compile of session 21;
-        # benchmarks/bench_gpu_compile_parts.py --deviceless). Interpreted, there is no stack
-        # to guard.
-        rows_in = jax.lax.optimization_barrier(rows_in)
-    lanes_in = _pad_to_pow2(jnp.stack(rows_in))  # (rows, padded)
+    lanes_in = _pad_to_pow2(stack_lane_rows(rows_in, gpu=not interpret))  # (rows, padded)
     basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
     if layout == "stages":
         # One (R, S) tensor load a step, R = 3·P padded: row which·P + r is the basis of waypoint

@@ -108,7 +108,11 @@ def main():
     p.add_argument("--kernel", default="scan", choices=("scan", "pallas", "pallas-stages", "llvm"),
                    help="simulation.kernel of the experiment A runs: the vmapped scan or the "
                         "lane-major Pallas kernel")
+    p.add_argument("--pallas-block", type=int, default=None,
+                   help="lanes per program of the Pallas fitness (experiments.PALLAS_BLOCK)")
     args = p.parse_args()
+    if args.pallas_block:
+        experiments.PALLAS_BLOCK = args.pallas_block
     if args.small_dots:
         from flexjax import _small
 
@@ -117,6 +121,7 @@ def main():
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
            "small_dots": args.small_dots, "kernel": args.kernel,
+           "pallas_block": experiments.PALLAS_BLOCK,
            "date": datetime.date.today().isoformat(), "dtype": args.dtype}
     batches = [int(b) for b in args.batches.split(",") if int(b) <= args.max_batch]
 

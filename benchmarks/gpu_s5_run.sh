@@ -12,6 +12,9 @@
 #   expa_pallas  bench_gpu.py's experiment A and per-iteration time vs swarm with the kernel
 #            (simulation.kernel = "pallas"); compare with expa / expa_ew of the same call
 #   expa_stages  the same with the kernel's stages layout (simulation.kernel = "pallas-stages")
+#   expa_blocks  experiment A and the swarm of 64 with "pallas-stages" at each Pallas block of
+#            EXPA_BLOCKS (default "8 16"; expa_stages is block 32): programs of fewer lanes
+#            spread 64 particles over more SMs
 #   llvm     bench_gpu_peers.py: the NVPTX-compiled lane program (flexjax.gpu_kernel, session 13),
 #            threads per block LLVM_BLOCKS, against the vmapped scan at the largest batch
 #   expa_llvm  bench_gpu.py's experiment A with it (simulation.kernel = "llvm")
@@ -62,6 +65,9 @@ for stage in ${STAGES:-solver scaling expa}; do
     expa_cb) XLA_FLAGS="$CB_FLAGS" expa ${CB_DOTS:-elementwise} pso_cb ;;
     expa_pallas) expa dot pso_pallas --kernel pallas ;;
     expa_stages) expa dot pso_stages --kernel pallas-stages ;;
+    expa_blocks) for b in ${EXPA_BLOCKS:-8 16}; do
+                   SWARMS=64 expa dot pso_stages_b$b --kernel pallas-stages --pallas-block $b
+                 done ;;
     pallas) timeout ${T_PALLAS:-200} python3 benchmarks/bench_gpu_peers.py --json $OUT/gpu_pallas.json \
               --skip flexjax,mjx,diffrax --pallas-batches ${PALLAS_BATCHES:-4096,65536} \
               --pallas-blocks ${PALLAS_BLOCKS:-32,stages:8} --pallas-dtypes ${PALLAS_DTYPES:-float64} \

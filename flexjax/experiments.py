@@ -33,6 +33,11 @@ from flexjax.robot import Robot, export_mjcf, load_robot
 TRAJECTORY_LABELS = ("initial", "quintic", "cycloid")
 _KIND = {"initial": "spline", "quintic": "quintic", "cycloid": "cycloid", "optimized": "spline"}
 
+#: Lanes per program of the Pallas fitness (``lanes.simulate_batch_pallas``'s ``block``), read
+#: when the fitness is traced. 32 fills a warp with lanes in the lanes layout; with a small swarm
+#: a smaller block spreads the particles over more SMs (benchmarks/bench_gpu.py --pallas-block).
+PALLAS_BLOCK = 32
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class Setup:
@@ -337,7 +342,8 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
             if kernel == "llvm":
                 m = llvm_batch(prob, inc, tip=False)
             else:
-                m = lanes.simulate_batch_pallas(prob, inc, tip=False, layout=layout)
+                m = lanes.simulate_batch_pallas(prob, inc, tip=False, layout=layout,
+                                                 block=PALLAS_BLOCK)
         else:
             m = jax.vmap(lambda x: rollout.simulate(prob, x, tip=False))(inc)
         f = getattr(m, energy_field)

@@ -110,7 +110,12 @@ def main():
                         "lane-major Pallas kernel")
     p.add_argument("--pallas-block", type=int, default=None,
                    help="lanes per program of the Pallas fitness (experiments.PALLAS_BLOCK)")
+    p.add_argument("--pallas-warps", type=int, default=None,
+                   help="Triton warps per program of the Pallas fitness "
+                        "(experiments.PALLAS_NUM_WARPS)")
     args = p.parse_args()
+    if args.pallas_warps:
+        experiments.PALLAS_NUM_WARPS = args.pallas_warps
     if args.pallas_block:
         experiments.PALLAS_BLOCK = args.pallas_block
     if args.small_dots:
@@ -121,7 +126,7 @@ def main():
     dev = jax.devices()[0]
     out = {"device": f"{dev.platform}:{dev.device_kind}", "jax": jax.__version__,
            "small_dots": args.small_dots, "kernel": args.kernel,
-           "pallas_block": experiments.PALLAS_BLOCK,
+           "pallas_block": experiments.PALLAS_BLOCK, "pallas_warps": experiments.PALLAS_NUM_WARPS,
            "date": datetime.date.today().isoformat(), "dtype": args.dtype}
     batches = [int(b) for b in args.batches.split(",") if int(b) <= args.max_batch]
 

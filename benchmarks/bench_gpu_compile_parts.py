@@ -249,7 +249,18 @@ def report(out: dict) -> tuple[str, list[dict]]:
                 note=f"the whole CP-PSO loop (one seed) compiled for {device} on this CPU "
                      "(XLA deviceless AOT, autotuning skipped), fresh process each"))
             records[-1]["date"] = out.get("date") or out.get("file_time") or records[-1]["date"]
-    where = "deviceless, for an NVIDIA H100, on this CPU" if out["deviceless"] else "on this device"
+        elif part == "advance" and not out["deviceless"] and new and "compile_s" in new:
+            records.append(common.record(
+                f"gpu_pso_loop_compile_s_{out['kernel']}_{out['config']}{over}",
+                new["compile_s"], "s", peer="target 10 s (issue 5)", peer_value=10.0,
+                ratio=new["compile_s"] / 10.0, config=out["config"],
+                overrides=out.get("overrides", {}),
+                note="the whole CP-PSO loop (one seed), .compile() in a fresh process, the "
+                     "persistent cache off"))
+            records[-1]["device"] = f"gpu: {new['device']} (jax {out['versions']['jax']})"
+            records[-1]["date"] = out.get("date") or records[-1]["date"]
+    where = ("deviceless, for an NVIDIA H100, on this CPU" if out["deviceless"] else
+             f"on an {_card(out)}")
     text = "\n".join([
         f"## CP-PSO compile with a lane kernel, {where} (`bench_gpu_compile_parts.py`)",
         "",
@@ -317,11 +328,17 @@ def main(argv=None) -> int:
     return _finish(out, args)
 
 
+def _card(out: dict) -> str:
+    """The GPU the rows ran on, as the driver names it."""
+    return next((r["device"] for r in out["rows"] if r.get("device")), "unknown device")
+
+
 def _finish(out: dict, args) -> int:
     text, records = report(out)
     print(text)
     if args.record:
-        tag = "deviceless" if out["deviceless"] else "device"
+        tag = ("deviceless" if out["deviceless"] else
+               "_".join(_card(out).lower().replace("nvidia", "").split()[:1]))
         common.update_results_md(f"compile_parts_{tag}_{out['config']}{_tag(out)}_{out['kernel']}",
                                  text)
         if records:

@@ -26,6 +26,10 @@
 #   optimize  the default `flexjax optimize` (fast_a) with each of OPT_KERNELS (default "scan
 #            pallas-stages pallas"), cold (FLEXJAX_CACHE_DIR empty) then warm, wall time of the whole
 #            run: the figures that decide simulation.kernel = "auto" on a GPU
+#   configs  every shipped config of SMOKE_CONFIGS through `flexjax optimize` with the default
+#            kernel ("auto") at SMOKE_SET (default 2 iterations), three processes at a time
+#            (XLA_PYTHON_CLIENT_PREALLOCATE=false): exit status, wall time, the kernel it ran and
+#            its result line; that "auto" builds and runs on a GPU for every config
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -79,6 +83,23 @@ for stage in ${STAGES:-solver scaling expa}; do
     expa_llvm) expa dot pso_llvm --kernel llvm ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \
               --json $OUT/compile.json 2>&1 | log compile.log ;;
+    configs) for c in ${SMOKE_CONFIGS:-$(ls configs | sed 's/.toml$//' | grep -v online)}; do
+               ( t0=$(python3 -c "import time; print(time.time())")
+                 XLA_PYTHON_CLIENT_PREALLOCATE=false timeout ${T_SMOKE:-150} python3 -m flexjax \
+                   optimize --config $c --set ${SMOKE_SET:-optimizer.iterations=2} \
+                   --out /tmp/smoke_$c --quiet --no-figures > /tmp/smoke_$c.log 2>&1
+                 rc=$?
+                 kernel=$(python3 -c "import json,sys; r=json.load(open(sys.argv[1])); \
+print(r.get('kernel') or r.get('ran_on', {}).get('kernel'))" /tmp/smoke_$c/result.json 2>/dev/null)
+                 echo "config $c rc=$rc wall_s=$(python3 -c "import time; print(f'{time.time() - $t0:.1f}')") kernel=$kernel \
+$(grep -h '^flexjax:' /tmp/smoke_$c.log | tail -1 | cut -c1-160)" | tee -a $OUT/gpu.txt
+                 # a failure's log tail in one file: the device tool returns only a few files
+                 [ $rc = 0 ] || { echo "== $c"; grep -v -i warn /tmp/smoke_$c.log | tail -15; } \
+                   >> $OUT/smoke_failures.txt
+                 rm -rf /tmp/smoke_$c ) &
+               while [ $(jobs -r | wc -l) -ge ${SMOKE_JOBS:-3} ]; do sleep 1; done
+             done
+             wait ;;
     optimize) for k in ${OPT_KERNELS:-scan pallas-stages pallas}; do
                 for run in cold warm; do
                   cache=""; [ $run = warm ] && cache=$OUT/opt_cache_$k

@@ -49,6 +49,18 @@ CALL_NOTES = {
                     "`\"auto\"` then resolved to `\"pallas-stages\"`). The llvm stage wrote no "
                     "JSON: it did not finish its first compile within its 170 s. expa_stages "
                     "and expa_pallas reached no swarm-size point after their 80-s compiles.",
+    "gpu_h100_s23": "Seven calls on one H100 (10:21-10:41 UTC; two earlier calls found no "
+                    "machine, three were refused without a try). Call 3 ran `gpu_s5_run.sh "
+                    "compile_parts expa_stages pallas optimize` (`gpu.txt`; its pso_stages.json "
+                    "did not come back: too many files under $OUT), call 4 `expa_stages "
+                    "expa_blocks expa_llvm` (`gpu_call4.txt`), calls 5-6 the Pallas block and "
+                    "warp variants (block 32 with 1 and with 2 warps did not compile within "
+                    "their 60-s limits and wrote no JSON), call 7 the default `flexjax "
+                    "optimize` with the new default "
+                    "(`gpu_call7.txt`), call 8 experiment A with the new default block "
+                    "(`pso_stages.json`), call 9 the scan's experiment A on the same machine "
+                    "(`pso_dot.json`). Calls 7-8 ran the working tree of the commit that made "
+                    "one warp a program the default block and `\"auto\"` the stages kernel.",
 }
 
 
@@ -222,25 +234,102 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
         parts.append(f"Per-iteration time (`fast_a`, 10 iterations): "
                      f"{flat[0]['s_per_iteration']:.4f} s at {flat[0]['swarm']:,} particles.")
     elif flat:
-        ratio = flat[-1]["s_per_iteration"] / flat[0]["s_per_iteration"]
+        # flat within 2×: the slowest swarm size against the fastest, whichever they are
+        times = [r["s_per_iteration"] for r in flat]
+        ratio = max(times) / min(times)
         last = flat[-1]["swarm"]
         name = ("gpu_per_iteration_flatness" if last >= 4096
                 else f"gpu_per_iteration_flatness_to_{last}")
         records.append(common.record(
             name, ratio, "x", "target 2x (to 4,096)", 2.0,
             ratio / 2.0, date=date, device=device, rows=flat,
-            note="fast_a, s per iteration at the largest swarm measured over swarm 1"
+            note="fast_a, the slowest swarm size's s per iteration over the fastest's"
                  + ("" if last >= 4096 else "; the 4,096 point was cut by the stage's time "
                                             "limit")))
         parts.append("Per-iteration time (`fast_a`, 10 iterations each):\n\n" +
                      common.md_table(["swarm", "s / iteration"],
                                      [[r["swarm"], f"{r['s_per_iteration']:.4f}"]
                                       for r in flat]) +
-                     f"\n\n{last:,} particles take {ratio:.2f}× the time of "
-                     f"{flat[0]['swarm']:,} (target: "
+                     f"\n\nThe slowest swarm size takes {ratio:.2f}× the time of the "
+                     f"fastest, {flat[0]['swarm']:,} to {last:,} particles (target: "
                      "within 2× up to 4,096" + ("" if last >= 4096 else
                                                "; 4,096 not reached in this call") + ").")
     return parts, records
+
+
+def _blocks_part(folder):
+    """Text of experiment A with ``"pallas-stages"`` at each Pallas block (and warp count) the
+    call ran (``pso_stages_b*.json``, bench_gpu.py --pallas-block/--pallas-warps), or None."""
+    import glob
+
+    rows = []
+    for path in glob.glob(os.path.join(folder, "pso_stages_b*.json")):
+        with open(path) as f:
+            r = json.load(f)
+        fast = (r.get("expA_paper_scale_dt") or [None])[-1]
+        flat = {x["swarm"]: x["s_per_iteration"]
+                for x in r.get("per_iteration_vs_swarm_fast_a", [])}
+        rows.append((r["pallas_block"], r.get("pallas_warps") or 0, os.path.basename(path),
+                     fast, flat.get(64)))
+    if not rows:
+        return None
+    rows.sort(key=lambda x: (x[0], x[1], x[2]))
+    table = [[b, w or "one thread per (lane, stage)", name,
+              "–" if fast is None else f"{fast['run_s']:.2f}",
+              "–" if fast is None else f"{fast['compile_s']:.1f}",
+              "–" if it is None else f"{it * 1e3:.2f}"] for b, w, name, fast, it in rows]
+    return ("### Experiment A with `\"pallas-stages\"` by Pallas block (`bench_gpu.py "
+            "--pallas-block B [--pallas-warps W]`)\n\nLanes (particles) per Triton program and "
+            "warps per program; 200 iterations × 64 particles, paper_a at gl3 12.5 ms, float64 "
+            "(the config's dtype; the JSON's `dtype` is the throughput stage's, not run); "
+            "fast_a's time per iteration at 64 particles.\n\n" + common.md_table(
+                ["block", "warps", "file", "exp. A run [s]", "compile [s]",
+                 "fast_a ms / iteration (64)"], table))
+
+
+def _optimize_part(folder, device, date):
+    """(text, records) of the default ``flexjax optimize`` by kernel, cold and warm (the lines
+    ``optimize KERNEL RUN rc=RC wall_s=S`` of the call's gpu*.txt files), or (None, [])."""
+    import glob
+    import re
+
+    runs = {}
+    for path in sorted(glob.glob(os.path.join(folder, "gpu*.txt"))):
+        for line in open(path):
+            m = re.match(r"optimize (\S+) (cold|warm) rc=(\d+) wall_s=([\d.]+)", line)
+            if m:
+                runs[(m[1], m[2])] = (int(m[3]), float(m[4]))
+    if not runs:
+        return None, []
+    kernels = sorted({k for k, _ in runs}, key=lambda k: ("auto", "scan").index(k)
+                     if k in ("auto", "scan") else 2)
+    table = []
+    for k in kernels:
+        log = os.path.join(folder, f"opt_{k}_cold.log")
+        tail = ""
+        if os.path.exists(log):
+            m = re.search(r"E_vib = ([\d.]+%).*?in ([\d.]+) s \(compile ([\d.]+) s\)",
+                          open(log).read())
+            tail = f"{m[1]}; optimiser {m[2]} s, compile {m[3]} s" if m else ""
+        cells = [f"{runs[(k, r)][1]:.1f}" + ("" if runs[(k, r)][0] == 0
+                                            else f" (rc {runs[(k, r)][0]})")
+                 if (k, r) in runs else "–" for r in ("cold", "warm")]
+        table.append([k, *cells, tail or "–"])
+    records = []
+    if ("auto", "cold") in runs and ("scan", "cold") in runs:
+        auto, scan = runs[("auto", "cold")][1], runs[("scan", "cold")][1]
+        records.append(common.record(
+            "gpu_optimize_default_wall_s", auto, "s", "the same run with simulation.kernel = "
+            "'scan', same machine, cold", scan, scan / auto, date=date, device=device,
+            warm_s=runs.get(("auto", "warm"), (0, None))[1],
+            peer_warm_s=runs.get(("scan", "warm"), (0, None))[1],
+            note="`flexjax optimize` (fast_a) as a new process, wall time of the whole run"))
+    return ("### The default `flexjax optimize` by kernel (`gpu_s5_run.sh optimize`)\n\n"
+            "fast_a, 200 iterations × 64 particles, a new process each, wall seconds of the "
+            "whole run: cold (the persistent compilation cache empty) and warm (filled by a "
+            "cold run with caching). `auto` is the shipped default as of this session.\n\n"
+            + common.md_table(["kernel", "cold [s]", "warm [s]", "cold run's E_vib ratio; "
+                               "optimiser time"], table)), records
 
 
 def _mjx_part(mjx_run, best, device, date):
@@ -319,10 +408,16 @@ def main(argv=None) -> int:
         expa_parts += ["Baseline in the same call, the vmapped scan (`expa` stage):",
                        *base_parts]
     mjx_text, mjx_records = _mjx_part(mjx_run, best, device, date)
-    parts = [kernel_text, *expa_parts] + ([mjx_text] if mjx_text else [])
-    common.update_results_json(records + expa_records + mjx_records)
+    blocks_text = _blocks_part(args.dir)
+    opt_text, opt_records = _optimize_part(args.dir, device, date)
+    parts = ([kernel_text, *expa_parts] + [t for t in (blocks_text, opt_text, mjx_text) if t])
+    common.update_results_json(records + expa_records + mjx_records + opt_records)
     note = CALL_NOTES.get(os.path.basename(os.path.normpath(args.dir)), "")
-    script = ("gpu_pallas_run.sh" if args.session < 8 else "gpu_s5_run.sh pallas expa_pallas expa"
+    ran = [line[3:].rsplit(" ", 1)[0] for line in lines_txt
+           if line.startswith("== ") and not line.startswith("== end")]
+    script = ("gpu_pallas_run.sh" if args.session < 8 else
+              "gpu_s5_run.sh " + " ".join(ran) if args.session >= 23 else
+              "gpu_s5_run.sh pallas expa_pallas expa"
               + (" expa_stages" if stages_run else "")
               + (" llvm" if llvm_run else "") + (" expa_llvm" if llvm_pso else ""))
     flag = "" if args.session == 4 else f" --session {args.session}"

@@ -33,10 +33,13 @@ from flexjax.robot import Robot, export_mjcf, load_robot
 TRAJECTORY_LABELS = ("initial", "quintic", "cycloid")
 _KIND = {"initial": "spline", "quintic": "quintic", "cycloid": "cycloid", "optimized": "spline"}
 
-#: Lanes per program of the Pallas fitness (``lanes.simulate_batch_pallas``'s ``block``), read
-#: when the fitness is traced. 32 fills a warp with lanes in the lanes layout; with a small swarm
-#: a smaller block spreads the particles over more SMs (benchmarks/bench_gpu.py --pallas-block).
-PALLAS_BLOCK = 32
+#: Lanes per program of the Pallas fitness (``lanes.simulate_batch_pallas``'s ``block``; None:
+#: its default, one warp a program), read when the fitness is traced
+#: (benchmarks/bench_gpu.py --pallas-block).
+PALLAS_BLOCK = None
+#: Triton warps per program of the Pallas fitness (None: one thread per lane, or per (lane,
+#: stage)); fewer warps than that give each thread several lanes' work to interleave.
+PALLAS_NUM_WARPS = None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -250,23 +253,27 @@ def _endpoint_fn(setup: Setup):
 
 
 def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
-    """``simulation.kernel`` as run. ``"auto"`` is ``"llvm"`` (the compiled lane program, several
-    times the vmapped scan's speed on a CPU: benchmarks/RESULTS.md) where JAX runs on the CPU
-    and the kernel supports the problem (chain dynamics, a concrete model, every primitive of
-    its lane program: ``cpu_kernel.supports``), else ``"scan"``.
+    """``simulation.kernel`` as run. ``"auto"`` is:
 
-    On a GPU the Pallas kernels stay opt-in (session 21, H200, benchmarks/RESULTS.md): they
-    simulate 33-84× faster than the scan (experiment A at paper scale: 2.7 s with
-    ``"pallas-stages"`` against the scan's 31.3 s), but the CP-PSO program holding them took
-    72-81 s to compile against the scan's 5.5 s, so a single run, the default one included,
-    ended sooner with the scan (paper scale: 83.3 s against 36.8 s in all). That compile is
-    fixed (a barrier in ``lanes.simulate_batch_pallas``: compiled for an H100 without a GPU,
-    7.7 s against 63.0 s) but not yet measured on a GPU, so the scan stays the default there."""
+    * ``"llvm"`` (the compiled lane program, several times the vmapped scan's speed on a CPU:
+      benchmarks/RESULTS.md) where JAX runs on the CPU and the kernel supports the problem
+      (chain dynamics, a concrete model, every primitive of its lane program:
+      ``cpu_kernel.supports``);
+    * ``"pallas-stages"`` on a GPU where the problem has the chain dynamics and a concrete
+      model (``lanes.model_is_concrete``). Session 23, H100 (benchmarks/RESULTS.md): experiment
+      A at paper scale ran 2.14 s against the scan's 40.4 s (session 4), its CP-PSO program
+      compiled in 7.8 s (the scan's 5.5 s on the H200), the default ``flexjax optimize`` took
+      26.8 s cold and 9.6 s warm against the scan's 29.2 and 18.2 s;
+    * else ``"scan"``."""
     if kernel != "auto":
         return kernel
-    if (jax.default_backend() == "cpu" and problem.dynamics.backend == "chain"
-            and cpu_kernel.supports(problem)):
+    if problem.dynamics.backend != "chain":
+        return "scan"
+    backend = jax.default_backend()
+    if backend == "cpu" and cpu_kernel.supports(problem):
         return "llvm"
+    if backend == "gpu" and lanes.model_is_concrete(problem):
+        return "pallas-stages"
     return "scan"
 
 
@@ -343,7 +350,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
                 m = llvm_batch(prob, inc, tip=False)
             else:
                 m = lanes.simulate_batch_pallas(prob, inc, tip=False, layout=layout,
-                                                 block=PALLAS_BLOCK)
+                                                 block=PALLAS_BLOCK, num_warps=PALLAS_NUM_WARPS)
         else:
             m = jax.vmap(lambda x: rollout.simulate(prob, x, tip=False))(inc)
         f = getattr(m, energy_field)

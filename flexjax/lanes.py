@@ -886,7 +886,7 @@ def _pad_to_pow2(x):
 
 
 def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
-                          block: int = 32, num_warps: int | None = None,
+                          block: int | None = None, num_warps: int | None = None,
                           interpret: bool | None = None, loop: bool = True,
                           layout: str = "lanes"):
     """``simulate_batch`` as one Pallas kernel: each program keeps ``block`` lanes' state in
@@ -901,7 +901,11 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         deflections enter as kernel inputs.
       increments: (B, N, n) waypoint increments [rad]; B is padded to a multiple of ``block``
         with copies of the last lane.
-      block: lanes per program (a power of two).
+      block: lanes per program (a power of two); default: one warp of threads per program, 32
+        lanes in the lanes layout, 32 / S in the stages layout (8 for gl3). With a small batch
+        one warp a program spreads the lanes over the most SMs and keeps the stage reductions
+        inside a warp: experiment A, 64 particles, ``"pallas-stages"`` on an H100 ran 2.14 s at
+        block 8, 2.45 s at 16, 2.59 s at 32, 2.50 s at 4 (benchmarks/RESULTS.md, session 23).
       num_warps: Triton warps per program (default: one thread per lane, or per (lane, stage)
         in the stages layout).
       loop: stages and Newton iterations as loops inside the step, so the kernel's loop body is
@@ -916,7 +920,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     """
     from jax.experimental import pallas as pl
 
-    if block & (block - 1):
+    if block is not None and (block < 1 or block & (block - 1)):
         raise ValueError(f"block must be a power of two, got {block}")
     if not model_is_concrete(problem):
         raise ValueError("simulate_batch_pallas needs the chain backend and a concrete robot "
@@ -925,6 +929,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         interpret = jax.default_backend() != "gpu"
     st = _Setup(problem, tip, loop, layout)
     n, P, s = st.n, st.P, st.s
+    if block is None:
+        block = max(1, 32 // st.width) if layout == "stages" else 32
     dtype = problem.stiffness.dtype
     w, w_in = lane_waypoints(problem, increments, block)  # (B, P, n), (padded, P, n)
     batch, padded = w.shape[0], w_in.shape[0]

@@ -98,15 +98,30 @@ def test_auto_kernel_falls_back_to_the_scan_where_a_primitive_has_no_instruction
     assert experiments.resolve_kernel("auto", p) == "scan"
 
 
-def test_auto_kernel_on_a_gpu_is_the_scan(monkeypatch):
-    """On a GPU, "auto" keeps the scan (the Pallas kernels' CP-PSO program compiles 13-15× as
-    long: experiments.resolve_kernel); the CPU kernel is never picked off the CPU."""
+def test_auto_kernel_on_a_gpu_is_the_pallas_stages_kernel(monkeypatch):
+    """On a GPU, "auto" is the Pallas kernel's stages layout where the problem has the chain
+    dynamics and a concrete model (experiments.resolve_kernel), else the scan; the CPU kernel is
+    never picked off the CPU, and a kernel named is kept."""
+    import dataclasses
+
     from flexjax import experiments
 
     p = _problem()
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
-    assert experiments.resolve_kernel("auto", p) == "scan"
-    assert experiments.resolve_kernel("pallas-stages", p) == "pallas-stages"
+    assert experiments.resolve_kernel("auto", p) == "pallas-stages"
+    assert experiments.resolve_kernel("scan", p) == "scan"
+    assert experiments.resolve_kernel("llvm", p) == "llvm"
+    seen = []  # the model a jit argument: the kernel cannot fold it into its code
+
+    def traced(q):
+        seen.append(experiments.resolve_kernel("auto", q))
+        return q.stiffness
+
+    jax.jit(traced)(p)
+    assert seen == ["scan"]
+    mjx = dataclasses.replace(p, dynamics=fj.make_dynamics(fj.load_robot("lbr4", joints=(
+        "joint1", "joint2")), "mjx", p.stiffness.dtype))
+    assert experiments.resolve_kernel("auto", mjx) == "scan"
 
 
 def test_llvm_kernel_by_name_off_cpu_and_cuda_is_a_config_error(monkeypatch):

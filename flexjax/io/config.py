@@ -139,7 +139,8 @@ class SimulationConfig:
     newton_iterations: int = 1  # simplified-Newton iterations per step, 1..10
     dtype: str = "float64"  # "float32" | "float64"
     integrator: str = "gl2"  # "gl2" (2 stages, order 4: the paper's) | "gl3" (order 6) | "gl4" (8)
-    # How CP-PSO simulates its swarm: "auto" ("llvm" where JAX runs on the CPU, else "scan") |
+    # How CP-PSO simulates its swarm: "auto" ("llvm" where JAX runs on the CPU, "pallas-stages"
+    # on a GPU, each where the problem allows it, else "scan") |
     # "scan" (vmapped lax.scan, XLA) | "llvm" (the lane program compiled by LLVM: for this CPU,
     # the lanes split over threads, flexjax.cpu_kernel; or for an NVIDIA GPU, a lane per
     # thread, flexjax.gpu_kernel) | "pallas" (one Pallas kernel per swarm,

@@ -49,18 +49,21 @@ CALL_NOTES = {
                     "`\"auto\"` then resolved to `\"pallas-stages\"`). The llvm stage wrote no "
                     "JSON: it did not finish its first compile within its 170 s. expa_stages "
                     "and expa_pallas reached no swarm-size point after their 80-s compiles.",
-    "gpu_h100_s23": "Seven calls on one H100 (10:21-10:41 UTC; two earlier calls found no "
-                    "machine, three were refused without a try). Call 3 ran `gpu_s5_run.sh "
-                    "compile_parts expa_stages pallas optimize` (`gpu.txt`; its pso_stages.json "
-                    "did not come back: too many files under $OUT), call 4 `expa_stages "
-                    "expa_blocks expa_llvm` (`gpu_call4.txt`), calls 5-6 the Pallas block and "
-                    "warp variants (block 32 with 1 and with 2 warps did not compile within "
-                    "their 60-s limits and wrote no JSON), call 7 the default `flexjax "
-                    "optimize` with the new default "
-                    "(`gpu_call7.txt`), call 8 experiment A with the new default block "
-                    "(`pso_stages.json`), call 9 the scan's experiment A on the same machine "
-                    "(`pso_dot.json`). Calls 7-8 ran the working tree of the commit that made "
-                    "one warp a program the default block and `\"auto\"` the stages kernel.",
+    "gpu_h100_s23": "Seven calls on one H100 kept warm (10:21-10:41 UTC; before them two calls "
+                    "found no machine and two were refused without a try). First (10:21) "
+                    "`gpu_s5_run.sh compile_parts expa_stages pallas optimize` (`gpu.txt`; its "
+                    "pso_stages.json did not come back, too many files under $OUT; its "
+                    "experiment A at block 32, 2.61 s, is in the call's output only); second "
+                    "`expa_stages expa_blocks expa_llvm` (`gpu_second_call.txt`, "
+                    "`pso_stages_b32.json` is its expa_stages); third blocks 4 and 2 "
+                    "(`gpu_third_call.txt`); fourth blocks 16 and 32 with fewer warps (block 32 "
+                    "with 1 and with 2 warps did not compile within their 60-s limits and wrote "
+                    "no JSON) and block 8 at every swarm size (`pso_stages_b8_flat.json`); "
+                    "fifth the default `flexjax optimize` (`gpu_fifth_call.txt`); sixth "
+                    "experiment A at the new default block (`pso_stages.json`); seventh the "
+                    "scan's experiment A on the same machine (`pso_dot.json`). The fifth and "
+                    "sixth ran the working tree that this section's commit holds: one warp a "
+                    "program as the kernel's default block and `\"auto\"` the stages kernel.",
 }
 
 

@@ -91,7 +91,9 @@ def spec(a):
 
 over = {**json.loads(os.environ.get("FLEXJAX_OVERRIDES", "{}")), "simulation.kernel": kernel}
 cfg = cfgmod.with_overrides(cfgmod.load_config(config), over)
-opt = experiments.make_optimisation(experiments.make_setup(cfg))
+from flexjax.optim import robust
+# as flexjax optimize builds it: the robust objective where the config asks for it
+opt = robust.configured(experiments.make_optimisation(experiments.make_setup(cfg)))
 x = spec(jnp.zeros((cfg.optimizer.swarm, opt.params.lower.shape[0]), opt.setup.dtype))
 t0 = time.perf_counter()
 if part == "closed":

@@ -218,13 +218,46 @@ def step_account() -> dict:
             else:
                 yield e
 
+    # The step's parts, named while tracing: the chain's residual (eq. (10) at the thread's
+    # stage), the Newton matrix's factorisation and solve (every stage thread of a lane repeats
+    # them in the stages layout), and the rest (predictor, tableau mixing, stage picks, selects).
+    parts = {"residual": "_residual", "factor": "newton_factor_lanes",
+             "solve": "newton_solve_lanes"}
+    saved = {name: getattr(lanes, name) for name in parts.values()}
+
+    def scoped(part, fn):
+        def wrapped(*args, **kwargs):
+            with jax.named_scope(f"part_{part}"):
+                return fn(*args, **kwargs)
+        return wrapped
+
+    def part_of(e, stack):
+        where = stack + "/" + str(e.source_info.name_stack)
+        return next((p for p in parts if f"part_{p}" in where), "other")
+
+    def flat_named(jaxpr, stack=""):
+        for e in jaxpr.eqns:
+            inner = e.params.get("jaxpr")
+            if e.primitive.name in ("pjit", "jit", "closed_call") and inner is not None:
+                yield from flat_named(getattr(inner, "jaxpr", inner),
+                                      stack + "/" + str(e.source_info.name_stack))
+            else:
+                yield e, part_of(e, stack)
+
     out = {}
     for layout in ("lanes", "stages"):
-        jaxpr = jax.make_jaxpr(lambda v, lo=layout: lanes.simulate_batch(
-            problem, v, tip=False, loop=False, layout=lo))(x)
+        try:
+            for part, name in parts.items():
+                setattr(lanes, name, scoped(part, saved[name]))
+            jaxpr = jax.make_jaxpr(lambda v, lo=layout: lanes.simulate_batch(
+                problem, v, tip=False, loop=False, layout=lo))(x)
+        finally:
+            for name, fn in saved.items():
+                setattr(lanes, name, fn)
         [scan] = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
         body = scan.params["jaxpr"].jaxpr
         kinds = collections.Counter(e.primitive.name for e in flat(body))
+        by_part = collections.Counter(p for e, p in flat_named(body) if e.primitive.name in arith)
         depth = {}  # through the top-level equations; a nested call passes its inputs' depth
         for e in body.eqns:
             d_in = max([depth.get(id(v), 0) for v in e.invars if type(v).__name__ != "Literal"]
@@ -234,6 +267,7 @@ def step_account() -> dict:
                 depth[id(o)] = d_in + cost
         row = {"ops_per_lane_step": {k: kinds[k] for k in arith if kinds[k]},
                "arith_per_lane_step": sum(kinds[k] for k in arith),
+               "arith_by_part": {p: by_part[p] for p in (*parts, "other")},
                "critical_path": max(depth.get(id(v), 0) for v in body.outvars)}
         if layout == "lanes":
             out.update(row, steps=int(scan.params["length"]))
@@ -322,6 +356,16 @@ In the stages layout (`layout="stages"`, a thread per lane and stage, {s['integr
 ({st['critical_path']}): the stages were independent in the lanes layout too, but one thread issued
 them all. So it is the layout for swarms too small to fill the GPU (experiment A's 64 particles are
 {64 // STAGES_BLOCK} programs of {STAGES_BLOCK} lanes), and the lanes layout for throughput.
+"""
+            bp = st.get("arith_by_part")
+            if bp:
+                total = sum(bp.values())
+                account += f"""
+By part of one thread's step in the stages layout (named while tracing): the chain's residual at
+the thread's stage (eq. (10)) {bp['residual']:,} ({bp['residual'] / total:.0%}), the Newton
+matrix's factorisation {bp['factor']:,} ({bp['factor'] / total:.0%}) and solve {bp['solve']:,}
+({bp['solve'] / total:.0%}), which every stage thread of a lane repeats, and the rest (predictor,
+tableau mixing, stage picks and selects) {bp['other']:,} ({bp['other'] / total:.0%}).
 """
     return f"""## Pallas kernel: Triton compile time, measured without a GPU (`bench_triton_compile.py`)
 

@@ -50,7 +50,7 @@ CALL_NOTES = {
                     "JSON: it did not finish its first compile within its 170 s. expa_stages "
                     "and expa_pallas reached no swarm-size point after their 80-s compiles.",
     "gpu_h100_s23": "Seven calls on one H100 kept warm (10:21-10:41 UTC; before them two calls "
-                    "found no machine and two were refused without a try). First (10:21) "
+                    "found no machine and three were refused without a try). First (10:21) "
                     "`gpu_s5_run.sh compile_parts expa_stages pallas optimize` (`gpu.txt`; its "
                     "pso_stages.json did not come back, too many files under $OUT; its "
                     "experiment A at block 32, 2.61 s, is in the call's output only); second "

@@ -255,8 +255,25 @@ def test_kernels_lane_inputs_are_stacked_after_a_barrier():
 
 def test_bad_block_is_refused():
     p = _problem("gl2")
-    with pytest.raises(ValueError, match="power of two"):
-        lanes.simulate_batch_pallas(p, _increments(p, 4), block=6)
+    for block in (6, 0, -4):
+        with pytest.raises(ValueError, match="power of two"):
+            lanes.simulate_batch_pallas(p, _increments(p, 4), block=block)
+
+
+@pytest.mark.parametrize("integrator, layout, block", [
+    ("gl3", "stages", 8), ("gl2", "stages", 16), ("gl3", "lanes", 32)])
+def test_default_block_is_one_warp_a_program(integrator, layout, block):
+    """Without ``block`` a program holds one warp of threads: 32 lanes in the lanes layout,
+    32 / S in the stages layout (experiment A on an H100: 2.13 s at block 8 against 2.59 s at
+    32, benchmarks/RESULTS.md). Read from the traced kernel's block shape and grid."""
+    p = _problem(integrator)
+    x = _increments(p, 40)
+    jaxpr = jax.make_jaxpr(lambda v: lanes.simulate_batch_pallas(p, v, layout=layout))(x).jaxpr
+    [call] = [e for e in jaxpr.eqns if e.primitive.name == "pallas_call"]
+    mapping = call.params["grid_mapping"]
+    lanes_in = mapping.block_mappings[0].block_shape[-1]
+    assert getattr(lanes_in, "block_size", lanes_in) == block  # pallas.Blocked in newer JAX
+    assert mapping.grid == (-(-40 // block),)
 
 
 def test_pallas_kernel_under_vmap_over_seeds():

@@ -260,10 +260,10 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
       (chain dynamics, a concrete model, every primitive of its lane program:
       ``cpu_kernel.supports``);
     * ``"pallas-stages"`` on a GPU where the problem has the chain dynamics and a concrete
-      model (``lanes.model_is_concrete``). Session 23, H100 (benchmarks/RESULTS.md): experiment
-      A at paper scale ran 2.14 s against the scan's 40.4 s (session 4), its CP-PSO program
-      compiled in 7.8 s (the scan's 5.5 s on the H200), the default ``flexjax optimize`` took
-      26.8 s cold and 9.6 s warm against the scan's 29.2 and 18.2 s;
+      model (``lanes.model_is_concrete``). Session 23, one H100 (benchmarks/RESULTS.md):
+      experiment A at paper scale ran 2.13 s against the scan's 30.1 s, its program compiled in
+      8.2 s against the scan's 5.8 s, and the default ``flexjax optimize`` took 22.8 s cold and
+      8.5 s warm against the scan's 29.2 and 18.2 s;
     * else ``"scan"``."""
     if kernel != "auto":
         return kernel

@@ -210,14 +210,6 @@ def step_account() -> dict:
              "select_n", "reduce_sum", "reduce_max")
     heavy = {"sin": 20, "cos": 20, "div": 20, "sqrt": 20}
 
-    def flat(jaxpr):  # jnp.where and friends are nested jaxprs: count what they hold
-        for e in jaxpr.eqns:
-            inner = e.params.get("jaxpr")
-            if e.primitive.name in ("pjit", "jit", "closed_call") and inner is not None:
-                yield from flat(getattr(inner, "jaxpr", inner))
-            else:
-                yield e
-
     # The step's parts, named while tracing: the chain's residual (eq. (10) at the thread's
     # stage), the Newton matrix's factorisation and solve (every stage thread of a lane repeats
     # them in the stages layout), and the rest (predictor, tableau mixing, stage picks, selects).
@@ -235,12 +227,13 @@ def step_account() -> dict:
         where = stack + "/" + str(e.source_info.name_stack)
         return next((p for p in parts if f"part_{p}" in where), "other")
 
-    def flat_named(jaxpr, stack=""):
+    def flat(jaxpr, stack=""):  # jnp.where and friends are nested jaxprs: count what they hold
+        """(equation, part) of every equation, inner jaxprs' equations in place of their call."""
         for e in jaxpr.eqns:
             inner = e.params.get("jaxpr")
             if e.primitive.name in ("pjit", "jit", "closed_call") and inner is not None:
-                yield from flat_named(getattr(inner, "jaxpr", inner),
-                                      stack + "/" + str(e.source_info.name_stack))
+                yield from flat(getattr(inner, "jaxpr", inner),
+                                stack + "/" + str(e.source_info.name_stack))
             else:
                 yield e, part_of(e, stack)
 
@@ -256,8 +249,8 @@ def step_account() -> dict:
                 setattr(lanes, name, fn)
         [scan] = [e for e in jaxpr.eqns if e.primitive.name == "scan"]
         body = scan.params["jaxpr"].jaxpr
-        kinds = collections.Counter(e.primitive.name for e in flat(body))
-        by_part = collections.Counter(p for e, p in flat_named(body) if e.primitive.name in arith)
+        kinds = collections.Counter(e.primitive.name for e, _ in flat(body))
+        by_part = collections.Counter(p for e, p in flat(body) if e.primitive.name in arith)
         depth = {}  # through the top-level equations; a nested call passes its inputs' depth
         for e in body.eqns:
             d_in = max([depth.get(id(v), 0) for v in e.invars if type(v).__name__ != "Literal"]

@@ -89,8 +89,8 @@ for stage in ${STAGES:-solver scaling expa}; do
                    optimize --config $c --set ${SMOKE_SET:-optimizer.iterations=2} \
                    --out /tmp/smoke_$c --quiet --no-figures > /tmp/smoke_$c.log 2>&1
                  rc=$?
-                 kernel=$(python3 -c "import json,sys; r=json.load(open(sys.argv[1])); \
-print(r.get('kernel') or r.get('ran_on', {}).get('kernel'))" /tmp/smoke_$c/result.json 2>/dev/null)
+                 kernel=$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['kernel'])" \
+                   /tmp/smoke_$c/result.json 2>/dev/null)
                  echo "config $c rc=$rc wall_s=$(python3 -c "import time; print(f'{time.time() - $t0:.1f}')") kernel=$kernel \
 $(grep -h '^flexjax:' /tmp/smoke_$c.log | tail -1 | cut -c1-160)" | tee -a $OUT/gpu.txt
                  # a failure's log tail in one file: the device tool returns only a few files

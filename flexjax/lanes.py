@@ -863,6 +863,10 @@ def model_is_concrete(problem: rollout.Problem) -> bool:
         isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(problem.dynamics.chain))
 
 
+#: Threads of an NVIDIA warp: the Pallas kernel's default program size and Triton's warp count.
+WARP = 32
+
+
 def _pow2(x: int) -> int:
     return 1 << max(0, int(x - 1).bit_length())
 
@@ -930,7 +934,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     st = _Setup(problem, tip, loop, layout)
     n, P, s = st.n, st.P, st.s
     if block is None:
-        block = max(1, 32 // st.width) if layout == "stages" else 32
+        block = max(1, WARP // st.width) if layout == "stages" else WARP
     dtype = problem.stiffness.dtype
     w, w_in = lane_waypoints(problem, increments, block)  # (B, P, n), (padded, P, n)
     batch, padded = w.shape[0], w_in.shape[0]
@@ -1018,7 +1022,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         from jax.experimental.pallas import triton as plt
 
         threads = block * (st.width if layout == "stages" else 1)
-        extra["compiler_params"] = plt.CompilerParams(num_warps=num_warps or max(1, threads // 32))
+        extra["compiler_params"] = plt.CompilerParams(
+            num_warps=num_warps or max(1, threads // WARP))
     out = pl.pallas_call(
         kernel,
         out_shape=jax.ShapeDtypeStruct((rows_out, padded), dtype),

@@ -9,14 +9,16 @@ in ±1° (CP-PSO-like particles). Every point is AOT-compiled first, blocked unt
 of 3 repeats. Float64, 1 Newton iteration, settle 0 (energies at T only); by default the
 3-stage integrator at 12.5 ms (steps on the knots), the fastest setting meeting 0.5 % on
 experiment A (benchmarks/RESULTS.md). ``--kernel pallas`` times the lane-major Pallas kernel
-(``flexjax.lanes``) instead of the vmapped scan (on a GPU; interpreted, so slow, elsewhere);
+(``flexjax.lanes``) instead of the vmapped scan (on a GPU; interpreted, so slow, elsewhere),
+``--kernel pallas-stages`` its stages layout (``simulation.kernel = "auto"`` on a GPU), each at
+its default block of one warp a program;
 ``--kernel llvm`` the CPU kernel (``flexjax.cpu_kernel``, CP-PSO's default on a CPU; its
 memory column is XLA's part only, the kernel's own buffers being the lanes' carries).
 
 Usage::
 
     python benchmarks/bench_scaling.py [--json PATH] [--png PATH] [--batch 64] [--quick]
-        [--integrator gl3] [--dt 0.0125] [--kernel vmap|pallas|llvm]
+        [--integrator gl3] [--dt 0.0125] [--kernel vmap|pallas|pallas-stages|llvm]
 """
 
 from __future__ import annotations
@@ -59,8 +61,9 @@ def _point(robot_name, waypoints, duration, batch, repeats=3):
     problem = fj.make_problem(robot, fj.initial_waypoints(a, b, waypoints), duration, dt=dt,
                               settle=0.0, newton_iterations=1, dtype=jnp.float64,
                               integrator=SETTING["integrator"])
-    if SETTING["kernel"] == "pallas":
-        fn = jax.jit(lambda x: lanes.simulate_batch_pallas(problem, x, tip=False)
+    if SETTING["kernel"] in ("pallas", "pallas-stages"):
+        layout = "stages" if SETTING["kernel"] == "pallas-stages" else "lanes"
+        fn = jax.jit(lambda x: lanes.simulate_batch_pallas(problem, x, tip=False, layout=layout)
                      .residual_vibration_energy)
     elif SETTING["kernel"] == "llvm":
         from flexjax import cpu_kernel
@@ -137,7 +140,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--dt", type=float, default=SETTING["dt"])
     p.add_argument("--integrator", default=SETTING["integrator"], choices=("gl2", "gl3"))
-    p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas", "llvm"))
+    p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas", "pallas-stages", "llvm"))
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
     p.add_argument("--from-json", metavar="PATH",
                    help="plot and record a saved run, measure nothing")

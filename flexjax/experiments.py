@@ -10,6 +10,7 @@ from __future__ import annotations
 import concurrent.futures
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -21,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import baselines, cpu_kernel, gpu_kernel, lanes, rollout
+from flexjax import baselines, cpu_kernel, gpu_kernel, lanes, rollout, windows
 from flexjax import objective as obj
 from flexjax import trajectory as traj
 from flexjax.errors import ConfigError
@@ -322,6 +323,16 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     at_arrival = energy_field in rollout.AT_ARRIVAL
 
     kernel = resolve_kernel(cfg.simulation.kernel, problem)
+    n_windows = cfg.simulation.windows
+    if n_windows > 1:
+        if not at_arrival:
+            raise ConfigError("simulation.windows", f"> 1 needs an objective taken at arrival "
+                              f"({', '.join(rollout.AT_ARRIVAL)}), not {energy_field!r}")
+        if kernel == "llvm":
+            if cfg.simulation.kernel == "llvm":
+                raise ConfigError("simulation.windows", "> 1 runs with the 'scan', 'pallas' or "
+                                  "'pallas-stages' kernel, not 'llvm'")
+            kernel = "scan"  # "auto" on a CPU: the LLVM kernel has no segment entry
     if kernel != "scan" and problem.dynamics.backend != "chain":
         raise ConfigError("simulation.kernel", f"{kernel!r} needs the 'chain' dynamics backend")
     if kernel == "llvm" and jax.default_backend() not in ("cpu", "gpu"):
@@ -341,7 +352,15 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
         inc = x.reshape(x.shape[0], N, n)
         if at_arrival:  # energies at T: the settle window after T is not needed
             prob = rollout.motion_only(prob)
-        if kernel != "scan":
+        if n_windows > 1:
+            if kernel == "scan":
+                segment = windows.segment_scan
+            else:
+                prob = dataclasses.replace(prob, dynamics=problem.dynamics)
+                segment = functools.partial(lanes.simulate_segments_pallas, layout=layout,
+                                            block=PALLAS_BLOCK, num_warps=PALLAS_NUM_WARPS)
+            m = windows.simulate_windows(prob, inc, n_windows, segment=segment)
+        elif kernel != "scan":
             # The kernel folds the robot model into its code, so it takes the model from the
             # setup (concrete) and the rest of ``prob`` (K, D, the basis: traced) as inputs; the
             # tasks of one batch share the robot (run_optimize_tasks checks it).

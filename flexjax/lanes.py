@@ -889,6 +889,73 @@ def _pad_to_pow2(x):
     return jnp.pad(x, ((0, _pow2(x.shape[0]) - x.shape[0]),) + ((0, 0),) * (x.ndim - 1))
 
 
+def _basis_input(problem: rollout.Problem, st: _Setup):
+    """The kernels' basis input and, in the stages layout, its rows a step (else None)."""
+    basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
+    if st.layout != "stages":
+        return _pad_to_pow2(basis.reshape(-1)), None  # index ((step·3 + which)·s + i)·P + r
+    # One (R, S) tensor load a step, R = 3·P padded: row which·P + r is the basis of waypoint
+    # row r at every stage (0 on the padding), as the stage arrays want it. (Scalar loads
+    # would be 3·s·P a step, each a memory op for Triton's coalescing pass to walk.)
+    P, s = st.P, st.s
+    basis_rows = _pow2(3 * P)
+    basis = jnp.swapaxes(basis, 2, 3).reshape(st.n_total, 3 * P, s)
+    basis = jnp.pad(basis, ((0, 0), (0, basis_rows - 3 * P), (0, st.width - s)))
+    return _pad_to_pow2(basis.reshape(st.n_total * basis_rows, st.width)), basis_rows
+
+
+def _params_input(problem: rollout.Problem):
+    """K, D, δ*, δ(0) and a zero (the stages layout's load offset), padded to a power of two."""
+    return _pad_to_pow2(jnp.concatenate([problem.stiffness, problem.damping,
+                                         problem.target_deflection, problem.start_deflection,
+                                         jnp.zeros(1)]).astype(problem.stiffness.dtype))
+
+
+def _step_inputs(st: _Setup, w_ref, basis_ref, params_ref, wl, index, basis_rows, block):
+    """Inside a kernel: the waypoints and the ``basis`` function of step ``index`` (``_step``'s
+    ``wl`` and ``basis``)."""
+    from jax.experimental import pallas as pl
+
+    n, P, s = st.n, st.P, st.s
+    if st.layout != "stages":
+        base = index * (3 * s * P)
+
+        def basis(which, i, r):
+            return basis_ref[base + (which * s + i) * P + r]
+        return wl, basis
+    # The waypoints re-read every step (from cache) instead of held: in float64 their P·n lane
+    # scalars took a third of the registers, and the step spilled
+    # (benchmarks/bench_triton_compile.py). The offset is a zero read from memory, which the
+    # compiler cannot prove constant, so it keeps the load in the loop.
+    off = params_ref[4 * n].astype(jnp.int32) * index
+    rows_w = w_ref.shape[0]
+    w_rows = jnp.split(w_ref[pl.ds(off, rows_w), :], rows_w, axis=0)
+    wl_step = [[w_rows[r * n + j].reshape(block) for j in range(n)] for r in range(P)]
+    rows = jnp.split(basis_ref[pl.ds(index * basis_rows, basis_rows), :], basis_rows, axis=0)
+
+    def basis(which, r):  # (1, S) each
+        return rows[which * P + r]
+    return wl_step, basis
+
+
+def _compiler_params(st: _Setup, block: int, num_warps, interpret: bool) -> dict:
+    """``pallas_call``'s Triton compiler parameters: one thread per lane, or per (lane, stage)."""
+    if interpret:
+        return {}
+    from jax.experimental.pallas import triton as plt
+
+    threads = block * (st.width if st.layout == "stages" else 1)
+    return {"compiler_params": plt.CompilerParams(num_warps=num_warps or max(1, threads // WARP))}
+
+
+def _default_block(st: _Setup, block):
+    if block is not None and (block < 1 or block & (block - 1)):
+        raise ValueError(f"block must be a power of two, got {block}")
+    if block is None:
+        block = max(1, WARP // st.width) if st.layout == "stages" else WARP
+    return block
+
+
 def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: bool = True,
                           block: int | None = None, num_warps: int | None = None,
                           interpret: bool | None = None, loop: bool = True,
@@ -924,17 +991,14 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     """
     from jax.experimental import pallas as pl
 
-    if block is not None and (block < 1 or block & (block - 1)):
-        raise ValueError(f"block must be a power of two, got {block}")
     if not model_is_concrete(problem):
         raise ValueError("simulate_batch_pallas needs the chain backend and a concrete robot "
                          "model (not a jit argument nor batched over problems)")
     if interpret is None:
         interpret = jax.default_backend() != "gpu"
     st = _Setup(problem, tip, loop, layout)
-    n, P, s = st.n, st.P, st.s
-    if block is None:
-        block = max(1, WARP // st.width) if layout == "stages" else WARP
+    n, P = st.n, st.P
+    block = _default_block(st, block)
     dtype = problem.stiffness.dtype
     w, w_in = lane_waypoints(problem, increments, block)  # (B, P, n), (padded, P, n)
     batch, padded = w.shape[0], w_in.shape[0]
@@ -950,21 +1014,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         rows_in += [jnp.broadcast_to(jnp.asarray(x, dtype), (padded,))
                     for x in _tip_star(st, wl_all, static_all)]
     lanes_in = _pad_to_pow2(stack_lane_rows(rows_in, gpu=not interpret))  # (rows, padded)
-    basis = jnp.stack([problem.basis_pos, problem.basis_vel, problem.basis_acc], axis=1)
-    if layout == "stages":
-        # One (R, S) tensor load a step, R = 3·P padded: row which·P + r is the basis of waypoint
-        # row r at every stage (0 on the padding), as the stage arrays want it. (Scalar loads
-        # would be 3·s·P a step, each a memory op for Triton's coalescing pass to walk.)
-        basis_rows = _pow2(3 * P)
-        basis = jnp.swapaxes(basis, 2, 3).reshape(st.n_total, 3 * P, s)
-        basis = jnp.pad(basis, ((0, 0), (0, basis_rows - 3 * P), (0, st.width - s)))
-        basis = _pad_to_pow2(basis.reshape(st.n_total * basis_rows, st.width))
-    else:
-        basis = _pad_to_pow2(basis.reshape(-1))  # index ((step·3 + which)·s + i)·P + r
-    params = _pad_to_pow2(jnp.concatenate([problem.stiffness, problem.damping,
-                                           problem.target_deflection,
-                                           problem.start_deflection,
-                                           jnp.zeros(1)]).astype(dtype))
+    basis, basis_rows = _basis_input(problem, st)
+    params = _params_input(problem)
     rows_w = lanes_in.shape[0]
     rows_out = _pow2(2 * n + 3)
 
@@ -986,25 +1037,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
             return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
 
         def body(index, carry):
-            wl_step = wl
-            if layout == "stages":
-                # The waypoints re-read every step (from cache) instead of held: in float64 their
-                # P·n lane scalars took a third of the registers, and the step spilled
-                # (benchmarks/bench_triton_compile.py). The offset is a zero read from memory,
-                # which the compiler cannot prove constant, so it keeps the load in the loop.
-                off = params_ref[4 * n].astype(jnp.int32) * index
-                w_rows = jnp.split(w_ref[pl.ds(off, rows_w), :], rows_w, axis=0)
-                wl_step = [[w_rows[r * n + j].reshape(block) for j in range(n)] for r in range(P)]
-                block_rows = basis_ref[pl.ds(index * basis_rows, basis_rows), :]
-                rows = jnp.split(block_rows, basis_rows, axis=0)  # (1, S) each
-
-                def basis(which, r):
-                    return rows[which * P + r]
-            else:
-                base = index * (3 * s * P)
-
-                def basis(which, i, r):
-                    return basis_ref[base + (which * s + i) * P + r]
+            wl_step, basis = _step_inputs(st, w_ref, basis_ref, params_ref, wl, index,
+                                          basis_rows, block)
             return _step(st, k, damping, static, wl_step, tip_star, index, basis, carry, full)
 
         carry = jax.lax.fori_loop(0, st.n_total, body,
@@ -1017,13 +1051,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
             out = jnp.where(row == r, v[None, :], out)
         out_ref[...] = out
 
-    extra = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plt
-
-        threads = block * (st.width if layout == "stages" else 1)
-        extra["compiler_params"] = plt.CompilerParams(
-            num_warps=num_warps or max(1, threads // WARP))
+    extra = _compiler_params(st, block, num_warps, interpret)
     out = pl.pallas_call(
         kernel,
         out_shape=jax.ShapeDtypeStruct((rows_out, padded), dtype),
@@ -1040,3 +1068,131 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     out = out[:, :batch]
     return _metrics(problem, w, out[:n].T, out[n: 2 * n].T, out[2 * n], out[2 * n + 1],
                     out[2 * n + 2])
+
+
+def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths, steps: int,
+                             block: int | None = None, num_warps: int | None = None,
+                             interpret: bool | None = None, layout: str = "stages"):
+    """Segments of the horizon as one Pallas kernel (``windows.Segment``): lane l of window k
+    starts from ``state`` at step ``starts[k]`` and runs ``lengths[k]`` steps of
+    ``simulate_batch_pallas``'s step (the same arithmetic: a window that starts at rest at step
+    0 and runs the whole motion ends where that kernel's lane does, to the bit). A program's
+    lanes share a window, so its steps read one basis row, and its loop runs that window's
+    length.
+
+    Args:
+      problem: as for ``simulate_batch_pallas`` (``rollout.motion_only``'s, typically).
+      w: (W, L, P, n) the lanes' waypoints [rad], L lanes for each of W windows.
+      state: ``windows.SegmentState`` of (W, L, ...) arrays: δ, δ̇ (n), the predictor's stage
+        accelerations (s, n), M̄ (n, n; symmetric, its upper triangle is read).
+      starts, lengths: (W,) int numpy arrays, each window's first step and step count.
+      steps: the longest window (unused: a program's loop runs its own window's length).
+      block, num_warps, interpret, layout: as for ``simulate_batch_pallas``.
+
+    Returns:
+      (``windows.SegmentState`` after each lane's window, (W, L) max Newton residual [Nm]).
+    """
+    from jax.experimental import pallas as pl
+
+    from flexjax.windows import SegmentState
+
+    del steps
+    if not model_is_concrete(problem):
+        raise ValueError("simulate_segments_pallas needs the chain backend and a concrete robot "
+                         "model (not a jit argument nor batched over problems)")
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    st = _Setup(problem, False, True, layout)
+    block = _default_block(st, block)
+    n, P, s = st.n, st.P, st.s
+    dtype = problem.stiffness.dtype
+    W, L = w.shape[:2]
+    Lp = -(-L // block) * block  # each window's lanes padded to whole programs
+
+    def flat(x):
+        x = jnp.pad(jnp.asarray(x, dtype), ((0, 0), (0, Lp - L)) + ((0, 0),) * (x.ndim - 2),
+                    mode="edge")
+        return x.reshape((W * Lp,) + x.shape[2:])
+
+    wf = flat(w)
+    d0, v0, a0, m0 = (flat(x) for x in state)
+    rows_in = [wf[:, r, j] for r in range(P) for j in range(n)]
+    rows_in += [d0[:, j] for j in range(n)] + [v0[:, j] for j in range(n)]
+    rows_in += [a0[:, i, j] for i in range(s) for j in range(n)]
+    rows_in += [m0[:, j, m] for j in range(n) for m in range(n)]
+    lanes_in = _pad_to_pow2(stack_lane_rows(rows_in, gpu=not interpret))  # (rows, W·Lp)
+    basis, basis_rows = _basis_input(problem, st)
+    params = _params_input(problem)
+    seg = _pad_to_pow2(jnp.asarray(np.stack([np.asarray(starts), np.asarray(lengths)], axis=1)
+                                   .reshape(-1), jnp.int32))
+    per_window = Lp // block
+    rows_w = lanes_in.shape[0]
+    n_out = 2 * n + s * n + n * n + 1
+    rows_out = _pow2(n_out)
+
+    def kernel(w_ref, basis_ref, params_ref, seg_ref, out_ref):
+        rows = [x.reshape(block) for x in jnp.split(w_ref[...], rows_w, axis=0)]
+        wl = [[rows[r * n + j] for j in range(n)] for r in range(P)]
+        o = P * n
+        d = rows[o: o + n]
+        v = rows[o + n: o + 2 * n]
+        acc = [rows[o + 2 * n + i * n: o + 2 * n + (i + 1) * n] for i in range(s)]
+        o += 2 * n + s * n
+        mbar = [[rows[o + min(j, m) * n + max(j, m)] for m in range(n)] for j in range(n)]
+        k = [params_ref[j] for j in range(n)]
+        damping = [params_ref[n + j] for j in range(n)]
+        static = [params_ref[2 * n + j] for j in range(n)]
+        window = pl.program_id(0) // per_window
+        k0, length = seg_ref[2 * window], seg_ref[2 * window + 1]
+
+        def full(x):
+            return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
+
+        if layout == "stages":
+            ax = _StageAxis(s, dtype)
+            like = jnp.zeros((block, ax.width), dtype)
+            accs = [ax.spread([acc[i][j] for i in range(s)], like) for j in range(n)]
+        else:
+            accs = acc
+        zero = full(0.0)
+        carry = ((d, v, accs, mbar), (d, v), zero, zero, zero)
+
+        def body(i, carry):
+            index = k0 + i
+            wl_step, basis = _step_inputs(st, w_ref, basis_ref, params_ref, wl, index,
+                                          basis_rows, block)
+            return _step(st, k, damping, static, wl_step, None, index, basis, carry, full)
+
+        (d, v, accs, mbar), _, _, _, res = jax.lax.fori_loop(0, length, body, carry)
+        if layout == "stages":
+            acc = [[ax.pick(accs[j], i) for j in range(n)] for i in range(s)]
+        else:
+            acc = accs
+        values = [*d, *v, *[x for row in acc for x in row], *[x for row in mbar for x in row], res]
+        row = jax.lax.broadcasted_iota(jnp.int32, (rows_out, block), 0)
+        out = jnp.zeros((rows_out, block), dtype)
+        for r, x in enumerate(values):
+            out = jnp.where(row == r, full(x)[None, :], out)
+        out_ref[...] = out
+
+    out = pl.pallas_call(
+        kernel,
+        out_shape=jax.ShapeDtypeStruct((rows_out, W * Lp), dtype),
+        grid=(W * per_window,),
+        in_specs=[
+            pl.BlockSpec((rows_w, block), lambda i: (0, i)),
+            pl.BlockSpec(basis.shape, lambda i: (0,) * basis.ndim),
+            pl.BlockSpec(params.shape, lambda i: (0,)),
+            pl.BlockSpec(seg.shape, lambda i: (0,)),
+        ],
+        out_specs=pl.BlockSpec((rows_out, block), lambda i: (0, i)),
+        interpret=interpret,
+        **_compiler_params(st, block, num_warps, interpret),
+    )(lanes_in, basis, params, seg)
+    out = out[:n_out].reshape(n_out, W, Lp)[:, :, :L]  # (values, W, L)
+    mv = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
+    o = 2 * n + s * n
+    new = SegmentState(mv(out[:n]), mv(out[n: 2 * n]),
+                       mv(out[2 * n: o]).reshape(W, L, s, n),
+                       mv(out[o: o + n * n]).reshape(W, L, n, n))
+    return new, out[-1]

@@ -148,6 +148,12 @@ class SimulationConfig:
     # elsewhere) | "pallas-stages" (the same kernel with a particle's stage evaluations on
     # parallel threads: a shorter serial step, for swarms too small to fill a GPU)
     kernel: str = "auto"
+    # Time-parallel windows of CP-PSO's simulations (flexjax.windows), 1..1024: 1 simulates each
+    # particle's horizon step after step; W > 1 cuts it into W windows run side by side and
+    # joined by two correction passes (the same energies to ~1e-4 relative; for small swarms on
+    # a GPU, whose SMs one particle a lane leaves idle). Needs an objective taken at arrival and
+    # the "scan", "pallas" or "pallas-stages" kernel ("auto" picks one).
+    windows: int = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -690,6 +696,7 @@ def _parse_simulation(t: dict[str, Any]) -> SimulationConfig:
         dtype=_choice(t, p, "dtype", d.dtype, _DTYPES),
         integrator=_choice(t, p, "integrator", d.integrator, _INTEGRATORS),
         kernel=_choice(t, p, "kernel", d.kernel, _KERNELS),
+        windows=_integer(t, p, "windows", d.windows, ge=1, le=1024),
     )
 
 

@@ -1,0 +1,268 @@
+"""Time-parallel simulation: the horizon cut into windows simulated side by side (multiple
+shooting with one Newton correction per pass).
+
+A CP-PSO iteration simulates a swarm of 64 for 1,595 steps; on a GPU that is 64 lanes, far too
+few to fill the device, so the step's latency, not its arithmetic, sets the iteration's time
+(benchmarks/RESULTS.md: about 6.7 µs a step on an H100, 94 % of the SMs idle). Here each
+lane's horizon [0, T] is cut into W windows. Every window starts from a guess of the state at
+its start (the quasi-static deflection along θ(t), which a slow move follows to within its small
+vibration), and the windows run in parallel together with 2n perturbed copies of each, which
+give the window's state-transition matrix Φ_w = ∂x_end/∂x_start by forward differences. A
+serial sweep over the windows then corrects the guesses,
+
+    x_{w+1} = F_w(g_w) + Φ_w (x_w − g_w),   x_0 = the exact start (at rest, static deflection),
+
+which is exact to first order in the guess error x_w − g_w; a second pass re-simulates every
+window from the corrected starts (with the stage accelerations of the Newton predictor
+corrected the same way) and sweeps again, leaving an error of second order in the first pass's
+(a simplified Newton iteration of the multiple-shooting equations with Φ frozen). The state x is
+(δ, δ̇) (2n values); the predictor's stage accelerations and the frozen Newton matrix M̄ that a
+step also carries are taken from the corrected previous window. What this buys: a window is
+⌈S/W⌉ steps long, so a pass costs ⌈S/W⌉ steps of latency instead of S, at (2n + 2) times the
+lane-steps, which a GPU runs in parallel.
+
+Only the state at arrival comes out (the energies V_d and E_vib, ``rollout.AT_ARRIVAL``); the
+peak torque and tip amplitude over a settle window need the serial simulation.
+tests/test_windows.py checks the result against the serial simulation to round-off-level
+tolerances and the corrections against a linear arm's closed form.
+
+References: Bock & Plitt 1984 (multiple shooting); Gander & Vandewalle 2007 (parareal as
+multiple shooting); flexjax DESIGN §3, §5.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from flexjax import integrate, rollout
+
+#: Forward-difference steps of the state-transition matrix, per unit of (δ [rad], δ̇ [rad/s]).
+#: The map is nearly linear over such steps (the arm's nonlinearity acts over radians), so the
+#: truncation error is ~1e-8 relative and the rounding error ~1e-16 / 1e-8 = 1e-8 relative.
+FD_STEP = (1e-8, 1e-6)
+
+
+class Windows(NamedTuple):
+    """The cut of a horizon of ``n_steps`` steps: window w is steps [start[w], start[w] +
+    length[w]), every window ``steps`` long but the last (numpy int arrays (W,))."""
+
+    start: np.ndarray
+    length: np.ndarray
+    steps: int
+
+
+def cut(n_steps: int, windows: int) -> Windows:
+    """``windows`` windows of ⌈n_steps / windows⌉ steps (fewer when that leaves one empty)."""
+    if windows < 1:
+        raise ValueError(f"windows must be >= 1, got {windows}")
+    m = -(-n_steps // windows)
+    w = -(-n_steps // m)
+    start = np.arange(w) * m
+    return Windows(start, np.minimum(m, n_steps - start), m)
+
+
+class SegmentState(NamedTuple):
+    """What a step carries, batched over lanes: δ (L, n) [rad], δ̇ (L, n) [rad/s], the stage
+    accelerations of the previous step (L, s, n) [rad/s²] (the Newton predictor) and M̄ (L, n, n)
+    [kg m²] (the frozen Newton matrix)."""
+
+    deflection: jax.Array
+    deflection_rate: jax.Array
+    stage_accel: jax.Array
+    frozen_mass: jax.Array
+
+
+#: A segment simulator: (problem, waypoints (W, L, P, n), start state (W, L, ...), first steps
+#: (W,) and step counts (W,) (numpy ints), longest window ``steps``) → (state after each
+#: window (W, L, ...), max Newton residual (W, L) [Nm]); L lanes per window.
+Segment = Callable[..., tuple[SegmentState, jax.Array]]
+
+
+def segment_scan(problem: rollout.Problem, w, state: SegmentState, starts, lengths, steps: int):
+    """The reference segment simulator: ``rollout.simulate``'s step (``integrate.gauss_step``)
+    from ``state`` at step ``starts[k]`` for ``lengths[k]`` steps, vmapped over lanes (a scan of
+    ``steps`` steps, the steps past a window's length leaving the state as it is)."""
+    dyn = problem.dynamics
+    tables = [jnp.concatenate([t, jnp.repeat(t[-1:], steps, axis=0)])  # room past the end
+              for t in (problem.basis_pos, problem.basis_vel, problem.basis_acc)]
+    W, L = w.shape[:2]
+
+    def one(w, st, k0, n):
+        rows = [jax.lax.dynamic_slice_in_dim(t, k0, steps) for t in tables]
+
+        def body(carry, xs):
+            st, res_max = carry
+            i, bp, bv, ba = xs
+            drive = integrate.StageDrive(bp @ w, bv @ w, ba @ w)
+            new, res = integrate.gauss_step(dyn, problem.stiffness, problem.damping,
+                                            problem.step, st, drive, problem.newton_iterations)
+            live = i < n
+            st = jax.tree.map(lambda a, b: jnp.where(live, a, b), new, st)
+            return (st, jnp.where(live, jnp.maximum(res_max, res), res_max)), None
+
+        zero = jnp.zeros((), w.dtype)
+        (st, res), _ = jax.lax.scan(body, (st, zero), (jnp.arange(steps), *rows))
+        return st, res
+
+    lanes = lambda x: x.reshape((W * L,) + x.shape[2:])  # noqa: E731
+    per_lane = lambda x: jnp.repeat(jnp.asarray(x), L)  # noqa: E731
+    st = integrate.DeflectionState(*(lanes(x) for x in state))
+    out, res = jax.vmap(one)(lanes(w), st, per_lane(starts), per_lane(lengths))
+    back = lambda x: x.reshape((W, L) + x.shape[1:])  # noqa: E731
+    return SegmentState(*(back(x) for x in out)), back(res)
+
+
+def _boundary_drive(problem: rollout.Problem, w, starts: np.ndarray):
+    """θ, θ̇, θ̈ at the step boundaries ``starts`` (W,), (B, W, n) each: the mean of the basis
+    at the last stage of the step before and the first stage of the step after (equidistant
+    from the boundary, c_1 = 1 − c_s: second-order accurate, ~1e-6 of a step's change)."""
+    out = []
+    for t in (problem.basis_pos, problem.basis_vel, problem.basis_acc):
+        before = t[np.maximum(starts - 1, 0), -1]
+        row = 0.5 * (before + t[starts, 0])  # (W, P)
+        out.append(jnp.einsum("kp,bpj->bkj", row, w))
+    return out
+
+
+def _quasi_static(problem: rollout.Problem, pos, vel, acc, iterations: int = 6):
+    """The deflection that holds the arm on θ(t) without vibrating, K δ = M(q) θ̈ + bias(q, θ̇)
+    at q = θ − δ (eq. (7) with δ̇ = δ̈ = 0), by fixed-point iteration (contraction ~|∂g/∂q|/K,
+    ~1e-2), and its rate δ̇ = dδ/dt along (θ̇, θ̈) (forward mode; θ's jerk neglected). Shapes
+    (..., n) [rad], [rad/s]."""
+    dyn, k = problem.dynamics, problem.stiffness
+
+    def delta(pos, vel, acc):
+        d = jnp.zeros_like(pos)
+        for _ in range(iterations):
+            q = pos - d
+            m, bias = dyn.terms(q, vel)
+            d = (m @ acc + bias) / k
+        return d
+
+    def one(p, v, a):
+        return jax.jvp(delta, (p, v, a), (v, a, jnp.zeros_like(a)))
+
+    flat = [x.reshape(-1, x.shape[-1]) for x in (pos, vel, acc)]
+    d, dd = jax.vmap(one)(*flat)
+    return d.reshape(pos.shape), dd.reshape(pos.shape)
+
+
+def simulate_windows(problem: rollout.Problem, increments, windows: int, passes: int = 2,
+                     segment: Segment = segment_scan) -> rollout.Metrics:
+    """``jax.vmap(lambda x: rollout.simulate(problem, x, tip=False))(increments)``'s energies at
+    arrival, the horizon simulated as ``windows`` windows side by side (module docstring).
+
+    Args:
+      problem: a ``Problem`` without a settle window (``rollout.motion_only``): only the state
+        at T is computed.
+      increments: (B, N, n) waypoint increments [rad].
+      windows: W, windows the motion is cut into (1: the serial simulation, one pass).
+      passes: simulations of every window (the first with the forward-difference copies);
+        each pass after the first squares the error the previous left.
+      segment: the segment simulator (``segment_scan``, or a kernel's).
+
+    Returns:
+      ``Metrics`` with (B,) fields; peak torque and tip amplitude are zero (no settle window);
+      ``newton_residual`` is the largest over every lane of every pass.
+    """
+    if problem.n_settle:
+        raise ValueError("simulate_windows computes the state at arrival only: pass "
+                         "rollout.motion_only(problem)")
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
+    cw = cut(problem.n_steps, windows)
+    W, n, s = cw.start.size, problem.n_joints, problem.stages
+    if W == 1:
+        passes = 1  # the serial simulation: nothing to correct
+    dtype = problem.stiffness.dtype
+    w = rollout.waypoints(problem, jnp.asarray(increments, dtype))  # (B, P, n)
+    B = w.shape[0]
+    dyn = problem.dynamics
+
+    def mass(d, pos):  # M(θ − δ), (..., n, n)
+        q = (pos - d).reshape(-1, n)
+        m = jax.vmap(lambda q: dyn.terms(q, jnp.zeros_like(q))[0])(q)
+        return m.reshape(d.shape + (n,))
+
+    pos, vel, acc = _boundary_drive(problem, w, cw.start)  # (B, W, n)
+    pos = pos.at[:, 0].set(w[:, 0])  # window 0 starts at t = 0 exactly, as the serial run does
+    d_g, v_g = _quasi_static(problem, pos, vel, acc)
+    # Window 0 starts where the serial simulation does: at rest in the static deflection.
+    d_g = d_g.at[:, 0].set(problem.start_deflection)
+    v_g = v_g.at[:, 0].set(0.0)
+    x_g = jnp.concatenate([d_g, v_g], axis=-1)  # (B, W, 2n)
+    a_g = jnp.zeros((B, W, s, n), dtype)
+    m_g = mass(d_g, pos)
+
+    # Pass 1's lanes: every (particle, window) and its 2n perturbed copies, (B, W, 1 + 2n).
+    eps = jnp.asarray(np.repeat(np.asarray(FD_STEP), n), dtype)  # (2n,)
+    dirs = jnp.concatenate([jnp.zeros((1, 2 * n), dtype), jnp.diag(eps)])  # (1 + 2n, 2n)
+
+    def run(x0, a0, m0, copies):
+        """Simulates every window of every particle from x0 (B, W, C, 2n) (C copies), the
+        stage accelerations a0 (B, W, s, n) and M̄ m0 (B, W, n, n); lanes grouped by window."""
+        def lanes(v, bcast=False):  # (B, W[, C], ...) → (W, B·C, ...)
+            if bcast:
+                v = jnp.broadcast_to(v[:, :, None], (B, W, copies) + v.shape[2:])
+            v = jnp.swapaxes(v, 0, 1)
+            return v.reshape((W, B * copies) + v.shape[3:])
+
+        st = SegmentState(lanes(x0[..., :n]), lanes(x0[..., n:]), lanes(a0, True),
+                          lanes(m0, True))
+        ww = jnp.broadcast_to(w[None, :, None], (W, B, copies) + w.shape[1:])
+        out, res = segment(problem, ww.reshape((W, B * copies) + w.shape[1:]), st, cw.start,
+                           cw.length, cw.steps)
+
+        def unl(v):  # (W, B·C, ...) → (B, W, C, ...)
+            return jnp.swapaxes(v.reshape((W, B, copies) + v.shape[2:]), 0, 1)
+
+        x1 = jnp.concatenate([unl(out.deflection), unl(out.deflection_rate)], axis=-1)
+        return x1, unl(out.stage_accel), unl(out.frozen_mass), jnp.max(unl(res), axis=(1, 2))
+
+    fd = W > 1
+    copies = 1 + 2 * n if fd else 1
+    x1, a1, m1, res = run(x_g[:, :, None] + dirs[None, None, :copies], a_g, m_g, copies)
+    # Φ (B, W, 2n, 2n) and the end stage accelerations' Jacobian Ψ (B, W, s·n, 2n).
+    phi = jnp.swapaxes((x1[:, :, 1:] - x1[:, :, :1]) / eps[:, None], -1, -2) if fd else None
+    a_flat = a1.reshape(B, W, copies, s * n)
+    psi = jnp.swapaxes((a_flat[:, :, 1:] - a_flat[:, :, :1]) / eps[:, None], -1, -2) \
+        if fd else None
+    base_x, base_a, base_m = x1[:, :, 0], a_flat[:, :, 0], m1[:, :, 0]
+    x_start, a_start, m_start = x_g, a_g, m_g
+    for p in range(passes):
+        if p:  # re-simulate from the corrected starts, no copies
+            x1, a1, m1, r = run(x_start[:, :, None], a_start, m_start, 1)
+            base_x, base_a, base_m = x1[:, :, 0], a1[:, :, 0].reshape(B, W, s * n), m1[:, :, 0]
+            res = jnp.maximum(res, r)
+        # The serial sweep: x_{w+1} = F_w(start_w) + Φ_w (x_w − start_w), likewise the stage
+        # accelerations; M̄ is the Newton matrix only and goes uncorrected. A scan over the
+        # windows: one small program, whatever W.
+        def sweep(x, rows):
+            end_x, end_a, phi_k, psi_k, start_k = rows
+            dx = x - start_k
+            if fd:
+                return (end_x + jnp.einsum("bij,bj->bi", phi_k, dx),
+                        end_a + jnp.einsum("bij,bj->bi", psi_k, dx)), x
+            return (end_x, end_a), x
+
+        rows = [jnp.swapaxes(v, 0, 1) for v in (base_x, base_a) + ((phi, psi) if fd else
+                                                                 (base_x, base_a)) + (x_start,)]
+
+        def body(carry, rows):
+            (x_next, a_next), x_here = sweep(carry[0], rows)
+            return (x_next, a_next), (x_here, carry[1])
+
+        a0 = a_g[:, 0].reshape(B, s * n)
+        (x_T, _), (xs, accs) = jax.lax.scan(body, (x_g[:, 0], a0), rows)
+        x_start = jnp.swapaxes(xs, 0, 1)  # (B, W, 2n): each window's corrected start
+        a_start = jnp.swapaxes(accs, 0, 1).reshape(B, W, s, n)
+        m_start = jnp.concatenate([m_g[:, :1], base_m[:, :-1]], axis=1)
+    zero = jnp.zeros((B,), dtype)
+    return jax.vmap(lambda *a: rollout.metrics_at_arrival(problem, *a))(
+        w[:, -1], x_T[:, :n], x_T[:, n:], zero, zero, res)
+

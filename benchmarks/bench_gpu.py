@@ -108,6 +108,9 @@ def main():
     p.add_argument("--kernel", default="scan", choices=("scan", "pallas", "pallas-stages", "llvm"),
                    help="simulation.kernel of the experiment A runs: the vmapped scan or the "
                         "lane-major Pallas kernel")
+    p.add_argument("--windows", default="1",
+                   help="comma-separated simulation.windows of the experiment A runs (1: serial; "
+                        "W > 1: flexjax.windows, the horizon in W windows side by side)")
     p.add_argument("--pallas-block", type=int, default=None,
                    help="lanes per program of the Pallas fitness (experiments.PALLAS_BLOCK)")
     p.add_argument("--pallas-warps", type=int, default=None,
@@ -148,22 +151,26 @@ def main():
                                                    kernel=args.kernel)
             print("exp A paper scale:", out["expA_paper_scale"], flush=True)
             save()
-        for dt in [float(x) for x in args.expa_dts.split(",") if x]:
-            r = experiment_a("paper_a", iterations=args.expa_iterations, extra={
-                "simulation.newton_iterations": 1, "simulation.dt": dt,
-                "simulation.integrator": "gl3"}, kernel=args.kernel)
-            r["dt"] = dt
-            out.setdefault("expA_paper_scale_dt", []).append(r)
-            print(f"exp A paper scale, gl3 dt {dt}:", r, flush=True)
-            save()
-        flat = []
-        for s in [int(x) for x in args.swarms.split(",")]:
-            r = experiment_a("fast_a", iterations=10, swarm=s,
-                             extra={"simulation.newton_iterations": 1}, kernel=args.kernel)
-            flat.append({"swarm": s, "s_per_iteration": r["run_s"] / 10})
-            print("swarm", s, flat[-1], flush=True)
-            out["per_iteration_vs_swarm_fast_a"] = flat
-            save()
+        for windows in [int(x) for x in args.windows.split(",")]:
+            for dt in [float(x) for x in args.expa_dts.split(",") if x]:
+                r = experiment_a("paper_a", iterations=args.expa_iterations, extra={
+                    "simulation.newton_iterations": 1, "simulation.dt": dt,
+                    "simulation.integrator": "gl3", "simulation.windows": windows},
+                    kernel=args.kernel)
+                r["dt"], r["windows"] = dt, windows
+                out.setdefault("expA_paper_scale_dt", []).append(r)
+                print(f"exp A paper scale, gl3 dt {dt}, windows {windows}:", r, flush=True)
+                save()
+            flat = []
+            for s in [int(x) for x in args.swarms.split(",") if x]:
+                r = experiment_a("fast_a", iterations=10, swarm=s,
+                                 extra={"simulation.newton_iterations": 1,
+                                        "simulation.windows": windows}, kernel=args.kernel)
+                flat.append({"swarm": s, "s_per_iteration": r["run_s"] / 10, "windows": windows})
+                print("swarm", s, flat[-1], flush=True)
+                key = "per_iteration_vs_swarm_fast_a" + (f"_w{windows}" if windows > 1 else "")
+                out[key] = flat
+                save()
     save()
 
 

@@ -30,6 +30,8 @@
 #            kernel ("auto") at SMOKE_SET (default 2 iterations), three processes at a time
 #            (XLA_PYTHON_CLIENT_PREALLOCATE=false): exit status, wall time, the kernel it ran and
 #            its result line; that "auto" builds and runs on a GPU for every config
+#   expa_windows  experiment A and the swarm of 64 with "pallas-stages" and simulation.windows
+#            W for each W of EXPA_WINDOWS (default "11 29 55"; session 24, flexjax.windows)
 #   solver_cb, expa_cb  solver and expa_ew with the scan's while loop captured in the CUDA graph
 #            (XLA_FLAGS=$CB_FLAGS): no per-step condition copied back to the host
 # Usage (device machine, repo root, .whl/ carried): STAGES="solver scaling" bash benchmarks/gpu_s5_run.sh
@@ -81,6 +83,9 @@ for stage in ${STAGES:-solver scaling expa}; do
               --pallas-blocks ${LLVM_BLOCKS:-llvm:64,llvm:128,llvmo2:64,llvm128:128} --pallas-dtypes ${LLVM_DTYPES:-float64,float32} \
               2>&1 | log gpu_llvm.log ;;
     expa_llvm) expa dot pso_llvm --kernel llvm ;;
+    expa_windows) for W in ${EXPA_WINDOWS:-11 29 55}; do
+                    SWARMS=${SWARMS_W:-64} expa dot pso_stages_w$W --kernel pallas-stages --windows $W
+                  done ;;
     compile) timeout ${T_COMPILE:-100} python3 benchmarks/bench_compile.py --repeats 2 \
               --json $OUT/compile.json 2>&1 | log compile.log ;;
     configs) for c in ${SMOKE_CONFIGS:-$(ls configs | sed 's/.toml$//' | grep -v online)}; do

@@ -129,23 +129,26 @@ def _boundary_drive(problem: rollout.Problem, w, starts: np.ndarray):
     return out
 
 
-def _quasi_static(problem: rollout.Problem, pos, vel, acc, iterations: int = 6):
+def _quasi_static(problem: rollout.Problem, pos, vel, acc, iterations: int = 4):
     """The deflection that holds the arm on θ(t) without vibrating, K δ = M(q) θ̈ + bias(q, θ̇)
     at q = θ − δ (eq. (7) with δ̇ = δ̈ = 0), by fixed-point iteration (contraction ~|∂g/∂q|/K,
-    ~1e-2), and its rate δ̇ = dδ/dt along (θ̇, θ̈) (forward mode; θ's jerk neglected). Shapes
-    (..., n) [rad], [rad/s]."""
+    ~1e-2: four iterations leave ~1e-8 of it, far below what the corrections remove), and its
+    rate δ̇ = dδ/dt along (θ̇, θ̈) (forward mode through the iteration; θ's jerk neglected).
+    Shapes (..., n) [rad], [rad/s]. The iteration is a loop, so the chain's terms are compiled
+    once (unrolled, XLA:GPU fused their copies into one slow-compiling program)."""
     dyn, k = problem.dynamics, problem.stiffness
 
-    def delta(pos, vel, acc):
-        d = jnp.zeros_like(pos)
-        for _ in range(iterations):
-            q = pos - d
-            m, bias = dyn.terms(q, vel)
-            d = (m @ acc + bias) / k
-        return d
+    def update(p, v, a, d):
+        m, bias = dyn.terms(p - d, v)
+        return (m @ a + bias) / k
 
     def one(p, v, a):
-        return jax.jvp(delta, (p, v, a), (v, a, jnp.zeros_like(a)))
+        def body(_, carry):
+            d, dd = carry
+            return jax.jvp(update, (p, v, a, d), (v, a, jnp.zeros_like(a), dd))
+
+        zero = jnp.zeros_like(p)
+        return jax.lax.fori_loop(0, iterations, body, (zero, zero))
 
     flat = [x.reshape(-1, x.shape[-1]) for x in (pos, vel, acc)]
     d, dd = jax.vmap(one)(*flat)

@@ -24,6 +24,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import os
 import sys
@@ -263,7 +264,6 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
 def _blocks_part(folder):
     """Text of experiment A with ``"pallas-stages"`` at each Pallas block (and warp count) the
     call ran (``pso_stages_b*.json``, bench_gpu.py --pallas-block/--pallas-warps), or None."""
-    import glob
 
     rows = []
     for path in glob.glob(os.path.join(folder, "pso_stages_b*.json")):
@@ -293,7 +293,6 @@ def _blocks_part(folder):
 def _optimize_part(folder, device, date):
     """(text, records) of the default ``flexjax optimize`` by kernel, cold and warm (the lines
     ``optimize KERNEL RUN rc=RC wall_s=S`` of the call's gpu*.txt files), or (None, [])."""
-    import glob
     import re
 
     runs = {}
@@ -396,11 +395,23 @@ def main(argv=None) -> int:
         # a kernel's records must not hide that the scan met a target they miss
         kernel_runs.append(("scan", baseline))
         baseline = None
+    for path in sorted(glob.glob(os.path.join(args.dir, "pso_stages_w*.json"))):
+        # session 24: "pallas-stages" with simulation.windows = W (flexjax.windows)
+        r = _load(args.dir, os.path.basename(path))
+        kernel_runs.append((f"pallas-stages-w{r['expA_paper_scale_dt'][-1]['windows']}", r))
     kernel_runs.sort(key=lambda kr: _wall(kr[1]))  # the fastest first: it names the records
+
+    def label(k):
+        if k == "scan":
+            return "vmapped scan", ""
+        kernel, _, windows = k.partition("-w")
+        return ((f"{kernel}, simulation.windows = {windows}", f" --kernel {kernel} --windows "
+                 f"{windows}") if windows else (k, f" --kernel {k}"))
+
     for i, (k, r) in enumerate(kernel_runs):
-        parts_k, records_k = _expa_part(
-            r, device, date, kernel="vmapped scan" if k == "scan" else k,
-            command=EXPA_COMMAND + ("" if k == "scan" else f" --kernel {k}"))
+        name, flags = label(k)
+        parts_k, records_k = _expa_part(r, device, date, kernel=name,
+                                        command=EXPA_COMMAND + flags)
         if i:
             records_k = [{**rec, "name": f"{rec['name']}_{k.replace('-', '_')}"}
                          for rec in records_k]

@@ -1,30 +1,31 @@
 """Time-parallel simulation: the horizon cut into windows simulated side by side (multiple
-shooting with one Newton correction per pass).
+shooting, corrected by a frozen-Jacobian Newton iteration).
 
 A CP-PSO iteration simulates a swarm of 64 for 1,595 steps; on a GPU that is 64 lanes, far too
 few to fill the device, so the step's latency, not its arithmetic, sets the iteration's time
-(benchmarks/RESULTS.md: about 6.7 µs a step on an H100, 94 % of the SMs idle). Here each
-lane's horizon [0, T] is cut into W windows. Every window starts from a guess of the state at
-its start (the quasi-static deflection along θ(t), which a slow move follows to within its small
+(benchmarks/RESULTS.md: about 6.7 µs a step on an H100, most SMs idle). Here each lane's
+horizon [0, T] is cut into W windows. Every window starts from a guess of the state at its
+start (the quasi-static deflection along θ(t), which a slow move follows to within its small
 vibration), and the windows run in parallel together with 2n perturbed copies of each, which
 give the window's state-transition matrix Φ_w = ∂x_end/∂x_start by forward differences. A
 serial sweep over the windows then corrects the guesses,
 
     x_{w+1} = F_w(g_w) + Φ_w (x_w − g_w),   x_0 = the exact start (at rest, static deflection),
 
-which is exact to first order in the guess error x_w − g_w; a second pass re-simulates every
-window from the corrected starts (with the stage accelerations of the Newton predictor
-corrected the same way) and sweeps again, leaving an error of second order in the first pass's
-(a simplified Newton iteration of the multiple-shooting equations with Φ frozen). The state x is
-(δ, δ̇) (2n values); the predictor's stage accelerations and the frozen Newton matrix M̄ that a
-step also carries are taken from the corrected previous window. What this buys: a window is
-⌈S/W⌉ steps long, so a pass costs ⌈S/W⌉ steps of latency instead of S, at (2n + 2) times the
-lane-steps, which a GPU runs in parallel.
+and the end's stage accelerations likewise (their Jacobian Ψ_w from the same copies). A second
+pass re-simulates every window from the corrected starts, with the corrected stage accelerations
+for the Newton predictor and the previous window's M̄, and sweeps again with the same Φ and Ψ.
+The state x is (δ, δ̇) (2n values); a step also carries the predictor's stage accelerations and
+M̄, which Φ leaves out: with one Newton iteration a window's end depends on them to first order,
+so the passes converge linearly, not quadratically (on experiment A's 8 accuracy lanes at 29
+windows, pass 1 leaves ~4e-3 of E_vib and pass 2 3e-5; tests/test_windows.py). What this buys:
+a window is ⌈S/W⌉ steps long, so a pass costs ⌈S/W⌉ steps of latency instead of S, at 2n + 2
+times the lane-steps, which a GPU runs in parallel.
 
 Only the state at arrival comes out (the energies V_d and E_vib, ``rollout.AT_ARRIVAL``); the
 peak torque and tip amplitude over a settle window need the serial simulation.
-tests/test_windows.py checks the result against the serial simulation to round-off-level
-tolerances and the corrections against a linear arm's closed form.
+tests/test_windows.py checks the result against the serial simulation, the correction against an
+affine segment map's exact answer, and the Pallas segment kernel against the scan.
 
 References: Bock & Plitt 1984 (multiple shooting); Gander & Vandewalle 2007 (parareal as
 multiple shooting); flexjax DESIGN §3, §5.
@@ -129,29 +130,28 @@ def _boundary_drive(problem: rollout.Problem, w, starts: np.ndarray):
     return out
 
 
-def _quasi_static(problem: rollout.Problem, pos, vel, acc, iterations: int = 4):
-    """The deflection that holds the arm on θ(t) without vibrating, K δ = M(q) θ̈ + bias(q, θ̇)
-    at q = θ − δ (eq. (7) with δ̇ = δ̈ = 0), by fixed-point iteration (contraction ~|∂g/∂q|/K,
-    ~1e-2: four iterations leave ~1e-8 of it, far below what the corrections remove), and its
-    rate δ̇ = dδ/dt along (θ̇, θ̈) (forward mode through the iteration; θ's jerk neglected).
-    Shapes (..., n) [rad], [rad/s]. The iteration is a loop, so the chain's terms are compiled
-    once (unrolled, XLA:GPU fused their copies into one slow-compiling program)."""
+def _quasi_static(problem: rollout.Problem, pos, vel, iterations: int = 4):
+    """The deflection that holds the arm at θ(t) against gravity, K δ = g(θ − δ) (eq. (7) at
+    rest), by fixed-point iteration (contraction ~|∂g/∂q|/K, ~1e-2: four iterations leave ~1e-8
+    of it), and its rate δ̇ = dδ/dt along θ̇ (forward mode through the iteration). The inertial
+    and Coriolis terms of a move are left out (for the 20-s move ~1e-7 rad of δ; the
+    corrections remove what a guess misses, to second order). g is the gradient of the
+    kinematics-only potential: on a GPU the full M(q) and bias in the guess, vmapped, were
+    6.5 s of the windowed fitness's 9.7-s XLA compile (deviceless, H100). Shapes (..., n)
+    [rad], [rad/s]; the iteration is a loop, so the gravity is compiled once."""
     dyn, k = problem.dynamics, problem.stiffness
+    gravity = jax.vmap(jax.grad(dyn.potential))
+    p, v = (x.reshape(-1, x.shape[-1]) for x in (pos, vel))
 
-    def update(p, v, a, d):
-        m, bias = dyn.terms(p - d, v)
-        return (m @ a + bias) / k
+    def update(p, d):
+        return gravity(p - d) / k[None, :]
 
-    def one(p, v, a):
-        def body(_, carry):
-            d, dd = carry
-            return jax.jvp(update, (p, v, a, d), (v, a, jnp.zeros_like(a), dd))
+    def body(_, carry):
+        d, dd = carry
+        return jax.jvp(update, (p, d), (v, dd))
 
-        zero = jnp.zeros_like(p)
-        return jax.lax.fori_loop(0, iterations, body, (zero, zero))
-
-    flat = [x.reshape(-1, x.shape[-1]) for x in (pos, vel, acc)]
-    d, dd = jax.vmap(one)(*flat)
+    zero = jnp.zeros_like(p)
+    d, dd = jax.lax.fori_loop(0, iterations, body, (zero, zero))
     return d.reshape(pos.shape), dd.reshape(pos.shape)
 
 
@@ -192,9 +192,9 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
         m = jax.vmap(lambda q: dyn.terms(q, jnp.zeros_like(q))[0])(q)
         return m.reshape(d.shape + (n,))
 
-    pos, vel, acc = _boundary_drive(problem, w, cw.start)  # (B, W, n)
+    pos, vel, _ = _boundary_drive(problem, w, cw.start)  # (B, W, n)
     pos = pos.at[:, 0].set(w[:, 0])  # window 0 starts at t = 0 exactly, as the serial run does
-    d_g, v_g = _quasi_static(problem, pos, vel, acc)
+    d_g, v_g = _quasi_static(problem, pos, vel)
     # Window 0 starts where the serial simulation does: at rest in the static deflection.
     d_g = d_g.at[:, 0].set(problem.start_deflection)
     v_g = v_g.at[:, 0].set(0.0)
@@ -231,17 +231,22 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
     copies = 1 + 2 * n if fd else 1
     x1, a1, m1, res = run(x_g[:, :, None] + dirs[None, None, :copies], a_g, m_g, copies)
     # Φ (B, W, 2n, 2n) and the end stage accelerations' Jacobian Ψ (B, W, s·n, 2n).
-    phi = jnp.swapaxes((x1[:, :, 1:] - x1[:, :, :1]) / eps[:, None], -1, -2) if fd else None
     a_flat = a1.reshape(B, W, copies, s * n)
-    psi = jnp.swapaxes((a_flat[:, :, 1:] - a_flat[:, :, :1]) / eps[:, None], -1, -2) \
-        if fd else None
+    phi = psi = None
+    if fd:
+        step = eps[None, None, :, None]
+        phi = jnp.swapaxes((x1[:, :, 1:] - x1[:, :, :1]) / step, -1, -2)
+        psi = jnp.swapaxes((a_flat[:, :, 1:] - a_flat[:, :, :1]) / step, -1, -2)
     base_x, base_a, base_m = x1[:, :, 0], a_flat[:, :, 0], m1[:, :, 0]
     x_start, a_start, m_start = x_g, a_g, m_g
     for p in range(passes):
         if p:  # re-simulate from the corrected starts, no copies
             x1, a1, m1, r = run(x_start[:, :, None], a_start, m_start, 1)
             base_x, base_a, base_m = x1[:, :, 0], a1[:, :, 0].reshape(B, W, s * n), m1[:, :, 0]
-            res = jnp.maximum(res, r)
+            # The last pass's residual: pass 1 starts every window's predictor from zero
+            # stage accelerations, a residual the serial run never sees (a divergence there
+            # shows as non-finite values instead).
+            res = r
         # The serial sweep: x_{w+1} = F_w(start_w) + Φ_w (x_w − start_w), likewise the stage
         # accelerations; M̄ is the Newton matrix only and goes uncorrected. A scan over the
         # windows: one small program, whatever W.

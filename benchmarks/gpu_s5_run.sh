@@ -3,7 +3,8 @@
 # waypoints, joints, horizon), experiment A and CP-PSO's compile time. STAGES picks which
 # (default "solver scaling expa"):
 #   solver   bench_newton_solver.py: step variants (VARIANTS) against batch, profile at PROFILE
-#   scaling  bench_scaling.py on the GPU, batch curve to 65,536, other curves at batch 4,096
+#   scaling  bench_scaling.py on the GPU, batch curve to 65,536, other curves at batch 4,096,
+#            with SCALING_KERNEL (default vmap: the scan; pallas, pallas-stages, llvm)
 #   expa     bench_gpu.py: experiment A 200 × 64 at gl3 12.5 ms, per-iteration time vs swarm
 #   expa_ew  the same with the elementwise small contractions (_small.SMALL_DOTS)
 #   compile  bench_compile.py: CP-PSO's programs, two fitness call sites against one
@@ -60,7 +61,7 @@ for stage in ${STAGES:-solver scaling expa}; do
     solver_cb) XLA_FLAGS="$CB_FLAGS" solver newton_solver_cb --batches ${BATCHES_CB:-1,4096} \
               --variants ${VARIANTS_CB:-eigen:dot,eigen:elementwise} ;;
     scaling) timeout ${T_SCALING:-240} python3 benchmarks/bench_scaling.py --max-batch 65536 \
-              --batch ${SCALING_BATCH:-4096} --json $OUT/scaling_gpu.json \
+              --batch ${SCALING_BATCH:-4096} --kernel ${SCALING_KERNEL:-vmap} --json $OUT/scaling_gpu.json \
               --png $OUT/scaling_gpu.png 2>&1 | log scaling.log ;;
     compile_parts) timeout ${T_PARTS:-300} python3 benchmarks/bench_gpu_compile_parts.py \
               --config ${PARTS_CONFIG:-paper_a} --kernel ${PARTS_KERNEL:-pallas-stages} \

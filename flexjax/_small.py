@@ -14,10 +14,25 @@ Benchmarks set it to measure the forms in one process.
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 
 SMALL_DOTS = "dot"
+
+
+@contextlib.contextmanager
+def dots(form: str):
+    """:data:`SMALL_DOTS` set to ``form`` while tracing inside the block (then restored)."""
+    global SMALL_DOTS
+    if form not in ("dot", "elementwise", "auto"):
+        raise ValueError(f"small-dot form must be 'dot', 'elementwise' or 'auto', got {form!r}")
+    saved, SMALL_DOTS = SMALL_DOTS, form
+    try:
+        yield
+    finally:
+        SMALL_DOTS = saved
 
 
 def _elementwise() -> bool:

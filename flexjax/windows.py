@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import integrate, rollout
+from flexjax import _small, integrate, rollout
 
 #: Forward-difference steps of the state-transition matrix, per unit of (δ [rad], δ̇ [rad/s]).
 #: The map is nearly linear over such steps (the arm's nonlinearity acts over radians), so the
@@ -118,6 +118,14 @@ def segment_scan(problem: rollout.Problem, w, state: SegmentState, starts, lengt
     return SegmentState(*(back(x) for x in out)), back(res)
 
 
+def _elementwise(spec: str, *ops):
+    """``jnp.einsum`` as a broadcast product and a sum (``_small.einsum``'s elementwise form):
+    on a GPU these contractions of a few entries would each be a GEMM that XLA autotunes while
+    compiling."""
+    with _small.dots("elementwise"):
+        return _small.einsum(spec, *ops)
+
+
 def _boundary_drive(problem: rollout.Problem, w, starts: np.ndarray):
     """θ, θ̇, θ̈ at the step boundaries ``starts`` (W,), (B, W, n) each: the mean of the basis
     at the last stage of the step before and the first stage of the step after (equidistant
@@ -126,7 +134,7 @@ def _boundary_drive(problem: rollout.Problem, w, starts: np.ndarray):
     for t in (problem.basis_pos, problem.basis_vel, problem.basis_acc):
         before = t[np.maximum(starts - 1, 0), -1]
         row = 0.5 * (before + t[starts, 0])  # (W, P)
-        out.append(jnp.einsum("kp,bpj->bkj", row, w))
+        out.append(_elementwise("kp,bpj->bkj", row, w))
     return out
 
 
@@ -140,7 +148,10 @@ def _quasi_static(problem: rollout.Problem, pos, vel, iterations: int = 4):
     6.5 s of the windowed fitness's 9.7-s XLA compile (deviceless, H100). Shapes (..., n)
     [rad], [rad/s]; the iteration is a loop, so the gravity is compiled once."""
     dyn, k = problem.dynamics, problem.stiffness
-    gravity = jax.vmap(jax.grad(dyn.potential))
+
+    def gravity(q):  # g(q) (L, n), the kinematics' small products elementwise (see above)
+        with _small.dots("elementwise" if jax.default_backend() == "gpu" else _small.SMALL_DOTS):
+            return jax.vmap(jax.grad(dyn.potential))(q)
     p, v = (x.reshape(-1, x.shape[-1]) for x in (pos, vel))
 
     def update(p, d):
@@ -254,8 +265,8 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
             end_x, end_a, phi_k, psi_k, start_k = rows
             dx = x - start_k
             if fd:
-                return (end_x + jnp.einsum("bij,bj->bi", phi_k, dx),
-                        end_a + jnp.einsum("bij,bj->bi", psi_k, dx)), x
+                return (end_x + _elementwise("bij,bj->bi", phi_k, dx),
+                        end_a + _elementwise("bij,bj->bi", psi_k, dx)), x
             return (end_x, end_a), x
 
         rows = [jnp.swapaxes(v, 0, 1) for v in (base_x, base_a) + ((phi, psi) if fd else

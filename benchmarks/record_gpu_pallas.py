@@ -65,6 +65,19 @@ CALL_NOTES = {
                     "scan's experiment A on the same machine (`pso_dot.json`). The fifth and "
                     "sixth ran the working tree that this section's commit holds: one warp a "
                     "program as the kernel's default block and `\"auto\"` the stages kernel.",
+    "call4": "Session 24: four calls, each on a fresh H100 (12:37-13:47 UTC), raw files in "
+             "`gpu_h100_s24/call1` to `call4`. This section is the fourth (13:47): "
+             "`bench_gpu.py --skip-throughput --skip-shipped --expa-iterations 200 --expa-dts "
+             "0.0125 --swarms 64 --kernel pallas-stages --windows W` for W = 29 and 1 in one "
+             "process each, then W = 29 again with `XLA_FLAGS=--xla_gpu_autotune_level=0` "
+             "(`notune_w29.json`: compile 13.2 s, run 0.481 s; autotuning is not what the "
+             "compile spends). Calls 1-3 ran the windows before the changes of this commit: "
+             "0.92 / 0.76 / 0.82 s at W = 55 / 29 / 11 (compile 29.6-31.2 s, the guess's M(q) "
+             "and bias vmapped), then 0.62 / 0.72 s at 29 / 11 after the guess's loop (compile "
+             "15.3-15.7 s), then 0.56 / 0.66 / 0.63 s at 29 / 11 / 55 with the gravity-only "
+             "guess (compile 15.7-16.8 s); each call's serial run 2.13-2.15 s. Call 2 also "
+             "ran every shipped config with \"auto\" (all rc 0, each \"pallas-stages\"), "
+             "call 3 the scaling curves with the stages kernel.",
 }
 
 
@@ -96,6 +109,8 @@ def _kernel_part(run, folder, lines_txt, device, date, session=4):
     if run is None:
         stages = _stage_seconds(lines_txt)
         kernel_s = stages.get("pallas throughput", stages.get("pallas"))  # session 4, 8
+        if kernel_s is None:  # the call did not run the throughput stage
+            return "", [], None
         log = os.path.join(folder, "gpu_pallas.log")
         slow = os.path.exists(log) and "Very slow compile" in open(log).read()
         text = (
@@ -209,8 +224,8 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
         if r is None:
             continue
         how = "measured" if r["iterations"] == 200 else f"from {r['iterations']} iterations"
-        rows.append([label, r["iterations"], f"{r['run_s']:.1f}",
-                     f"{_wall_200(r):.1f} ({how})",
+        rows.append([label, r["iterations"], f"{r['run_s']:.3g}",
+                     f"{_wall_200(r):.3g} ({how})",
                      f"{r['compile_s']:.1f}"])
     best = fast or ship
     wall = _wall(pso)
@@ -233,7 +248,8 @@ def _expa_part(pso, device, date, kernel="vmapped scan", command=EXPA_COMMAND):
              "\n\n" + common.md_table(
                  ["run", "iterations run", "run [s]", "200 iterations [s]", "compile [s]"],
                  rows)]
-    flat = pso.get("per_iteration_vs_swarm_fast_a")
+    flat = next((v for key, v in pso.items() if key.startswith("per_iteration_vs_swarm_fast_a")),
+                None)  # "_wW" with simulation.windows = W
     if flat and len(flat) == 1:  # one swarm size: a time, but no flatness to speak of
         parts.append(f"Per-iteration time (`fast_a`, 10 iterations): "
                      f"{flat[0]['s_per_iteration']:.4f} s at {flat[0]['swarm']:,} particles.")
@@ -417,6 +433,15 @@ def main(argv=None) -> int:
                          for rec in records_k]
         expa_parts += parts_k
         expa_records += records_k
+    serial = dict(kernel_runs).get("pallas-stages")
+    for k, r in kernel_runs:
+        if "-w" in k and serial is not None:  # windows against the serial kernel, same call
+            expa_parts.append(
+                f"With {k.partition('-w')[2]} windows experiment A ran "
+                f"{_wall(serial) / _wall(r):.2f}× as fast as the serial stages kernel in the "
+                f"same call ({_wall(r):.3g} s against {_wall(serial):.3g} s); the windowed "
+                "fitness's accuracy on the 8 accuracy lanes is in the section \"CPU: "
+                "time-parallel windows\" (`bench_windows.py`).")
     if baseline is not None:
         base_parts, _ = _expa_part(baseline, device, date)
         expa_parts += ["Baseline in the same call, the vmapped scan (`expa` stage):",
@@ -424,12 +449,13 @@ def main(argv=None) -> int:
     mjx_text, mjx_records = _mjx_part(mjx_run, best, device, date)
     blocks_text = _blocks_part(args.dir)
     opt_text, opt_records = _optimize_part(args.dir, device, date)
-    parts = ([kernel_text, *expa_parts] + [t for t in (blocks_text, opt_text, mjx_text) if t])
+    parts = [t for t in (kernel_text, *expa_parts, blocks_text, opt_text, mjx_text) if t]
     common.update_results_json(records + expa_records + mjx_records + opt_records)
     note = CALL_NOTES.get(os.path.basename(os.path.normpath(args.dir)), "")
     ran = [line[3:].rsplit(" ", 1)[0] for line in lines_txt
            if line.startswith("== ") and not line.startswith("== end")]
     script = ("gpu_pallas_run.sh" if args.session < 8 else
+              "bench_gpu.py" if args.session >= 23 and not ran else
               "gpu_s5_run.sh " + " ".join(ran) if args.session >= 23 else
               "gpu_s5_run.sh pallas expa_pallas expa"
               + (" expa_stages" if stages_run else "")

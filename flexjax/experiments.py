@@ -328,6 +328,9 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
         if not at_arrival:
             raise ConfigError("simulation.windows", f"> 1 needs an objective taken at arrival "
                               f"({', '.join(rollout.AT_ARRIVAL)}), not {energy_field!r}")
+        if cfg.simulation.dtype != "float64":
+            raise ConfigError("simulation.windows", "> 1 needs simulation.dtype = 'float64' "
+                              "(its forward differences are below float32's resolution)")
         if kernel == "llvm":
             if cfg.simulation.kernel == "llvm":
                 raise ConfigError("simulation.windows", "> 1 runs with the 'scan', 'pallas' or "

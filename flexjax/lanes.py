@@ -948,6 +948,14 @@ def _compiler_params(st: _Setup, block: int, num_warps, interpret: bool) -> dict
     return {"compiler_params": plt.CompilerParams(num_warps=num_warps or max(1, threads // WARP))}
 
 
+def _check_kernel_problem(problem: rollout.Problem, name: str, interpret) -> bool:
+    """Refuses a problem the kernels cannot fold; ``interpret`` resolved (off on a GPU)."""
+    if not model_is_concrete(problem):
+        raise ValueError(f"{name} needs the chain backend and a concrete robot model (not a jit "
+                         "argument nor batched over problems)")
+    return jax.default_backend() != "gpu" if interpret is None else interpret
+
+
 def _default_block(st: _Setup, block):
     if block is not None and (block < 1 or block & (block - 1)):
         raise ValueError(f"block must be a power of two, got {block}")
@@ -991,11 +999,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
     """
     from jax.experimental import pallas as pl
 
-    if not model_is_concrete(problem):
-        raise ValueError("simulate_batch_pallas needs the chain backend and a concrete robot "
-                         "model (not a jit argument nor batched over problems)")
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
+    interpret = _check_kernel_problem(problem, "simulate_batch_pallas", interpret)
     st = _Setup(problem, tip, loop, layout)
     n, P = st.n, st.P
     block = _default_block(st, block)
@@ -1097,11 +1101,7 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
     from flexjax.windows import SegmentState
 
     del steps
-    if not model_is_concrete(problem):
-        raise ValueError("simulate_segments_pallas needs the chain backend and a concrete robot "
-                         "model (not a jit argument nor batched over problems)")
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
+    interpret = _check_kernel_problem(problem, "simulate_segments_pallas", interpret)
     st = _Setup(problem, False, True, layout)
     block = _default_block(st, block)
     n, P, s = st.n, st.P, st.s

@@ -189,6 +189,10 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
                          "rollout.motion_only(problem)")
     if passes < 1:
         raise ValueError(f"passes must be >= 1, got {passes}")
+    if windows > 1 and problem.stiffness.dtype != jnp.float64:
+        # FD_STEP perturbs δ by 1e-8 rad: some ten float32 ulps of a 1e-2 rad deflection
+        raise ValueError("simulate_windows needs float64 (its forward differences are below "
+                         f"{problem.stiffness.dtype}'s resolution)")
     cw = cut(problem.n_steps, windows)
     W, n, s = cw.start.size, problem.n_joints, problem.stages
     if W == 1:

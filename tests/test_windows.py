@@ -312,6 +312,10 @@ def test_windows_need_an_objective_at_arrival_and_a_segment_kernel():
     with pytest.raises(ConfigError, match="simulation.windows") as info:
         experiments.make_optimisation(experiments.make_setup(llvm))
     assert info.value.field == "simulation.windows" and "llvm" in info.value.message
+    f32 = with_overrides(cfg, {"simulation.dtype": "float32"})
+    with pytest.raises(ConfigError, match="simulation.windows") as info:
+        experiments.make_optimisation(experiments.make_setup(f32))
+    assert info.value.field == "simulation.windows" and "float64" in info.value.message
     # one window: "llvm" as before (resolved, not run here)
     assert experiments.make_optimisation(experiments.make_setup(with_overrides(
         llvm, {"simulation.windows": 1}))).kernel == "llvm"

@@ -65,19 +65,20 @@ CALL_NOTES = {
                     "scan's experiment A on the same machine (`pso_dot.json`). The fifth and "
                     "sixth ran the working tree that this section's commit holds: one warp a "
                     "program as the kernel's default block and `\"auto\"` the stages kernel.",
-    "call4": "Session 24: four calls, each on a fresh H100 (12:37-13:47 UTC), raw files in "
-             "`gpu_h100_s24/call1` to `call4`. This section is the fourth (13:47): "
+    "call5": "Session 24: five calls, each on a fresh H100 (12:37-14:20 UTC), raw files in "
+             "`gpu_h100_s24/call1` to `call5`. This section is the fifth (14:20): "
              "`bench_gpu.py --skip-throughput --skip-shipped --expa-iterations 200 --expa-dts "
-             "0.0125 --swarms 64 --kernel pallas-stages --windows W` for W = 29 and 1 in one "
-             "process each, then W = 29 again with `XLA_FLAGS=--xla_gpu_autotune_level=0` "
-             "(`notune_w29.json`: compile 13.2 s, run 0.481 s; autotuning is not what the "
-             "compile spends). Calls 1-3 ran the windows before the changes of this commit: "
-             "0.92 / 0.76 / 0.82 s at W = 55 / 29 / 11 (compile 29.6-31.2 s, the guess's M(q) "
-             "and bias vmapped), then 0.62 / 0.72 s at 29 / 11 after the guess's loop (compile "
-             "15.3-15.7 s), then 0.56 / 0.66 / 0.63 s at 29 / 11 / 55 with the gravity-only "
-             "guess (compile 15.7-16.8 s); each call's serial run 2.13-2.15 s. Call 2 also "
-             "ran every shipped config with \"auto\" (all rc 0, each \"pallas-stages\"), "
-             "call 3 the scaling curves with the stages kernel.",
+             "0.0125 --swarms 64 --kernel pallas-stages --windows W` for W = 29, then 1, one "
+             "process each, with every pass of the windows through one kernel shape. The "
+             "earlier calls ran earlier versions of the windows, each call's serial run "
+             "2.13-2.15 s: call 1 0.92 / 0.76 / 0.82 s at W = 55 / 29 / 11 (compile 29.6-31.2 "
+             "s, the guess's M(q) and bias vmapped); call 2 0.62 / 0.72 s at 29 / 11 (compile "
+             "15.3-15.7 s, the guess in a loop), then every shipped config with \"auto\" (all "
+             "rc 0, each \"pallas-stages\"); call 3 0.56 / 0.66 / 0.63 s at 29 / 11 / 55 "
+             "(compile 15.7-16.8 s, the gravity-only guess), then the scaling curves with the "
+             "stages kernel; call 4 0.475 s at 29 (compile 11.6 s against the serial 9.5 s, "
+             "the contractions elementwise; the second pass's base lanes a second kernel), and "
+             "with `XLA_FLAGS=--xla_gpu_autotune_level=0` 0.481 s (compile 13.2 s).",
 }
 
 

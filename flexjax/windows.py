@@ -13,14 +13,17 @@ serial sweep over the windows then corrects the guesses,
     x_{w+1} = F_w(g_w) + Φ_w (x_w − g_w),   x_0 = the exact start (at rest, static deflection),
 
 and the end's stage accelerations likewise (their Jacobian Ψ_w from the same copies). A second
-pass re-simulates every window from the corrected starts, with the corrected stage accelerations
-for the Newton predictor and the previous window's M̄, and sweeps again with the same Φ and Ψ.
+pass re-simulates every window and its copies from the corrected starts, with the corrected
+stage accelerations for the Newton predictor and the previous window's M̄, and sweeps again with
+the Φ and Ψ taken there (every pass runs the copies: one kernel shape, one segment kernel to
+compile).
 The state x is (δ, δ̇) (2n values); a step also carries the predictor's stage accelerations and
 M̄, which Φ leaves out: with one Newton iteration a window's end depends on them to first order,
 so the passes converge linearly, not quadratically (on experiment A's 8 accuracy lanes at 29
 windows, pass 1 leaves ~4e-3 of E_vib and pass 2 3e-5; tests/test_windows.py). What this buys:
-a window is ⌈S/W⌉ steps long, so a pass costs ⌈S/W⌉ steps of latency instead of S, at 2n + 2
-times the lane-steps, which a GPU runs in parallel.
+a window is ⌈S/W⌉ steps long, so a pass costs ⌈S/W⌉ steps of latency instead of S, at 2n + 1
+times the lane-steps, which a GPU runs in parallel (experiment A on an H100: 0.61 s with 29
+windows against 2.12 s serial, benchmarks/RESULTS.md).
 
 Only the state at arrival comes out (the energies V_d and E_vib, ``rollout.AT_ARRIVAL``); the
 peak torque and tip amplitude over a settle window need the serial simulation.
@@ -244,24 +247,29 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
 
     fd = W > 1
     copies = 1 + 2 * n if fd else 1
-    x1, a1, m1, res = run(x_g[:, :, None] + dirs[None, None, :copies], a_g, m_g, copies)
-    # Φ (B, W, 2n, 2n) and the end stage accelerations' Jacobian Ψ (B, W, s·n, 2n).
-    a_flat = a1.reshape(B, W, copies, s * n)
-    phi = psi = None
-    if fd:
-        step = eps[None, None, :, None]
-        phi = jnp.swapaxes((x1[:, :, 1:] - x1[:, :, :1]) / step, -1, -2)
-        psi = jnp.swapaxes((a_flat[:, :, 1:] - a_flat[:, :, :1]) / step, -1, -2)
-    base_x, base_a, base_m = x1[:, :, 0], a_flat[:, :, 0], m1[:, :, 0]
+    step = eps[None, None, :, None]
+
+    def simulate(x0, a0, m0):
+        """One pass: the windows from x0 (B, W, 2n), a0, m0 with their 2n copies → the base
+        lanes' ends (x (B, W, 2n), stage accelerations (B, W, s·n), M̄), Φ (B, W, 2n, 2n) and
+        Ψ (B, W, s·n, 2n) (None for one window) and the max residual (B,)."""
+        x1, a1, m1, res = run(x0[:, :, None] + dirs[None, None, :copies], a0, m0, copies)
+        a1 = a1.reshape(B, W, copies, s * n)
+        phi = psi = None
+        if fd:
+            phi = jnp.swapaxes((x1[:, :, 1:] - x1[:, :, :1]) / step, -1, -2)
+            psi = jnp.swapaxes((a1[:, :, 1:] - a1[:, :, :1]) / step, -1, -2)
+        return x1[:, :, 0], a1[:, :, 0], m1[:, :, 0], phi, psi, res
+
     x_start, a_start, m_start = x_g, a_g, m_g
     for p in range(passes):
-        if p:  # re-simulate from the corrected starts, no copies
-            x1, a1, m1, r = run(x_start[:, :, None], a_start, m_start, 1)
-            base_x, base_a, base_m = x1[:, :, 0], a1[:, :, 0].reshape(B, W, s * n), m1[:, :, 0]
-            # The last pass's residual: pass 1 starts every window's predictor from zero
-            # stage accelerations, a residual the serial run never sees (a divergence there
-            # shows as non-finite values instead).
-            res = r
+        # Every pass runs the copies: one kernel shape for all passes, so the program holds
+        # one segment kernel (a pass of the base lanes alone was a second one: 1.9 s more
+        # compile, deviceless H100), and each pass's Φ is taken at its own starts.
+        base_x, base_a, base_m, phi, psi, res = simulate(x_start, a_start, m_start)
+        # The residual is the last pass's: pass 1 starts every window's predictor from zero
+        # stage accelerations, a residual the serial run never sees (a divergence there shows
+        # as non-finite values instead).
         # The serial sweep: x_{w+1} = F_w(start_w) + Φ_w (x_w − start_w), likewise the stage
         # accelerations; M̄ is the Newton matrix only and goes uncorrected. A scan over the
         # windows: one small program, whatever W.

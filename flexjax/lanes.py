@@ -911,6 +911,24 @@ def _params_input(problem: rollout.Problem):
                                          jnp.zeros(1)]).astype(problem.stiffness.dtype))
 
 
+def _lane_params(params_ref, n: int):
+    """Inside a kernel: K, D, δ* and δ(0) (lists of n scalars) from ``_params_input``'s array."""
+    return tuple([params_ref[q * n + j] for j in range(n)] for q in range(4))
+
+
+def _store_rows(out_ref, values):
+    """Inside a kernel: ``values`` (lane scalars of the block, or folded constants) as the rows
+    of the program's (rows, block) output, in one tensor store (Triton's coalescing pass walks
+    the program once per memory access)."""
+    rows, block = out_ref.shape
+    row = jax.lax.broadcasted_iota(jnp.int32, (rows, block), 0)
+    out = jnp.zeros((rows, block), out_ref.dtype)
+    for r, v in enumerate(values):
+        v = jnp.broadcast_to(jnp.asarray(v, out_ref.dtype), (block,))
+        out = jnp.where(row == r, v[None, :], out)
+    out_ref[...] = out
+
+
 def _step_inputs(st: _Setup, w_ref, basis_ref, params_ref, wl, index, basis_rows, block):
     """Inside a kernel: the waypoints and the ``basis`` function of step ``index`` (``_step``'s
     ``wl`` and ``basis``)."""
@@ -1032,10 +1050,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         # n(n+1)/2 distinct values, not n² (each a register, two in float64).
         m0 = [[rows[P * n + min(j, m) * n + max(j, m)] for m in range(n)] for j in range(n)]
         tip_star = tuple(rows[P * n + n * n + a] for a in range(3)) if tip else None
-        k = [params_ref[j] for j in range(n)]
-        damping = [params_ref[n + j] for j in range(n)]
-        static = [params_ref[2 * n + j] for j in range(n)]
-        start = [params_ref[3 * n + j] for j in range(n)]
+        k, damping, static, start = _lane_params(params_ref, n)
 
         def full(x):
             return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
@@ -1048,12 +1063,7 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         carry = jax.lax.fori_loop(0, st.n_total, body,
                                   _initial_carry(st, wl, start, full, m0))
         _, at_t, torque_max, tip_max, res_max = carry
-        values = [*at_t[0], *at_t[1], torque_max, tip_max, res_max]
-        row = jax.lax.broadcasted_iota(jnp.int32, (rows_out, block), 0)
-        out = jnp.zeros((rows_out, block), dtype)
-        for r, v in enumerate(values):
-            out = jnp.where(row == r, v[None, :], out)
-        out_ref[...] = out
+        _store_rows(out_ref, [*at_t[0], *at_t[1], torque_max, tip_max, res_max])
 
     extra = _compiler_params(st, block, num_warps, interpret)
     out = pl.pallas_call(
@@ -1139,9 +1149,7 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
         acc = [rows[o + 2 * n + i * n: o + 2 * n + (i + 1) * n] for i in range(s)]
         o += 2 * n + s * n
         mbar = [[rows[o + min(j, m) * n + max(j, m)] for m in range(n)] for j in range(n)]
-        k = [params_ref[j] for j in range(n)]
-        damping = [params_ref[n + j] for j in range(n)]
-        static = [params_ref[2 * n + j] for j in range(n)]
+        k, damping, static, _ = _lane_params(params_ref, n)
         window = pl.program_id(0) // per_window
         k0, length = seg_ref[2 * window], seg_ref[2 * window + 1]
 
@@ -1168,12 +1176,8 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
             acc = [[ax.pick(accs[j], i) for j in range(n)] for i in range(s)]
         else:
             acc = accs
-        values = [*d, *v, *[x for row in acc for x in row], *[x for row in mbar for x in row], res]
-        row = jax.lax.broadcasted_iota(jnp.int32, (rows_out, block), 0)
-        out = jnp.zeros((rows_out, block), dtype)
-        for r, x in enumerate(values):
-            out = jnp.where(row == r, full(x)[None, :], out)
-        out_ref[...] = out
+        _store_rows(out_ref, [*d, *v, *[x for row in acc for x in row],
+                              *[x for row in mbar for x in row], res])
 
     out = pl.pallas_call(
         kernel,

@@ -102,7 +102,8 @@ def segment_scan(problem: rollout.Problem, w, state: SegmentState, starts, lengt
         def body(carry, xs):
             st, res_max = carry
             i, bp, bv, ba = xs
-            drive = integrate.StageDrive(bp @ w, bv @ w, ba @ w)
+            mm = _small.matmul  # as rollout's scan forms the drive
+            drive = integrate.StageDrive(mm(bp, w), mm(bv, w), mm(ba, w))
             new, res = integrate.gauss_step(dyn, problem.stiffness, problem.damping,
                                             problem.step, st, drive, problem.newton_iterations)
             live = i < n
@@ -198,16 +199,14 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
                          f"{problem.stiffness.dtype}'s resolution)")
     cw = cut(problem.n_steps, windows)
     W, n, s = cw.start.size, problem.n_joints, problem.stages
-    if W == 1:
-        passes = 1  # the serial simulation: nothing to correct
     dtype = problem.stiffness.dtype
     w = rollout.waypoints(problem, jnp.asarray(increments, dtype))  # (B, P, n)
     B = w.shape[0]
     dyn = problem.dynamics
 
-    def mass(d, pos):  # M(θ − δ), (..., n, n)
-        q = (pos - d).reshape(-1, n)
-        m = jax.vmap(lambda q: dyn.terms(q, jnp.zeros_like(q))[0])(q)
+    def mass(d, pos):  # M̄ = M(θ − δ) of an arm at rest (integrate.initial_state), (..., n, n)
+        m = jax.vmap(lambda d, p: integrate.initial_state(dyn, d, p, s).frozen_mass)(
+            d.reshape(-1, n), pos.reshape(-1, n))
         return m.reshape(d.shape + (n,))
 
     pos, vel, _ = _boundary_drive(problem, w, cw.start)  # (B, W, n)
@@ -245,55 +244,53 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
         x1 = jnp.concatenate([unl(out.deflection), unl(out.deflection_rate)], axis=-1)
         return x1, unl(out.stage_accel), unl(out.frozen_mass), jnp.max(unl(res), axis=(1, 2))
 
-    fd = W > 1
-    copies = 1 + 2 * n if fd else 1
+    zero = jnp.zeros((B,), dtype)
+
+    def metrics(x_T, res):
+        return jax.vmap(lambda *a: rollout.metrics_at_arrival(problem, *a))(
+            w[:, -1], x_T[:, :n], x_T[:, n:], zero, zero, res)
+
+    if W == 1:  # the serial simulation: nothing to correct
+        x1, _, _, res = run(x_g[:, :, None], a_g, m_g, 1)
+        return metrics(x1[:, 0, 0], res)
+
+    copies = 1 + 2 * n
     step = eps[None, None, :, None]
 
     def simulate(x0, a0, m0):
         """One pass: the windows from x0 (B, W, 2n), a0, m0 with their 2n copies → the base
-        lanes' ends (x (B, W, 2n), stage accelerations (B, W, s·n), M̄), Φ (B, W, 2n, 2n) and
-        Ψ (B, W, s·n, 2n) (None for one window) and the max residual (B,)."""
-        x1, a1, m1, res = run(x0[:, :, None] + dirs[None, None, :copies], a0, m0, copies)
+        lanes' ends (x (B, W, 2n), stage accelerations (B, W, s·n), M̄), Φ (B, W, 2n, 2n),
+        Ψ (B, W, s·n, 2n) and the max residual (B,)."""
+        x1, a1, m1, res = run(x0[:, :, None] + dirs[None, None], a0, m0, copies)
         a1 = a1.reshape(B, W, copies, s * n)
-        phi = psi = None
-        if fd:
-            phi = jnp.swapaxes((x1[:, :, 1:] - x1[:, :, :1]) / step, -1, -2)
-            psi = jnp.swapaxes((a1[:, :, 1:] - a1[:, :, :1]) / step, -1, -2)
+        phi = jnp.swapaxes((x1[:, :, 1:] - x1[:, :, :1]) / step, -1, -2)
+        psi = jnp.swapaxes((a1[:, :, 1:] - a1[:, :, :1]) / step, -1, -2)
         return x1[:, :, 0], a1[:, :, 0], m1[:, :, 0], phi, psi, res
 
+    def sweep(carry, rows):
+        """x_{w+1} = F_w(start_w) + Φ_w (x_w − start_w), likewise the stage accelerations (M̄
+        is the Newton matrix only and goes uncorrected); emits window w's corrected start."""
+        x, a = carry
+        end_x, end_a, phi_k, psi_k, start_k = rows
+        dx = x - start_k
+        return (end_x + _elementwise("bij,bj->bi", phi_k, dx),
+                end_a + _elementwise("bij,bj->bi", psi_k, dx)), (x, a)
+
     x_start, a_start, m_start = x_g, a_g, m_g
-    for p in range(passes):
+    for _ in range(passes):
         # Every pass runs the copies: one kernel shape for all passes, so the program holds
         # one segment kernel (a pass of the base lanes alone was a second one: 1.9 s more
-        # compile, deviceless H100), and each pass's Φ is taken at its own starts.
+        # compile, deviceless H100), and each pass's Φ is taken at its own starts. The
+        # residual is the last pass's: pass 1 starts every window's predictor from zero stage
+        # accelerations, a residual the serial run never sees (a divergence there shows as
+        # non-finite values instead).
         base_x, base_a, base_m, phi, psi, res = simulate(x_start, a_start, m_start)
-        # The residual is the last pass's: pass 1 starts every window's predictor from zero
-        # stage accelerations, a residual the serial run never sees (a divergence there shows
-        # as non-finite values instead).
-        # The serial sweep: x_{w+1} = F_w(start_w) + Φ_w (x_w − start_w), likewise the stage
-        # accelerations; M̄ is the Newton matrix only and goes uncorrected. A scan over the
-        # windows: one small program, whatever W.
-        def sweep(x, rows):
-            end_x, end_a, phi_k, psi_k, start_k = rows
-            dx = x - start_k
-            if fd:
-                return (end_x + _elementwise("bij,bj->bi", phi_k, dx),
-                        end_a + _elementwise("bij,bj->bi", psi_k, dx)), x
-            return (end_x, end_a), x
-
-        rows = [jnp.swapaxes(v, 0, 1) for v in (base_x, base_a) + ((phi, psi) if fd else
-                                                                 (base_x, base_a)) + (x_start,)]
-
-        def body(carry, rows):
-            (x_next, a_next), x_here = sweep(carry[0], rows)
-            return (x_next, a_next), (x_here, carry[1])
-
-        a0 = a_g[:, 0].reshape(B, s * n)
-        (x_T, _), (xs, accs) = jax.lax.scan(body, (x_g[:, 0], a0), rows)
+        rows = [jnp.swapaxes(v, 0, 1) for v in (base_x, base_a, phi, psi, x_start)]
+        # A scan over the windows: one small program, whatever W.
+        (x_T, _), (xs, accs) = jax.lax.scan(sweep, (x_g[:, 0], a_g[:, 0].reshape(B, s * n)),
+                                            rows)
         x_start = jnp.swapaxes(xs, 0, 1)  # (B, W, 2n): each window's corrected start
         a_start = jnp.swapaxes(accs, 0, 1).reshape(B, W, s, n)
         m_start = jnp.concatenate([m_g[:, :1], base_m[:, :-1]], axis=1)
-    zero = jnp.zeros((B,), dtype)
-    return jax.vmap(lambda *a: rollout.metrics_at_arrival(problem, *a))(
-        w[:, -1], x_T[:, :n], x_T[:, n:], zero, zero, res)
+    return metrics(x_T, res)
 

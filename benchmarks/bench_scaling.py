@@ -140,7 +140,8 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--dt", type=float, default=SETTING["dt"])
     p.add_argument("--integrator", default=SETTING["integrator"], choices=("gl2", "gl3"))
-    p.add_argument("--kernel", default=SETTING["kernel"], choices=("vmap", "pallas", "pallas-stages", "llvm"))
+    p.add_argument("--kernel", default=SETTING["kernel"],
+                   choices=("vmap", "pallas", "pallas-stages", "llvm"))
     p.add_argument("--record", action="store_true", help="write the RESULTS.md section")
     p.add_argument("--from-json", metavar="PATH",
                    help="plot and record a saved run, measure nothing")

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from flexjax import _small
 from flexjax.dynamics import Dynamics
 
 
@@ -68,7 +69,7 @@ def vibration_energy(
     q = motor_pos - deflection
     qd = -deflection_rate if motor_vel is None else motor_vel - deflection_rate
     mass, _ = dyn.terms(q, jnp.zeros_like(q))
-    kinetic = 0.5 * qd @ (mass @ qd)
+    kinetic = 0.5 * _small.matmul(qd, _small.matmul(mass, qd))
     e = deflection - static
     q_star = motor_pos - static
 

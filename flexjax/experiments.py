@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from flexjax import baselines, cpu_kernel, gpu_kernel, lanes, rollout, windows
+from flexjax import _small, baselines, cpu_kernel, gpu_kernel, lanes, rollout, windows
 from flexjax import objective as obj
 from flexjax import trajectory as traj
 from flexjax.errors import ConfigError
@@ -351,7 +351,17 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
                   else cpu_kernel.simulate_batch_cpu)
     layout = "stages" if kernel == "pallas-stages" else "lanes"
 
+    # With a lane kernel on a GPU the contractions left outside it (the endpoint constraints'
+    # kinematics, the windows' M̄) are a few per particle: elementwise, XLA fuses them, where
+    # as dots each would be a GEMM fusion that XLA autotunes while compiling.
+    small_dots = ("elementwise" if kernel != "scan" and jax.default_backend() == "gpu"
+                  else None)
+
     def fitness_of(prob, x):
+        with _small.dots(small_dots) if small_dots else contextlib.nullcontext():  # at trace
+            return _fitness_of(prob, x)
+
+    def _fitness_of(prob, x):
         inc = x.reshape(x.shape[0], N, n)
         if at_arrival:  # energies at T: the settle window after T is not needed
             prob = rollout.motion_only(prob)

@@ -1126,28 +1126,37 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
 
     wf = flat(w)
     d0, v0, a0, m0 = (flat(x) for x in state)
-    rows_in = [wf[:, r, j] for r in range(P) for j in range(n)]
-    rows_in += [d0[:, j] for j in range(n)] + [v0[:, j] for j in range(n)]
-    rows_in += [a0[:, i, j] for i in range(s) for j in range(n)]
-    rows_in += [m0[:, j, m] for j in range(n) for m in range(n)]
-    lanes_in = _pad_to_pow2(stack_lane_rows(rows_in, gpu=not interpret))  # (rows, W·Lp)
+    gpu = not interpret
+    # Two inputs: the waypoints, which the stages layout re-reads every step, apart from the
+    # start state, read once, so that the step's load and split are the waypoints' P·n rows
+    # alone (with the state in the same array they were twice as many: 2 s more Triton
+    # compile, deviceless H100).
+    way_in = _pad_to_pow2(stack_lane_rows([wf[:, r, j] for r in range(P) for j in range(n)],
+                                          gpu))  # (rows, W·Lp)
+    rows_x = [d0[:, j] for j in range(n)] + [v0[:, j] for j in range(n)]
+    rows_x += [a0[:, i, j] for i in range(s) for j in range(n)]
+    rows_x += [m0[:, j, m] for j in range(n) for m in range(n)]
+    state_in = _pad_to_pow2(stack_lane_rows(rows_x, gpu))  # (rows, W·Lp)
     basis, basis_rows = _basis_input(problem, st)
     params = _params_input(problem)
     seg = _pad_to_pow2(jnp.asarray(np.stack([np.asarray(starts), np.asarray(lengths)], axis=1)
                                    .reshape(-1), jnp.int32))
     per_window = Lp // block
-    rows_w = lanes_in.shape[0]
+    rows_w, rows_s = way_in.shape[0], state_in.shape[0]
     n_out = 2 * n + s * n + n * n + 1
     rows_out = _pow2(n_out)
 
-    def kernel(w_ref, basis_ref, params_ref, seg_ref, out_ref):
-        rows = [x.reshape(block) for x in jnp.split(w_ref[...], rows_w, axis=0)]
-        wl = [[rows[r * n + j] for j in range(n)] for r in range(P)]
-        o = P * n
-        d = rows[o: o + n]
-        v = rows[o + n: o + 2 * n]
-        acc = [rows[o + 2 * n + i * n: o + 2 * n + (i + 1) * n] for i in range(s)]
-        o += 2 * n + s * n
+    def kernel(w_ref, x_ref, basis_ref, params_ref, seg_ref, out_ref):
+        if layout == "stages":  # the step reads its waypoints itself (_step_inputs)
+            wl = None
+        else:
+            rows = [x.reshape(block) for x in jnp.split(w_ref[...], rows_w, axis=0)]
+            wl = [[rows[r * n + j] for j in range(n)] for r in range(P)]
+        rows = [x.reshape(block) for x in jnp.split(x_ref[...], rows_s, axis=0)]
+        d = rows[:n]
+        v = rows[n: 2 * n]
+        acc = [rows[2 * n + i * n: 2 * n + (i + 1) * n] for i in range(s)]
+        o = 2 * n + s * n
         mbar = [[rows[o + min(j, m) * n + max(j, m)] for m in range(n)] for j in range(n)]
         k, damping, static, _ = _lane_params(params_ref, n)
         window = pl.program_id(0) // per_window
@@ -1185,6 +1194,7 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
         grid=(W * per_window,),
         in_specs=[
             pl.BlockSpec((rows_w, block), lambda i: (0, i)),
+            pl.BlockSpec((rows_s, block), lambda i: (0, i)),
             pl.BlockSpec(basis.shape, lambda i: (0,) * basis.ndim),
             pl.BlockSpec(params.shape, lambda i: (0,)),
             pl.BlockSpec(seg.shape, lambda i: (0,)),
@@ -1192,7 +1202,7 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
         out_specs=pl.BlockSpec((rows_out, block), lambda i: (0, i)),
         interpret=interpret,
         **_compiler_params(st, block, num_warps, interpret),
-    )(lanes_in, basis, params, seg)
+    )(way_in, state_in, basis, params, seg)
     out = out[:n_out].reshape(n_out, W, Lp)[:, :, :L]  # (values, W, L)
     mv = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
     o = 2 * n + s * n

@@ -223,6 +223,12 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
     eps = jnp.asarray(np.repeat(np.asarray(FD_STEP), n), dtype)  # (2n,)
     dirs = jnp.concatenate([jnp.zeros((1, 2 * n), dtype), jnp.diag(eps)])  # (1 + 2n, 2n)
 
+    # One jitted function for every pass: its later calls reuse the first's trace, so the
+    # segment kernel is traced and lowered once, not once a pass (a Pallas kernel's lowering
+    # to Triton is some 0.5 s; XLA inlines the calls again).
+    segment_call = jax.jit(lambda ww, st: segment(problem, ww, st, cw.start, cw.length,
+                                                  cw.steps))
+
     def run(x0, a0, m0, copies):
         """Simulates every window of every particle from x0 (B, W, C, 2n) (C copies), the
         stage accelerations a0 (B, W, s, n) and M̄ m0 (B, W, n, n); lanes grouped by window."""
@@ -235,8 +241,7 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
         st = SegmentState(lanes(x0[..., :n]), lanes(x0[..., n:]), lanes(a0, True),
                           lanes(m0, True))
         ww = jnp.broadcast_to(w[None, :, None], (W, B, copies) + w.shape[1:])
-        out, res = segment(problem, ww.reshape((W, B * copies) + w.shape[1:]), st, cw.start,
-                           cw.length, cw.steps)
+        out, res = segment_call(ww.reshape((W, B * copies) + w.shape[1:]), st)
 
         def unl(v):  # (W, B·C, ...) → (B, W, C, ...)
             return jnp.swapaxes(v.reshape((W, B, copies) + v.shape[2:]), 0, 1)

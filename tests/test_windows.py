@@ -363,3 +363,38 @@ def test_cp_pso_with_windows_follows_the_serial_swarm(pso_runs):
                                rtol=3e-5)
     np.testing.assert_array_equal(np.asarray(four.best_position),
                                   np.asarray(one.best_position))
+
+
+def _primitives(jaxpr) -> list[str]:
+    """Every primitive's name in a jaxpr and the jaxprs its equations hold, recursively."""
+    names = []
+    for eqn in jaxpr.eqns:
+        names.append(eqn.primitive.name)
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                inner = getattr(sub, "jaxpr", sub)
+                if hasattr(inner, "eqns"):
+                    names += _primitives(inner)
+    return names
+
+
+@pytest.mark.parametrize("n_windows", [1, 4])
+def test_lane_kernel_fitness_on_a_gpu_holds_no_dot(monkeypatch, n_windows):
+    """With a lane kernel on a GPU the contractions outside it (the endpoint constraints'
+    kinematics, E_vib, the windows' M̄) are traced elementwise: no dot_general, which XLA would
+    make a GEMM fusion to autotune while compiling. The scan keeps its dots (the check can
+    see them). Traced only (the GPU is simulated by ``jax.default_backend``)."""
+    from flexjax import experiments
+    from flexjax.io.config import load_config, with_overrides
+
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    counts = {}
+    for kernel in ("pallas-stages", "scan"):
+        cfg = with_overrides(load_config("fast_a"), {
+            "simulation.kernel": kernel, "simulation.windows": n_windows,
+            "simulation.dtype": "float64", "optimizer.swarm": 4})
+        opt = experiments.make_optimisation(experiments.make_setup(cfg))
+        x = jnp.zeros((4, opt.params.lower.shape[0]), jnp.float64)
+        counts[kernel] = _primitives(jax.make_jaxpr(opt.fitness)(x).jaxpr).count("dot_general")
+    assert counts["pallas-stages"] == 0
+    assert counts["scan"] > 0

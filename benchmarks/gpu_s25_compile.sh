@@ -18,7 +18,7 @@ for k in $(seq 1 ${REPEATS:-1}); do
       timeout ${T_RUN:-120} python3 benchmarks/bench_gpu.py --skip-throughput --skip-shipped \
       --expa-iterations 200 --expa-dts 0.0125 --swarms "" --kernel pallas-stages \
       --windows $windows > $log_file 2>&1
-    line=$(grep "exp A paper scale" $log_file | sed 's/.*compile_s/compile_s/' | cut -c1-90)
+    line=$(grep "exp A paper scale" $log_file | sed 's/.*compile_s/compile_s/' | cut -c1-140)
     times=$(grep -o "RunHloPasses for jit_unbatched time: [0-9.]* [a-z]*\|IR emission for jit_unbatched time: [0-9.]* [a-z]*" $log_file | sed 's/ for jit_unbatched time://' | tr '\n' ' ')
     echo "$label r$k W=$windows $line | $times" | tee -a $OUT/summary.txt
     { echo "== $label r$k"; grep -v "gpu_compiler.cc:593" $log_file | grep -i "time:\|spill\|error" | cut -c1-220; } >> $OUT/timers.txt

@@ -414,6 +414,11 @@ def test_endpoint_bound_requires_circle():
         ({"swarm": 0}, "optimizer.swarm"),
         ({"iterations": 0}, "optimizer.iterations"),
         ({"iterations": -5}, "optimizer.iterations"),
+        ({"iterations": C.MAX_ITERATIONS + 1}, "optimizer.iterations"),
+        ({"iterations": 600_000, "swarm": 4096}, "optimizer.iterations"),  # int32 evaluations
+        ({"hybrid_pso_iterations": 600_000, "swarm": 4096}, "optimizer.hybrid_pso_iterations"),
+        ({"chunk": C.MAX_ITERATIONS + 1}, "optimizer.chunk"),
+        ({"gradient_steps": C.MAX_ITERATIONS + 1}, "optimizer.gradient_steps"),
         ({"method": "adam"}, "optimizer.method"),
         ({"c1": 1.0, "c2": 1.0}, "optimizer.c1"),
         ({"penalty": -1.0}, "optimizer.penalty"),
@@ -438,6 +443,14 @@ def test_endpoint_bound_requires_circle():
 )
 def test_bad_optimizer(optimizer, field):
     assert _error(_minimal(optimizer=optimizer)).field == field
+
+
+def test_iteration_bounds_admit_their_limits():
+    opt = C.parse_config(_minimal(optimizer={"iterations": C.MAX_ITERATIONS, "swarm": 64}))
+    assert opt.optimizer.iterations == C.MAX_ITERATIONS
+    swarm = C.MAX_EVALUATIONS // 1001  # (1000 + 1) × swarm within the int32 count
+    assert C.parse_config(_minimal(optimizer={"iterations": 1000, "swarm": swarm})
+                          ).optimizer.swarm == swarm
 
 
 def test_gradient_method_needs_smooth_penalty_under_constraints():

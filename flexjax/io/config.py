@@ -161,7 +161,7 @@ class OptimizerConfig:
     """CP-PSO and gradient optimiser settings, objective and robustness options."""
 
     method: str = "cp-pso"  # "cp-pso" | "gradient" | "hybrid"
-    iterations: int = 200  # PSO iterations m >= 1
+    iterations: int = 200  # PSO iterations m, 1..MAX_ITERATIONS; (m + 1) × swarm < 2**31
     swarm: int = 64  # particles >= 1
     c1: float = 2.05  # self-learning factor >= 0
     c2: float = 2.05  # group-learning factor >= 0; c1 + c2 > 4 for PSO methods
@@ -171,7 +171,7 @@ class OptimizerConfig:
     objective: str = "residual_vibration_energy"  # | "residual_elastic_energy" (paper's V_d)
     search_deg: float = 4.0  # half-width of the search box for each increment, > 0
     velocity_clamp_deg: float = 1.0  # per-iteration velocity clamp, > 0
-    chunk: int = 10  # iterations per device call (progress / checkpoint granularity), >= 1
+    chunk: int = 10  # iterations per device call (progress / checkpoints), 1..MAX_ITERATIONS
     learning_rate: float = 1e-3  # gradient / hybrid step size, > 0
     gradient_steps: int = 100  # gradient / hybrid steps, >= 1
     hybrid_pso_iterations: int = 50  # hybrid: PSO iterations before the gradient polish, >= 1
@@ -325,6 +325,12 @@ def builtin_config_text(name: str) -> str:
 MAX_STEPS = 5_000_000
 #: The largest PRNG seed: JAX's 32-bit keys keep the low 32 bits only (2**32 would be seed 0).
 MAX_SEED = 2**32 - 1
+#: The most iterations (or gradient steps, or iterations a chunk) of one run: the swarm's
+#: iteration count is an int32 on the device, and each iteration keeps a float of history.
+MAX_ITERATIONS = 1_000_000
+#: The most fitness evaluations of one CP-PSO run, (iterations + 1) × swarm: the swarm state
+#: counts them in an int32.
+MAX_EVALUATIONS = 2**31 - 1
 #: The most stiffness samples of the robust objective (each multiplies every fitness call).
 MAX_ROBUST_SAMPLES = 1024
 #: The most interior waypoints of a task (each is N·n search dimensions for the optimiser).
@@ -706,7 +712,7 @@ def _parse_optimizer(t: dict[str, Any]) -> OptimizerConfig:
     d = OptimizerConfig()
     cfg = OptimizerConfig(
         method=_choice(t, p, "method", d.method, _METHODS),
-        iterations=_integer(t, p, "iterations", d.iterations, ge=1),
+        iterations=_integer(t, p, "iterations", d.iterations, ge=1, le=MAX_ITERATIONS),
         swarm=_integer(t, p, "swarm", d.swarm, ge=1),
         c1=_number(t, p, "c1", d.c1, ge=0.0, le=10.0),
         c2=_number(t, p, "c2", d.c2, ge=0.0, le=10.0),
@@ -716,11 +722,12 @@ def _parse_optimizer(t: dict[str, Any]) -> OptimizerConfig:
         objective=_choice(t, p, "objective", d.objective, _OBJECTIVES),
         search_deg=_number(t, p, "search_deg", d.search_deg, gt=0.0),
         velocity_clamp_deg=_number(t, p, "velocity_clamp_deg", d.velocity_clamp_deg, gt=0.0),
-        chunk=_integer(t, p, "chunk", d.chunk, ge=1),
+        chunk=_integer(t, p, "chunk", d.chunk, ge=1, le=MAX_ITERATIONS),
         learning_rate=_number(t, p, "learning_rate", d.learning_rate, gt=0.0),
-        gradient_steps=_integer(t, p, "gradient_steps", d.gradient_steps, ge=1),
+        gradient_steps=_integer(t, p, "gradient_steps", d.gradient_steps, ge=1,
+                                le=MAX_ITERATIONS),
         hybrid_pso_iterations=_integer(
-            t, p, "hybrid_pso_iterations", d.hybrid_pso_iterations, ge=1
+            t, p, "hybrid_pso_iterations", d.hybrid_pso_iterations, ge=1, le=MAX_ITERATIONS
         ),
         robust_stiffness_rel=_number(
             t, p, "robust_stiffness_rel", d.robust_stiffness_rel, ge=0.0, le=0.9
@@ -729,6 +736,12 @@ def _parse_optimizer(t: dict[str, Any]) -> OptimizerConfig:
                                 le=MAX_ROBUST_SAMPLES),
         robust_mode=_choice(t, p, "robust_mode", d.robust_mode, _ROBUST_MODES),
     )
+    for key in ("iterations", "hybrid_pso_iterations"):
+        evaluations = (getattr(cfg, key) + 1) * cfg.swarm
+        if evaluations > MAX_EVALUATIONS:
+            raise ConfigError(f"optimizer.{key}", f"({key} + 1) × swarm must be at most "
+                              f"{MAX_EVALUATIONS} fitness evaluations (an int32 count), got "
+                              f"{evaluations}")
     if cfg.robust_stiffness_rel > 0 and cfg.robust_samples == 1:
         raise ConfigError("optimizer.robust_samples", "must be > 1 with optimizer."
                           "robust_stiffness_rel > 0 (one sample is the nominal objective)")

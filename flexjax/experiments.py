@@ -239,6 +239,7 @@ class Optimisation:
     margins: Any  # (..., N, n) increments -> (..., m) constraint margins (≥ 0 satisfied)
     n_increment_constraints: int
     kernel: str = "scan"  # the simulation.kernel the fitness runs ("auto" resolved)
+    windows: int = 1  # the simulation.windows it runs ("auto" resolved)
 
 
 def _endpoint_fn(setup: Setup):
@@ -276,6 +277,41 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
     if backend == "gpu" and lanes.model_is_concrete(problem):
         return "pallas-stages"
     return "scan"
+
+
+#: ``simulation.windows = "auto"``: GPU threads the windows' lanes should come to, about twice
+#: what an H100 keeps resident at the kernels' 255 registers a thread (256 a multiprocessor ×
+#: 132): experiment A's 64 particles in 29 windows (× 9 lanes × 4 stage threads, 66,816),
+#: the fastest count measured (0.585 s, against 0.66–0.72 s at 11 windows and 0.63–0.92 s at
+#: 55; benchmarks/RESULTS.md, sessions 24–25).
+AUTO_WINDOW_THREADS = 67_584
+#: ``"auto"``'s shortest window [steps]: the guess a window starts from is corrected to ~3e-5
+#: of E_vib at 50–55 steps (experiment A at 29 windows, fast_a at 10: tests/test_windows.py,
+#: benchmarks/bench_windows.py); shorter windows leave more (fast_a at 18 steps: 2.3e-4).
+AUTO_WINDOW_MIN_STEPS = 50
+
+
+def resolve_windows(cfg: cfgmod.Config, problem: rollout.Problem, kernel: str) -> int:
+    """``simulation.windows`` as run (``kernel`` resolved). ``"auto"`` is 1 but on a GPU with a
+    Pallas kernel, float64 and an objective at arrival, where it is the most windows that keep
+    the threads within :data:`AUTO_WINDOW_THREADS` (a swarm's lanes: particles × stiffness
+    samples × tasks, each window's 2n + 1 lanes, a thread per lane and stage in the stages
+    layout) and each window at least :data:`AUTO_WINDOW_MIN_STEPS` steps long; 1 where that
+    leaves fewer than 2. Above a few hundred particles a GPU is full without windows."""
+    windows = cfg.simulation.windows
+    if windows != "auto":
+        return windows
+    if (jax.default_backend() != "gpu" or kernel not in ("pallas", "pallas-stages")
+            or cfg.simulation.dtype != "float64"
+            or cfg.optimizer.objective not in rollout.AT_ARRIVAL):
+        return 1
+    o = cfg.optimizer
+    lanes_per_window = (o.swarm * o.robust_samples * len(cfg.tasks())
+                        * (2 * problem.n_joints + 1))
+    threads = lanes_per_window * (lanes._pow2(problem.stages) if kernel == "pallas-stages"
+                                  else 1)
+    w = min(AUTO_WINDOW_THREADS // threads, problem.n_steps // AUTO_WINDOW_MIN_STEPS, 1024)
+    return w if w >= 2 else 1
 
 
 def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> Optimisation:
@@ -323,7 +359,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     at_arrival = energy_field in rollout.AT_ARRIVAL
 
     kernel = resolve_kernel(cfg.simulation.kernel, problem)
-    n_windows = cfg.simulation.windows
+    n_windows = resolve_windows(cfg, problem, kernel)
     if n_windows > 1:
         if not at_arrival:
             raise ConfigError("simulation.windows", f"> 1 needs an objective taken at arrival "
@@ -400,7 +436,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
     )
     return Optimisation(
         setup, problem, params, fitness, fitness_of, margins,
-        N * len(joint_idx) if max_inc is not None else 0, kernel,
+        N * len(joint_idx) if max_inc is not None else 0, kernel, n_windows,
     )
 
 
@@ -473,11 +509,13 @@ def _resume_fingerprint(cfg: cfgmod.Config) -> dict:
             for key, value in d[section].items() if (section, key) not in _RESUME_FREE}
 
 
-def _ran_on(kernel: str) -> dict:
+def _ran_on(kernel: str, windows: int = 1) -> dict:
     """Where a run's fitness is computed: a resume elsewhere continues the same swarm, but its
     floating-point sums may differ in the last digits, so it need not end where an uninterrupted
-    run would."""
-    return {"kernel": kernel, "device": jax.devices()[0].device_kind, "jax": jax.__version__}
+    run would (and with other windows, ``simulation.windows = "auto"`` on another device, in
+    the fifth)."""
+    return {"kernel": kernel, **({"windows": windows} if windows > 1 else {}),
+            "device": jax.devices()[0].device_kind, "jax": jax.__version__}
 
 
 def _differing(saved: dict, now: dict) -> list:
@@ -589,7 +627,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
 
         checkpointer = Checkpointer(checkpoint_dir, keep=ck.keep)
         fingerprint = _resume_fingerprint(opt.setup.cfg)
-        ran_on = _ran_on(opt.kernel)
+        ran_on = _ran_on(opt.kernel, opt.windows)
         if resume and checkpointer.latest_step() is not None:
             state, meta = _restore_for_resume(checkpointer, state_shape, fingerprint, seeds)
             history = [list(h) for h in meta["history"]]
@@ -802,6 +840,7 @@ def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) 
             "compile_time_s": run["compile_time_s"],
             "dt_s": opt.problem.step,
             "kernel": opt.kernel,
+            "windows": opt.windows,
             "joint_names": list(setups[0].robot.joint_names),
             "versions": res.versions(),
             "config": cfgmod.config_to_dict(cfg),
@@ -981,6 +1020,7 @@ def evaluate_and_write(out, opt: Optimisation, run: dict, figures: bool,
         "method": setup.cfg.optimizer.method,
         "dt_s": opt.problem.step,
         "kernel": opt.kernel,
+        "windows": opt.windows,
         "joint_names": list(setup.robot.joint_names),
         "seed": run["seeds"][best_index],
         "versions": res.versions(),

@@ -136,7 +136,8 @@ def test_reproduce_out_that_is_a_file_is_one_line_exit_2(tmp_path, capsys):
 def test_a_swarm_beyond_the_devices_memory_is_one_line_exit_2(tmp_path, capsys):
     out = tmp_path / "out"
     code = main(["optimize", QUICK, "--out", str(out), "--quiet", "--no-figures",
-                 "--set", "optimizer.swarm=1000000000"])  # ~1 TiB of swarm state
+                 "--set", "optimizer.swarm=1000000000",  # ~1 TiB of swarm state
+                 "--set", "optimizer.iterations=1"])  # (1 + 1) × swarm within int32
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1, err
     assert err[0].startswith("flexjax: error: optimizer.swarm: 1000000000 particles"), err[0]

@@ -416,7 +416,8 @@ def test_endpoint_bound_requires_circle():
         ({"iterations": -5}, "optimizer.iterations"),
         ({"iterations": C.MAX_ITERATIONS + 1}, "optimizer.iterations"),
         ({"iterations": 600_000, "swarm": 4096}, "optimizer.iterations"),  # int32 evaluations
-        ({"hybrid_pso_iterations": 600_000, "swarm": 4096}, "optimizer.hybrid_pso_iterations"),
+        ({"method": "hybrid", "penalty_kind": "smooth", "hybrid_pso_iterations": 600_000,
+          "swarm": 4096}, "optimizer.hybrid_pso_iterations"),
         ({"chunk": C.MAX_ITERATIONS + 1}, "optimizer.chunk"),
         ({"gradient_steps": C.MAX_ITERATIONS + 1}, "optimizer.gradient_steps"),
         ({"method": "adam"}, "optimizer.method"),
@@ -451,6 +452,9 @@ def test_iteration_bounds_admit_their_limits():
     swarm = C.MAX_EVALUATIONS // 1001  # (1000 + 1) × swarm within the int32 count
     assert C.parse_config(_minimal(optimizer={"iterations": 1000, "swarm": swarm})
                           ).optimizer.swarm == swarm
+    # a cp-pso run leaves hybrid_pso_iterations unused: not held to the count
+    assert C.parse_config(_minimal(optimizer={"iterations": 1, "swarm": 10**9})
+                          ).optimizer.swarm == 10**9
 
 
 def test_gradient_method_needs_smooth_penalty_under_constraints():

@@ -269,7 +269,7 @@ def test_simulate_windows_refuses_a_settle_window_and_no_pass():
             windows.simulate_windows(q, x, 4, passes=passes)
 
 
-@pytest.mark.parametrize("value", [0, 1025, 2.5, True])
+@pytest.mark.parametrize("value", [0, 1025, 2.5, True, "many"])
 def test_config_windows_out_of_range_is_a_config_error(value):
     from flexjax.io.config import load_config, with_overrides
 
@@ -278,6 +278,52 @@ def test_config_windows_out_of_range_is_a_config_error(value):
     assert info.value.field == "simulation.windows"
     assert with_overrides(load_config("fast_a"), {"simulation.windows": 1024}) \
         .simulation.windows == 1024
+
+
+def _resolved_windows(monkeypatch, backend, **over):
+    """``make_optimisation``'s windows for fast_a with ``over`` (config keys), the default
+    backend reported as ``backend`` (the resolution only; nothing is compiled)."""
+    from flexjax import experiments
+    from flexjax.io.config import load_config, with_overrides
+
+    monkeypatch.setattr(jax, "default_backend", lambda: backend)
+    cfg = with_overrides(load_config("fast_a"), over)
+    assert cfg.simulation.windows == over.get("simulation.windows", "auto")
+    return experiments.make_optimisation(experiments.make_setup(cfg)).windows
+
+
+def test_auto_windows_fill_a_gpu_with_a_small_swarm(monkeypatch):
+    """"auto" (the default): on a GPU with the stages kernel, fast_a's 64 particles (9 lanes a
+    window, 4 stage threads a lane) get 67,584 // 2,304 = 29 windows by the thread budget, cut
+    to 495 // 50 = 9 by the shortest window; experiment A's 1,595 steps at gl3 12.5 ms keep the
+    29 measured fastest there. Bigger swarms get fewer, 1 where the GPU is full without them."""
+    from flexjax import experiments
+
+    assert experiments.AUTO_WINDOW_THREADS // (64 * 9 * 4) == 29
+    gpu = {"simulation.kernel": "pallas-stages"}
+    assert _resolved_windows(monkeypatch, "gpu", **gpu) == 495 // 50
+    assert _resolved_windows(monkeypatch, "gpu", **gpu, **{"task.duration_s": 20.0,
+                                                           "simulation.dt": 0.0125}) == 29
+    assert _resolved_windows(monkeypatch, "gpu", **gpu, **{"task.duration_s": 20.0,
+                                                           "optimizer.swarm": 256}) == 7
+    assert _resolved_windows(monkeypatch, "gpu", **gpu, **{"optimizer.swarm": 1024}) == 1
+    # the lanes layout: a thread a lane
+    assert _resolved_windows(monkeypatch, "gpu", **{"simulation.kernel": "pallas",
+                                                    "task.duration_s": 20.0,
+                                                    "simulation.dt": 0.0125}) == 31
+
+
+def test_auto_windows_are_one_where_windows_do_not_pay_or_cannot_run(monkeypatch):
+    """"auto" is 1 on a CPU (throughput-bound: windows only add work), with the scan or the
+    LLVM kernel, in float32 and for an objective over the settle window; an explicit count
+    stands."""
+    stages = {"simulation.kernel": "pallas-stages"}
+    assert _resolved_windows(monkeypatch, "cpu") == 1
+    assert _resolved_windows(monkeypatch, "cpu", **stages) == 1
+    assert _resolved_windows(monkeypatch, "gpu", **{"simulation.kernel": "scan"}) == 1
+    assert _resolved_windows(monkeypatch, "gpu", **stages, **{"simulation.dtype": "float32"}) == 1
+    assert _resolved_windows(monkeypatch, "cpu", **{"simulation.kernel": "scan",
+                                                    "simulation.windows": 4}) == 4
 
 
 def test_cli_windows_zero_is_one_line_exit_2(tmp_path, capsys):

@@ -148,12 +148,15 @@ class SimulationConfig:
     # elsewhere) | "pallas-stages" (the same kernel with a particle's stage evaluations on
     # parallel threads: a shorter serial step, for swarms too small to fill a GPU)
     kernel: str = "auto"
-    # Time-parallel windows of CP-PSO's simulations (flexjax.windows), 1..1024: 1 simulates each
-    # particle's horizon step after step; W > 1 cuts it into W windows run side by side and
-    # joined by two correction passes (the same energies to ~1e-4 relative; for small swarms on
-    # a GPU, whose SMs one particle a lane leaves idle). Needs an objective taken at arrival and
-    # the "scan", "pallas" or "pallas-stages" kernel ("auto" picks one).
-    windows: int = 1
+    # Time-parallel windows of CP-PSO's simulations (flexjax.windows), 1..1024 or "auto": 1
+    # simulates each particle's horizon step after step; W > 1 cuts it into W windows run side
+    # by side and joined by two correction passes (the same energies to ~1e-4 relative; for
+    # small swarms on a GPU, whose SMs one particle a lane leaves idle). W > 1 needs an
+    # objective taken at arrival, float64 and the "scan", "pallas" or "pallas-stages" kernel.
+    # "auto" (experiments.resolve_windows): on a GPU with a Pallas kernel, float64 and an
+    # objective at arrival, as many windows as fill the device, each at least 50 steps long;
+    # else 1.
+    windows: int | str = "auto"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -702,7 +705,8 @@ def _parse_simulation(t: dict[str, Any]) -> SimulationConfig:
         dtype=_choice(t, p, "dtype", d.dtype, _DTYPES),
         integrator=_choice(t, p, "integrator", d.integrator, _INTEGRATORS),
         kernel=_choice(t, p, "kernel", d.kernel, _KERNELS),
-        windows=_integer(t, p, "windows", d.windows, ge=1, le=1024),
+        windows=("auto" if t.get("windows", d.windows) == "auto"
+                 else _integer(t, p, "windows", None, ge=1, le=1024, also='or "auto"')),
     )
 
 
@@ -736,7 +740,8 @@ def _parse_optimizer(t: dict[str, Any]) -> OptimizerConfig:
                                 le=MAX_ROBUST_SAMPLES),
         robust_mode=_choice(t, p, "robust_mode", d.robust_mode, _ROBUST_MODES),
     )
-    for key in ("iterations", "hybrid_pso_iterations"):
+    pso_count = {"cp-pso": "iterations", "hybrid": "hybrid_pso_iterations"}
+    for key in [pso_count[cfg.method]] if cfg.method in pso_count else []:
         evaluations = (getattr(cfg, key) + 1) * cfg.swarm
         if evaluations > MAX_EVALUATIONS:
             raise ConfigError(f"optimizer.{key}", f"({key} + 1) × swarm must be at most "
@@ -979,12 +984,15 @@ def _number(t: Mapping[str, Any], prefix: str, key: str, default: float, **bound
     return x
 
 
-def _integer(t: Mapping[str, Any], prefix: str, key: str, default: int, **bounds) -> int:
+def _integer(t: Mapping[str, Any], prefix: str, key: str, default: int, also: str = "",
+             **bounds) -> int:
+    """``t[key]`` checked as an integer within ``bounds`` (``default`` where absent); ``also``
+    names what else the field takes, for the message."""
     field = f"{prefix}.{key}"
     value = t.get(key)
     if value is None:
         return int(default)
-    bound = _bounds_text(**bounds)
+    bound = f"{_bounds_text(**bounds)} {also}".strip()
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(field, f"must be an integer {bound}, got {_describe(value)}".strip())
     if not _in_bounds(value, **bounds):

@@ -285,6 +285,10 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
 #: the fastest count measured (0.585 s, against 0.66–0.72 s at 11 windows and 0.63–0.92 s at
 #: 55; benchmarks/RESULTS.md, sessions 24–25).
 AUTO_WINDOW_THREADS = 67_584
+#: ``"auto"``'s most lanes (particles × stiffness samples × tasks): fast_a's time per iteration
+#: on an H100 went from 4.91 to 3.08 ms with 9 windows at 64 particles, but from 5.02 to 5.12 ms
+#: with 7 at 256 (benchmarks/gpu_h100_s25/call4).
+AUTO_WINDOW_MAX_LANES = 128
 #: ``"auto"``'s shortest window [steps]: the guess a window starts from is corrected to ~3e-5
 #: of E_vib at 50–55 steps (experiment A at 29 windows, fast_a at 10: tests/test_windows.py,
 #: benchmarks/bench_windows.py); shorter windows leave more (fast_a at 18 steps: 2.3e-4).
@@ -293,23 +297,22 @@ AUTO_WINDOW_MIN_STEPS = 50
 
 def resolve_windows(cfg: cfgmod.Config, problem: rollout.Problem, kernel: str) -> int:
     """``simulation.windows`` as run (``kernel`` resolved). ``"auto"`` is 1 but on a GPU with a
-    Pallas kernel, float64 and an objective at arrival, where it is the most windows that keep
-    the threads within :data:`AUTO_WINDOW_THREADS` (a swarm's lanes: particles × stiffness
-    samples × tasks, each window's 2n + 1 lanes, a thread per lane and stage in the stages
-    layout) and each window at least :data:`AUTO_WINDOW_MIN_STEPS` steps long; 1 where that
-    leaves fewer than 2. Above a few hundred particles a GPU is full without windows."""
+    Pallas kernel, float64, an objective at arrival and at most :data:`AUTO_WINDOW_MAX_LANES`
+    lanes (particles × stiffness samples × tasks), where it is the most windows that keep the
+    threads within :data:`AUTO_WINDOW_THREADS` (each window's 2n + 1 lanes, a thread per lane
+    and stage in the stages layout) and each window at least :data:`AUTO_WINDOW_MIN_STEPS`
+    steps long; 1 where that leaves fewer than 2."""
     windows = cfg.simulation.windows
     if windows != "auto":
         return windows
+    o = cfg.optimizer
+    swarm_lanes = o.swarm * o.robust_samples * len(cfg.tasks())
     if (jax.default_backend() != "gpu" or kernel not in ("pallas", "pallas-stages")
             or cfg.simulation.dtype != "float64"
-            or cfg.optimizer.objective not in rollout.AT_ARRIVAL):
+            or o.objective not in rollout.AT_ARRIVAL or swarm_lanes > AUTO_WINDOW_MAX_LANES):
         return 1
-    o = cfg.optimizer
-    lanes_per_window = (o.swarm * o.robust_samples * len(cfg.tasks())
-                        * (2 * problem.n_joints + 1))
-    threads = lanes_per_window * (lanes._pow2(problem.stages) if kernel == "pallas-stages"
-                                  else 1)
+    threads = swarm_lanes * (2 * problem.n_joints + 1) * (
+        lanes._pow2(problem.stages) if kernel == "pallas-stages" else 1)
     w = min(AUTO_WINDOW_THREADS // threads, problem.n_steps // AUTO_WINDOW_MIN_STEPS, 1024)
     return w if w >= 2 else 1
 

@@ -287,26 +287,27 @@ def _resolved_windows(monkeypatch, backend, **over):
     from flexjax.io.config import load_config, with_overrides
 
     monkeypatch.setattr(jax, "default_backend", lambda: backend)
-    cfg = with_overrides(load_config("fast_a"), over)
-    assert cfg.simulation.windows == over.get("simulation.windows", "auto")
+    cfg = with_overrides(load_config("fast_a"), {"simulation.windows": "auto", **over})
     return experiments.make_optimisation(experiments.make_setup(cfg)).windows
 
 
 def test_auto_windows_fill_a_gpu_with_a_small_swarm(monkeypatch):
-    """"auto" (the default): on a GPU with the stages kernel, fast_a's 64 particles (9 lanes a
-    window, 4 stage threads a lane) get 67,584 // 2,304 = 29 windows by the thread budget, cut
-    to 495 // 50 = 9 by the shortest window; experiment A's 1,595 steps at gl3 12.5 ms keep the
-    29 measured fastest there. Bigger swarms get fewer, 1 where the GPU is full without them."""
+    """"auto": on a GPU with the stages kernel, fast_a's 64 particles (9 lanes a window, 4
+    stage threads a lane) get 67,584 // 2,304 = 29 windows by the thread budget, cut to
+    495 // 50 = 9 by the shortest window; experiment A's 1,595 steps at gl3 12.5 ms keep the 29
+    measured fastest there; 100 particles get 18; above 128 particles (where 7 windows did not
+    pay at 256 on an H100) 1. The default stays 1."""
     from flexjax import experiments
+    from flexjax.io.config import load_config
 
+    assert load_config("fast_a").simulation.windows == 1
     assert experiments.AUTO_WINDOW_THREADS // (64 * 9 * 4) == 29
     gpu = {"simulation.kernel": "pallas-stages"}
+    expa = {"task.duration_s": 20.0, "simulation.dt": 0.0125}
     assert _resolved_windows(monkeypatch, "gpu", **gpu) == 495 // 50
-    assert _resolved_windows(monkeypatch, "gpu", **gpu, **{"task.duration_s": 20.0,
-                                                           "simulation.dt": 0.0125}) == 29
-    assert _resolved_windows(monkeypatch, "gpu", **gpu, **{"task.duration_s": 20.0,
-                                                           "optimizer.swarm": 256}) == 7
-    assert _resolved_windows(monkeypatch, "gpu", **gpu, **{"optimizer.swarm": 1024}) == 1
+    assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa) == 29
+    assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa, **{"optimizer.swarm": 100}) == 18
+    assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa, **{"optimizer.swarm": 129}) == 1
     # the lanes layout: a thread a lane
     assert _resolved_windows(monkeypatch, "gpu", **{"simulation.kernel": "pallas",
                                                     "task.duration_s": 20.0,

@@ -153,10 +153,11 @@ class SimulationConfig:
     # by side and joined by two correction passes (the same energies to ~1e-4 relative; for
     # small swarms on a GPU, whose SMs one particle a lane leaves idle). W > 1 needs an
     # objective taken at arrival, float64 and the "scan", "pallas" or "pallas-stages" kernel.
-    # "auto" (experiments.resolve_windows): on a GPU with a Pallas kernel, float64 and an
-    # objective at arrival, as many windows as fill the device, each at least 50 steps long;
-    # else 1.
-    windows: int | str = "auto"
+    # "auto" (experiments.resolve_windows): on a GPU with a Pallas kernel, float64, an
+    # objective at arrival and at most 128 particles, as many windows as fill the device, each
+    # at least 50 steps long; else 1. Not the default: windows cost 1.6-2 s more compile, which
+    # a 200-iteration run does not win back (benchmarks/RESULTS.md, session 25).
+    windows: int | str = 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -706,7 +707,7 @@ def _parse_simulation(t: dict[str, Any]) -> SimulationConfig:
         integrator=_choice(t, p, "integrator", d.integrator, _INTEGRATORS),
         kernel=_choice(t, p, "kernel", d.kernel, _KERNELS),
         windows=("auto" if t.get("windows", d.windows) == "auto"
-                 else _integer(t, p, "windows", None, ge=1, le=1024, also='or "auto"')),
+                 else _integer(t, p, "windows", d.windows, ge=1, le=1024, also='or "auto"')),
     )
 
 

@@ -97,9 +97,10 @@ def section(calls: dict[str, dict]) -> str:
     return "\n".join(parts)
 
 
-def records(call: dict, label: str, serial_label: str, source: str) -> list[dict]:
+def records(call: dict, label: str, serial_label: str, source: str, extra_note: str = ""
+            ) -> list[dict]:
     """results.json's records from one call: the windowed program (``label``) and the serial
-    one (``serial_label``), medians over the rounds."""
+    one (``serial_label``), medians over the rounds; ``extra_note`` ends each record's note."""
     by = _by_label(call["runs"])
     out = []
     for lab, suffix in ((label, ""), (serial_label, "_pallas_stages")):
@@ -113,7 +114,8 @@ def records(call: dict, label: str, serial_label: str, source: str) -> list[dict
         device = f"gpu: {call['card']} (jax 0.11.2)"
         note = (f"median of {len(runs)} fresh processes ({source}); "
                 f"compile {min(r['compile_s'] for r in runs):.2f}-"
-                f"{max(r['compile_s'] for r in runs):.2f} s")
+                f"{max(r['compile_s'] for r in runs):.2f} s" + (f"; {extra_note}" if extra_note
+                                                                 else ""))
         wall = common.record(f"expA_gpu_wall_s{suffix}", run_s, "s", peer="target 1 s (issue 5)",
                              peer_value=1.0, ratio=run_s, compile_s=compile_s, setting=SETTING,
                              kernel=kernel, note="run time after compilation, " + note)
@@ -132,6 +134,7 @@ def main(argv=None) -> int:
     p.add_argument("--records-from", default=None, help="the call folder the records come from")
     p.add_argument("--label", default="new")
     p.add_argument("--serial-label", default="new1")
+    p.add_argument("--note", default="", help="appended to the records' notes")
     p.add_argument("--record", action="store_true",
                    help="write RESULTS.md's section (and the records, with --records-from)")
     args = p.parse_args(argv)
@@ -142,8 +145,8 @@ def main(argv=None) -> int:
         common.update_results_md("gpu_compile_s25", text)
         if args.records_from:
             src = args.records_from
-            recs = records(calls.get(src) or read_call(src), args.label, args.serial_label,
-                           os.path.relpath(src, common.ROOT) if hasattr(common, "ROOT") else src)
+            recs = records(calls.get(src) or read_call(src), args.label, args.serial_label, src,
+                           args.note)
             common.update_results_json(recs)
             print(f"{len(recs)} records written")
     return 0

@@ -308,6 +308,11 @@ def _summary_optimize(r, out):
               f"{100 * sc['tolerance_rel']:.2g}%): the step {1e3 * sc['dt_s']:g} ms does not "
               "resolve these energies; use a smaller simulation.dt (result.json: step_check)",
               file=sys.stderr)
+    jr = r.get("joint_range")
+    if jr and not jr["satisfied"]:
+        print(f"flexjax: warning: the optimised trajectory leaves {jr['joint']}'s range in the "
+              f"model file by {-jr['worst_margin_deg']:.3g} deg (result.json: joint_range)",
+              file=sys.stderr)
     failed = [k for k, m in t.items() if m.get("ok") is False]
     if failed:
         print(f"flexjax: warning: numerical failure in the simulation of {', '.join(failed)} "

@@ -688,8 +688,32 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     }
 
 
-def constraint_report(opt: Optimisation, increments: np.ndarray) -> dict:
-    """Constraints re-checked on the output trajectory, with the worst margin."""
+def joint_range_report(robot, problem: rollout.Problem, increments) -> dict | None:
+    """The commanded motor angles θ(t) of ``increments`` (N, n) [rad] against the model file's
+    joint ranges (``Robot.joint_range``), at the start, the target and every integration stage
+    of the move and the settle window: ``{"satisfied", "worst_margin_deg", "joint"}`` (the
+    worst joint's name; a negative margin is a violation), or None where the file limits no
+    joint. θ, not the link angle
+    q = θ − δ: the deflection δ is a fraction of a degree (DESIGN §2)."""
+    rng = getattr(robot, "joint_range", None)
+    if rng is None or not np.isfinite(rng).any():
+        return None
+    w = np.asarray(rollout.waypoints(problem, jnp.asarray(increments, problem.stiffness.dtype)),
+                   np.float64)  # (P, n)
+    theta = (np.asarray(problem.basis_pos, np.float64) @ w).reshape(-1, w.shape[1])
+    theta = np.concatenate([w[:1], theta, w[-1:]])  # and the start and target themselves
+    lo, hi = theta.min(axis=0), theta.max(axis=0)
+    margin = np.minimum(lo - rng[:, 0], rng[:, 1] - hi)  # (n,) [rad], inf where unlimited
+    j = int(np.argmin(margin))
+    return {"satisfied": bool(margin[j] >= 0), "worst_margin_deg": float(np.degrees(margin[j])),
+            "joint": robot.joint_names[j]}
+
+
+def constraint_report(opt: Optimisation, increments: np.ndarray,
+                      problem: rollout.Problem | None = None) -> dict:
+    """Constraints re-checked on the output trajectory, with the worst margin; and the joint
+    ranges of the model file (``joint_range``: reported, not a constraint of the search) along
+    ``problem``'s move (default ``opt.problem``: a batch's other tasks pass theirs)."""
     inc = jnp.asarray(increments, opt.setup.dtype)
     m = np.asarray(opt.margins(inc), dtype=np.float64)
     c = opt.setup.cfg.constraints
@@ -701,6 +725,9 @@ def constraint_report(opt: Optimisation, increments: np.ndarray) -> dict:
     if c.max_endpoint_error_mm is not None:
         out["max_endpoint_error_mm_bound"] = c.max_endpoint_error_mm
         out["worst_endpoint_margin_mm"] = float(1e3 * m[k:].min())
+    joint_range = joint_range_report(opt.setup.robot, problem or opt.problem, increments)
+    if joint_range is not None:
+        out["joint_range"] = joint_range
     return out
 
 
@@ -831,7 +858,7 @@ def run_optimize_tasks(cfg: cfgmod.Config, out_dir: str, progress: bool = True) 
                 "waypoint_increments_deg": np.degrees(best[i]),
                 "fitness": float(np.asarray(state.global_best_fitness)[i]),
                 "fitness_history": run["history"][i],
-                **constraint_report(opt, best[i]),
+                **constraint_report(opt, best[i], problems[i]),
             })
         result = {
             "command": "optimize",

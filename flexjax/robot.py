@@ -41,6 +41,9 @@ class Robot:
       tip_body: id of the body carrying the tip.
       model_joint_names: every hinge joint of the model file, in its order (the active ones and
         those ``joints`` locked).
+      joint_range: (n, 2) each active joint's range in the model file [rad] (−inf, inf where
+        the file sets none). The simulation ignores it (the Spong model has no limits); the
+        optimiser's report checks the commanded trajectory against it.
     """
 
     name: str
@@ -52,6 +55,7 @@ class Robot:
     tip_site: int
     tip_body: int
     model_joint_names: tuple[str, ...] = ()
+    joint_range: np.ndarray | None = None  # (n, 2) [rad] the file's limits, ±inf where none
 
     @property
     def n_joints(self) -> int:
@@ -84,6 +88,21 @@ def _check_vector(field: str, value, n: int, positive: bool = False, nonneg: boo
 def builtin_path(name: str) -> str:
     """Path of the packaged MJCF file ``models/<name>.xml`` of a built-in robot."""
     return str(resources.files("flexjax") / "models" / f"{name}.xml")
+
+
+def _joint_ranges(spec) -> dict[str, tuple[float, float]]:
+    """Each joint's range [rad] as the file limits it: ``limited="true"``, or ``"auto"`` with a
+    range given (MuJoCo's autolimits); (−inf, inf) where it is not limited. Ranges are in the
+    file's angle unit (``<compiler angle>``, degrees by default)."""
+    scale = np.pi / 180.0 if spec.compiler.degree else 1.0
+    out = {}
+    for j in spec.joints:
+        lo, hi = (float(x) for x in np.asarray(j.range, dtype=np.float64)[:2])
+        limited = (j.limited == mujoco.mjtLimited.mjLIMITED_TRUE or (
+            j.limited == mujoco.mjtLimited.mjLIMITED_AUTO and spec.compiler.autolimits
+            and lo < hi))
+        out[j.name] = (lo * scale, hi * scale) if limited else (-np.inf, np.inf)
+    return out
 
 
 def load_robot(
@@ -155,6 +174,7 @@ def load_robot(
     for j in all_joints:
         if j.name not in active:
             spec.delete(j)
+    ranges = _joint_ranges(spec)  # read before the limits are switched off below
     # The elastic model supplies its own spring and damper; joint-level passive terms, limits and
     # contacts of the file would make MuJoCo's replay differ from the Spong model.
     for j in spec.joints:
@@ -198,6 +218,7 @@ def load_robot(
         tip_site=int(sid),
         tip_body=int(tip_body),
         model_joint_names=tuple(hinge_names),
+        joint_range=np.array([ranges[jn] for jn in order], dtype=np.float64),
     )
 
 

@@ -413,6 +413,17 @@ def main(argv=None) -> int:
                 summary[f"speedup_vs_{name}_equal_batch"] = {
                     r["batch"]: by_batch[r["batch"]] / r["sims_per_s"]
                     for r in rows if r["batch"] in by_batch}
+    # The same ratios with the lane kernel: its best accurate float64 row, any block.
+    kernel_rows = [dict(r, block=entry) for entry, t in
+                   out.get("pallas", {}).get("float64", {}).get("throughput", {}).items()
+                   if t.get("accuracy", np.inf) <= peers.ACCURACY for r in t.get("rows", [])]
+    if kernel_rows:
+        summary["kernel_best"] = _best(kernel_rows)
+        for name in ("mjx", "diffrax"):
+            rows = out.get(name, {}).get("throughput", [])
+            if rows:
+                summary[f"kernel_speedup_vs_{name}_best_batches"] = (
+                    summary["kernel_best"]["sims_per_s"] / _best(rows)["sims_per_s"])
     out["summary"] = summary
     log(f"summary: {json.dumps(summary, default=float)}")
     save()

@@ -289,9 +289,10 @@ AUTO_WINDOW_THREADS = 67_584
 #: on an H100 went from 4.91 to 3.08 ms with 9 windows at 64 particles, but from 5.02 to 5.12 ms
 #: with 7 at 256 (benchmarks/gpu_h100_s25/call4).
 AUTO_WINDOW_MAX_LANES = 128
-#: ``"auto"``'s shortest window [steps]: the guess a window starts from is corrected to ~3e-5
-#: of E_vib at 50–55 steps (experiment A at 29 windows, fast_a at 10: tests/test_windows.py,
-#: benchmarks/bench_windows.py); shorter windows leave more (fast_a at 18 steps: 2.3e-4).
+#: ``"auto"``'s shortest window [steps]: at 50–55 steps the windows' E_vib is within ~3e-5
+#: of the serial run's (experiment A at 29 windows, benchmarks/bench_windows.py; fast_a at 10,
+#: benchmarks/bench_windows_config.py); shorter windows leave more (fast_a at 18 steps:
+#: 2.3e-4).
 AUTO_WINDOW_MIN_STEPS = 50
 
 
@@ -515,8 +516,8 @@ def _resume_fingerprint(cfg: cfgmod.Config) -> dict:
 def _ran_on(kernel: str, windows: int = 1) -> dict:
     """Where a run's fitness is computed: a resume elsewhere continues the same swarm, but its
     floating-point sums may differ in the last digits, so it need not end where an uninterrupted
-    run would (and with other windows, ``simulation.windows = "auto"`` on another device, in
-    the fifth)."""
+    run would (with other windows, ``simulation.windows = "auto"`` resolved on another
+    device, the energies may differ in the fifth digit)."""
     return {"kernel": kernel, **({"windows": windows} if windows > 1 else {}),
             "device": jax.devices()[0].device_kind, "jax": jax.__version__}
 
@@ -693,8 +694,8 @@ def joint_range_report(robot, problem: rollout.Problem, increments) -> dict | No
     joint ranges (``Robot.joint_range``), at the start, the target and every integration stage
     of the move and the settle window: ``{"satisfied", "worst_margin_deg", "joint"}`` (the
     worst joint's name; a negative margin is a violation), or None where the file limits no
-    joint. θ, not the link angle
-    q = θ − δ: the deflection δ is a fraction of a degree (DESIGN §2)."""
+    joint. θ, not the link angle q = θ − δ: the deflection δ is a fraction of a degree
+    (DESIGN §2)."""
     rng = getattr(robot, "joint_range", None)
     if rng is None or not np.isfinite(rng).any():
         return None

@@ -1129,8 +1129,8 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
     gpu = not interpret
     # Two inputs: the waypoints, which the stages layout re-reads every step, apart from the
     # start state, read once, so that the step's load and split are the waypoints' P·n rows
-    # alone (with the state in the same array they were twice as many: 2 s more Triton
-    # compile, deviceless H100).
+    # alone (with the state in the same array they were twice as many: the kernel alone took
+    # 1.2-1.9 s longer in Triton, deviceless for an H100 on a 2-core CPU).
     way_in = _pad_to_pow2(stack_lane_rows([wf[:, r, j] for r in range(P) for j in range(n)],
                                           gpu))  # (rows, W·Lp)
     rows_x = [d0[:, j] for j in range(n)] + [v0[:, j] for j in range(n)]

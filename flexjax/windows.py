@@ -224,8 +224,8 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
     dirs = jnp.concatenate([jnp.zeros((1, 2 * n), dtype), jnp.diag(eps)])  # (1 + 2n, 2n)
 
     # One jitted function for every pass: its later calls reuse the first's trace, so the
-    # segment kernel is traced and lowered once, not once a pass (a Pallas kernel's lowering
-    # to Triton is some 0.5 s; XLA inlines the calls again).
+    # segment kernel is traced and lowered to Triton once, not once a pass (XLA inlines the
+    # calls again; the program's lowering is the same either way).
     segment_call = jax.jit(lambda ww, st: segment(problem, ww, st, cw.start, cw.length,
                                                   cw.steps))
 

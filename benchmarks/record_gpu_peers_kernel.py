@@ -77,18 +77,16 @@ def report(out: dict, source: str) -> tuple[str, list[dict]]:
                                                                   "target": peers.ACCURACY},
                       kernel=f"pallas, block {kernel['block']}", batch=kernel["batch"],
                       note=note),
-        common.record("gpu_speedup_vs_mjx", kernel["sims_per_s"], "sims/s",
-                      peer=f"MJX RK4 {mjx_ms:g} ms float64 vmapped (best batch measured, "
-                           f"{mjx['batch']})",
-                      peer_value=mjx["sims_per_s"], ratio=r_mjx,
-                      kernel=f"pallas, block {kernel['block']}",
-                      note=note + f" ({scan['sims_per_s'] / mjx['sims_per_s']:.1f}x MJX)"),
-        common.record("gpu_speedup_vs_diffrax", kernel["sims_per_s"], "sims/s",
-                      peer=f"diffrax Kvaerno5 rtol {out['diffrax']['rtol']:g} vmapped, "
-                           f"batch {dfx['batch']}",
-                      peer_value=dfx["sims_per_s"], ratio=r_dfx,
-                      kernel=f"pallas, block {kernel['block']}",
-                      note=note + f" ({scan['sims_per_s'] / dfx['sims_per_s']:,.0f}x diffrax)"),
+        *[common.record(f"gpu_speedup_vs_{name}", kernel["sims_per_s"], "sims/s", peer=peer,
+                        peer_value=best["sims_per_s"],
+                        ratio=kernel["sims_per_s"] / best["sims_per_s"],
+                        kernel=f"pallas, block {kernel['block']}",
+                        note=note + f" ({scan['sims_per_s'] / best['sims_per_s']:,.1f}x {name})")
+          for name, best, peer in (
+              ("mjx", mjx, f"MJX RK4 {mjx_ms:g} ms float64 vmapped (best batch measured, "
+                           f"{mjx['batch']})"),
+              ("diffrax", dfx, f"diffrax Kvaerno5 rtol {out['diffrax']['rtol']:g} vmapped, "
+                               f"batch {dfx['batch']}"))],
     ]
     for r in recs:
         r["device"], r["date"] = device, out["date"]

@@ -94,7 +94,7 @@ class _Program:
                 return table[(which * s + stage) * P + r]
 
             out = lanes._step(st, list(k), list(damping), list(static), wl, tip_star, index,
-                              basis, carry, full)
+                              lanes._drive(st, wl, basis), carry, full)
             return jax.tree_util.tree_leaves(out)
 
         args = leaves + [zero] * (self.n_lane + self.n_params) + [jnp.int32(0)]

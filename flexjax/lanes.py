@@ -741,23 +741,35 @@ def _initial_carry(st: _Setup, wl, start, full, m0=None):
     return (state, (d0, [zero] * n), zero, zero, zero)
 
 
-def _step(st: _Setup, k, damping, static, wl, tip_star, index, basis, carry, full):
-    """One step of the scan: ``basis(which, i, k)`` is the lane scalar of the θ (which = 0),
-    θ̇ (1) or θ̈ (2) basis at stage i for waypoint row k, at this step; in the stages layout
-    ``basis(which, k)`` is that row at every stage, (1, S), 0 on the padding."""
+def _drive(st: _Setup, wl, basis):
+    """A step's drive θ, θ̇, θ̈ (which = 0, 1, 2) [rad, rad/s, rad/s²] from the lanes' waypoints
+    ``wl`` (P lists of n lane scalars) and the step's basis: ``basis(which, i, r)`` the scalar
+    weight of waypoint row r at stage i; in the stages layout ``basis(which, r)`` that row at
+    every stage, (1, S), 0 on the padding. Returns, in the stages layout, 3 lists of n (B, S)
+    arrays; in the lanes layout, a function of the stage i giving 3 lists of n (B,) arrays
+    (``gauss_step_stages``' and ``gauss_step_lanes``' ``drive``). θ = Σ_r basis_r w_r in the
+    order of r (trajectory.evaluate's matrix product, written out)."""
+    n, P = st.n, st.P
+    if st.layout == "stages":
+        return tuple([total(mul(basis(which, r), _col(wl[r][j])) for r in range(P))
+                      for j in range(n)] for which in range(3))
+
+    def drive(i):
+        return tuple([total(mul(basis(which, i, r), wl[r][j]) for r in range(P))
+                      for j in range(n)] for which in range(3))
+    return drive
+
+
+def _step(st: _Setup, k, damping, static, wl, tip_star, index, drive, carry, full):
+    """One step of the scan with the step's ``drive`` (:func:`_drive`'s form); ``wl`` the lanes'
+    waypoints (P lists of n; read for the tip's target only)."""
     n, P = st.n, st.P
     state, at_t, torque_max, tip_max, res_max = carry
     if st.layout == "stages":
-        drive = tuple([total(mul(basis(which, r), _col(wl[r][j])) for r in range(P))
-                       for j in range(n)] for which in range(3))
         state, res = gauss_step_stages(st.chain, k, damping, st.h, st.tab, state, drive,
                                        st.iterations, loop=st.loop)
         accs = list(state[2])
     else:
-        def drive(i):
-            return tuple([total(mul(basis(which, i, r), wl[r][j]) for r in range(P))
-                          for j in range(n)] for which in range(3))
-
         state, res = gauss_step_lanes(st.chain, k, damping, st.h, st.tab, state, drive,
                                       st.iterations, loop=st.loop)
         accs = [[full(x) for x in row] for row in state[2]]
@@ -847,7 +859,8 @@ def simulate_batch(problem: rollout.Problem, increments: jax.Array, tip: bool = 
             basis = lambda which, r: step_tables[which][:, r][None, :]  # noqa: E731
         else:
             basis = lambda which, i, r: step_tables[which][i, r]  # noqa: E731
-        return _step(st, k, damping, static, wl, tip_star, index, basis, carry, full), None
+        return _step(st, k, damping, static, wl, tip_star, index, _drive(st, wl, basis),
+                     carry, full), None
 
     rows = (jnp.arange(st.n_total), *tables)
     carry, _ = jax.lax.scan(body, _initial_carry(st, wl, start, full), rows)
@@ -1058,7 +1071,8 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
         def body(index, carry):
             wl_step, basis = _step_inputs(st, w_ref, basis_ref, params_ref, wl, index,
                                           basis_rows, block)
-            return _step(st, k, damping, static, wl_step, tip_star, index, basis, carry, full)
+            return _step(st, k, damping, static, wl_step, tip_star, index,
+                         _drive(st, wl_step, basis), carry, full)
 
         carry = jax.lax.fori_loop(0, st.n_total, body,
                                   _initial_carry(st, wl, start, full, m0))
@@ -1084,23 +1098,68 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
                     out[2 * n + 2])
 
 
+def segment_drive(problem: rollout.Problem, w, starts, steps: int, layout: str = "stages"):
+    """The drive of every window's steps for :func:`simulate_segments_pallas`, as ordinary JAX
+    outside the kernel: θ, θ̇, θ̈ of waypoint group g at step ``starts[k] + t`` of window k, the
+    same sums in the same order as the kernel's own (:func:`_drive`), so a lane's arithmetic is
+    unchanged.
+
+    Why outside: the kernel then reads one row a step instead of its waypoints and basis and
+    the 3·n·P products that contract them, and Triton's coalescing pass, which walks the whole
+    step once per memory access in the step (quadratic in the step's operations), has a
+    smaller step and one access there instead of two.
+
+    Args:
+      w: (W, G, P, n) waypoints [rad] of G lane groups a window.
+      starts: (W,) numpy ints, each window's first step; ``steps`` rows a window (the longest
+        window; rows past the motion repeat its last step's basis and are never run).
+
+    Returns:
+      (W·steps·G, R, S) in the stages layout, row (k·steps + t)·G + g, entry (which·n + j, i)
+      the drive ``which`` (0: θ, 1: θ̇, 2: θ̈) of joint j at stage i (0 on the padding; R =
+      3n and S = s padded to powers of two); (W·steps·G, R) in the lanes layout, entry
+      (which·s + i)·n + j (R = 3sn padded).
+    """
+    st = _Setup(problem, False, True, layout)
+    n, s, P = st.n, st.s, st.P
+    W, G = w.shape[:2]
+    idx = np.minimum(np.asarray(starts)[:, None] + np.arange(steps)[None, :], st.n_total - 1)
+    basis = jnp.stack([t[idx] for t in (problem.basis_pos, problem.basis_vel,
+                                        problem.basis_acc)], axis=2)  # (W, T, 3, s, P)
+    w = jnp.asarray(w, basis.dtype)
+    if layout == "stages":  # (W, T, G, 3, n, s)
+        b = basis[:, :, None, :, None, :, :]
+        x = jnp.moveaxis(w, 2, -1)[:, None, :, None, :, None, :]
+    else:  # (W, T, G, 3, s, n)
+        b = basis[:, :, None, :, :, None, :]
+        x = jnp.moveaxis(w, 2, -1)[:, None, :, None, None, :, :]
+    drive = total(mul(b[..., r], x[..., r]) for r in range(P))
+    T = idx.shape[1]
+    if layout == "stages":
+        drive = drive.reshape(W * T * G, 3 * n, s)
+        return jnp.pad(drive, ((0, 0), (0, _pow2(3 * n) - 3 * n), (0, st.width - s)))
+    drive = drive.reshape(W * T * G, 3 * s * n)
+    return jnp.pad(drive, ((0, 0), (0, _pow2(3 * s * n) - 3 * s * n)))
+
+
 def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths, steps: int,
                              block: int | None = None, num_warps: int | None = None,
                              interpret: bool | None = None, layout: str = "stages"):
     """Segments of the horizon as one Pallas kernel (``windows.Segment``): lane l of window k
     starts from ``state`` at step ``starts[k]`` and runs ``lengths[k]`` steps of
-    ``simulate_batch_pallas``'s step (the same arithmetic: a window that starts at rest at step
-    0 and runs the whole motion ends where that kernel's lane does, to the bit). A program's
-    lanes share a window, so its steps read one basis row, and its loop runs that window's
-    length.
+    ``simulate_batch_pallas``'s step (the same arithmetic, the drive included: a window that
+    starts at rest at step 0 and runs the whole motion ends where that kernel's lane does). A
+    program's lanes share a window, so its loop runs that window's length; each step reads
+    its lanes' rows of :func:`segment_drive`'s table (lanes of one group share a row).
 
     Args:
       problem: as for ``simulate_batch_pallas`` (``rollout.motion_only``'s, typically).
-      w: (W, L, P, n) the lanes' waypoints [rad], L lanes for each of W windows.
+      w: (W, G, P, n) waypoints [rad] of G lane groups a window; lane l takes group l mod G
+        (G divides the lanes a window, L).
       state: ``windows.SegmentState`` of (W, L, ...) arrays: δ, δ̇ (n), the predictor's stage
         accelerations (s, n), M̄ (n, n; symmetric, its upper triangle is read).
       starts, lengths: (W,) int numpy arrays, each window's first step and step count.
-      steps: the longest window (unused: a program's loop runs its own window's length).
+      steps: the longest window.
       block, num_warps, interpret, layout: as for ``simulate_batch_pallas``.
 
     Returns:
@@ -1110,13 +1169,15 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
 
     from flexjax.windows import SegmentState
 
-    del steps
     interpret = _check_kernel_problem(problem, "simulate_segments_pallas", interpret)
     st = _Setup(problem, False, True, layout)
     block = _default_block(st, block)
-    n, P, s = st.n, st.P, st.s
+    n, s = st.n, st.s
     dtype = problem.stiffness.dtype
-    W, L = w.shape[:2]
+    W, L = state.deflection.shape[:2]
+    G = w.shape[1]
+    if w.shape[0] != W or L % G:
+        raise ValueError(f"waypoints {w.shape} do not group the {W} × {L} lanes of the state")
     Lp = -(-L // block) * block  # each window's lanes padded to whole programs
 
     def flat(x):
@@ -1124,34 +1185,21 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
                     mode="edge")
         return x.reshape((W * Lp,) + x.shape[2:])
 
-    wf = flat(w)
     d0, v0, a0, m0 = (flat(x) for x in state)
-    gpu = not interpret
-    # Two inputs: the waypoints, which the stages layout re-reads every step, apart from the
-    # start state, read once, so that the step's load and split are the waypoints' P·n rows
-    # alone (with the state in the same array they were twice as many: the kernel alone took
-    # 1.2-1.9 s longer in Triton, deviceless for an H100 on a 2-core CPU).
-    way_in = _pad_to_pow2(stack_lane_rows([wf[:, r, j] for r in range(P) for j in range(n)],
-                                          gpu))  # (rows, W·Lp)
     rows_x = [d0[:, j] for j in range(n)] + [v0[:, j] for j in range(n)]
     rows_x += [a0[:, i, j] for i in range(s) for j in range(n)]
     rows_x += [m0[:, j, m] for j in range(n) for m in range(n)]
-    state_in = _pad_to_pow2(stack_lane_rows(rows_x, gpu))  # (rows, W·Lp)
-    basis, basis_rows = _basis_input(problem, st)
+    state_in = _pad_to_pow2(stack_lane_rows(rows_x, not interpret))  # (rows, W·Lp)
+    drive_in = segment_drive(problem, w, starts, steps, layout)
     params = _params_input(problem)
     seg = _pad_to_pow2(jnp.asarray(np.stack([np.asarray(starts), np.asarray(lengths)], axis=1)
                                    .reshape(-1), jnp.int32))
     per_window = Lp // block
-    rows_w, rows_s = way_in.shape[0], state_in.shape[0]
+    rows_s, rows_d = state_in.shape[0], drive_in.shape[1]
     n_out = 2 * n + s * n + n * n + 1
     rows_out = _pow2(n_out)
 
-    def kernel(w_ref, x_ref, basis_ref, params_ref, seg_ref, out_ref):
-        if layout == "stages":  # the step reads its waypoints itself (_step_inputs)
-            wl = None
-        else:
-            rows = [x.reshape(block) for x in jnp.split(w_ref[...], rows_w, axis=0)]
-            wl = [[rows[r * n + j] for j in range(n)] for r in range(P)]
+    def kernel(x_ref, drive_ref, params_ref, seg_ref, out_ref):
         rows = [x.reshape(block) for x in jnp.split(x_ref[...], rows_s, axis=0)]
         d = rows[:n]
         v = rows[n: 2 * n]
@@ -1159,8 +1207,11 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
         o = 2 * n + s * n
         mbar = [[rows[o + min(j, m) * n + max(j, m)] for m in range(n)] for j in range(n)]
         k, damping, static, _ = _lane_params(params_ref, n)
-        window = pl.program_id(0) // per_window
+        program = pl.program_id(0)
+        window = program // per_window
         k0, length = seg_ref[2 * window], seg_ref[2 * window + 1]
+        lane = (program % per_window) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
+        row0 = window * (steps * G) + jnp.minimum(lane, L - 1) % G  # (block,), step 0's rows
 
         def full(x):
             return jnp.broadcast_to(jnp.asarray(x, dtype), (block,))
@@ -1175,10 +1226,17 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
         carry = ((d, v, accs, mbar), (d, v), zero, zero, zero)
 
         def body(i, carry):
-            index = k0 + i
-            wl_step, basis = _step_inputs(st, w_ref, basis_ref, params_ref, wl, index,
-                                          basis_rows, block)
-            return _step(st, k, damping, static, wl_step, None, index, basis, carry, full)
+            got = jnp.split(drive_ref[row0 + i * G], rows_d, axis=1)  # one load a step
+            if layout == "stages":  # (block, 1, S) each → (block, S)
+                vals = [x.reshape(block, st.width) for x in got]
+                drive = tuple(vals[which * n: (which + 1) * n] for which in range(3))
+            else:
+                vals = [x.reshape(block) for x in got]
+
+                def drive(i):  # i traced where the stages are a loop (st.loop)
+                    return tuple([_select(i, [vals[(which * s + q) * n + j] for q in range(s)],
+                                          zero) for j in range(n)] for which in range(3))
+            return _step(st, k, damping, static, None, None, k0 + i, drive, carry, full)
 
         (d, v, accs, mbar), _, _, _, res = jax.lax.fori_loop(0, length, body, carry)
         if layout == "stages":
@@ -1193,16 +1251,15 @@ def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths
         out_shape=jax.ShapeDtypeStruct((rows_out, W * Lp), dtype),
         grid=(W * per_window,),
         in_specs=[
-            pl.BlockSpec((rows_w, block), lambda i: (0, i)),
             pl.BlockSpec((rows_s, block), lambda i: (0, i)),
-            pl.BlockSpec(basis.shape, lambda i: (0,) * basis.ndim),
+            pl.BlockSpec(drive_in.shape, lambda i: (0,) * drive_in.ndim),
             pl.BlockSpec(params.shape, lambda i: (0,)),
             pl.BlockSpec(seg.shape, lambda i: (0,)),
         ],
         out_specs=pl.BlockSpec((rows_out, block), lambda i: (0, i)),
         interpret=interpret,
         **_compiler_params(st, block, num_warps, interpret),
-    )(way_in, state_in, basis, params, seg)
+    )(state_in, drive_in, params, seg)
     out = out[:n_out].reshape(n_out, W, Lp)[:, :, :L]  # (values, W, L)
     mv = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
     o = 2 * n + s * n

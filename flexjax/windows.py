@@ -81,9 +81,10 @@ class SegmentState(NamedTuple):
     frozen_mass: jax.Array
 
 
-#: A segment simulator: (problem, waypoints (W, L, P, n), start state (W, L, ...), first steps
-#: (W,) and step counts (W,) (numpy ints), longest window ``steps``) → (state after each
-#: window (W, L, ...), max Newton residual (W, L) [Nm]); L lanes per window.
+#: A segment simulator: (problem, waypoints (W, G, P, n) of G lane groups, start state
+#: (W, L, ...), first steps (W,) and step counts (W,) (numpy ints), longest window ``steps``)
+#: → (state after each window (W, L, ...), max Newton residual (W, L) [Nm]); L lanes per
+#: window, lane l driven by waypoint group l mod G (G divides L).
 Segment = Callable[..., tuple[SegmentState, jax.Array]]
 
 
@@ -94,7 +95,8 @@ def segment_scan(problem: rollout.Problem, w, state: SegmentState, starts, lengt
     dyn = problem.dynamics
     tables = [jnp.concatenate([t, jnp.repeat(t[-1:], steps, axis=0)])  # room past the end
               for t in (problem.basis_pos, problem.basis_vel, problem.basis_acc)]
-    W, L = w.shape[:2]
+    W, L = state.deflection.shape[:2]
+    w = jnp.tile(w, (1, L // w.shape[1], 1, 1))  # lane l: group l mod G
 
     def one(w, st, k0, n):
         rows = [jax.lax.dynamic_slice_in_dim(t, k0, steps) for t in tables]
@@ -232,19 +234,20 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
     def run(x0, a0, m0, copies):
         """Simulates every window of every particle from x0 (B, W, C, 2n) (C copies), the
         stage accelerations a0 (B, W, s, n) and M̄ m0 (B, W, n, n); lanes grouped by window."""
-        def lanes(v, bcast=False):  # (B, W[, C], ...) → (W, B·C, ...)
+        # Lanes copy-major, lane c·B + b, so that lane l is driven by particle l mod B: the
+        # segment simulator gets the B particles' waypoints once, not once a copy.
+        def lanes(v, bcast=False):  # (B, W[, C], ...) → (W, C·B, ...)
             if bcast:
                 v = jnp.broadcast_to(v[:, :, None], (B, W, copies) + v.shape[2:])
-            v = jnp.swapaxes(v, 0, 1)
-            return v.reshape((W, B * copies) + v.shape[3:])
+            v = jnp.moveaxis(v, (0, 1), (2, 0))
+            return v.reshape((W, copies * B) + v.shape[3:])
 
         st = SegmentState(lanes(x0[..., :n]), lanes(x0[..., n:]), lanes(a0, True),
                           lanes(m0, True))
-        ww = jnp.broadcast_to(w[None, :, None], (W, B, copies) + w.shape[1:])
-        out, res = segment_call(ww.reshape((W, B * copies) + w.shape[1:]), st)
+        out, res = segment_call(jnp.broadcast_to(w[None], (W,) + w.shape), st)
 
-        def unl(v):  # (W, B·C, ...) → (B, W, C, ...)
-            return jnp.swapaxes(v.reshape((W, B, copies) + v.shape[2:]), 0, 1)
+        def unl(v):  # (W, C·B, ...) → (B, W, C, ...)
+            return jnp.moveaxis(v.reshape((W, copies, B) + v.shape[2:]), (0, 2), (1, 0))
 
         x1 = jnp.concatenate([unl(out.deflection), unl(out.deflection_rate)], axis=-1)
         return x1, unl(out.stage_accel), unl(out.frozen_mass), jnp.max(unl(res), axis=(1, 2))

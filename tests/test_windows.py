@@ -159,7 +159,8 @@ def _affine_segment(n_windows, n, s, seed=5):
                 + (k0 + 2.0 * m) * e[None, :])
 
     def segment(problem, w, state, starts, lengths, steps):
-        W, L = w.shape[:2]
+        W, L = state.deflection.shape[:2]
+        w = jnp.tile(w, (1, L // w.shape[1], 1, 1))  # lane l: waypoint group l mod G
         assert W == n_windows and len(starts) == len(lengths) == W
         x = jnp.concatenate([state.deflection, state.deflection_rate], axis=-1)  # (W, L, 2n)
         end = jnp.stack([step(k, x[k], w[k, :, 1], starts[k], lengths[k]) for k in range(W)])

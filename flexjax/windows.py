@@ -144,32 +144,40 @@ def _boundary_drive(problem: rollout.Problem, w, starts: np.ndarray):
     return out
 
 
+#: Time step [s] of the central difference that gives the quasi-static deflection's rate. Its
+#: truncation error is (ε θ̇)²/6 · ∂³δ/∂θ³ and its rounding ~1e-18 rad / ε: at lbr4's random
+#: rates of 0.3 rad/s, 1e-4 s leaves the rate within 4.8e-9 of the exact static deflection's
+#: (forward mode through the iteration: 4.6e-9, the iteration's own limit), 1e-3 s 9.5e-8
+#: (tests/test_windows.py).
+QUASI_STATIC_RATE_STEP = 1e-4
+
+
 def _quasi_static(problem: rollout.Problem, pos, vel, iterations: int = 4):
     """The deflection that holds the arm at θ(t) against gravity, K δ = g(θ − δ) (eq. (7) at
     rest), by fixed-point iteration (contraction ~|∂g/∂q|/K, ~1e-2: four iterations leave ~1e-8
-    of it), and its rate δ̇ = dδ/dt along θ̇ (forward mode through the iteration). The inertial
-    and Coriolis terms of a move are left out (for the 20-s move ~1e-7 rad of δ; the
-    corrections remove what a guess misses, to second order). g is the gradient of the
-    kinematics-only potential: on a GPU the full M(q) and bias in the guess, vmapped, were
-    6.5 s of the windowed fitness's 9.7-s XLA compile (deviceless, H100). Shapes (..., n)
-    [rad], [rad/s]; the iteration is a loop, so the gravity is compiled once."""
+    of it), and its rate δ̇ = dδ/dt along θ̇, by a central difference of the iteration at
+    θ ± ε θ̇ (:data:`QUASI_STATIC_RATE_STEP`). The inertial and Coriolis terms of a move are
+    left out (for the 20-s move ~1e-7 rad of δ; the corrections remove what a guess misses, to
+    second order). g is the gradient of the kinematics-only potential: on a GPU the full M(q)
+    and bias in the guess, vmapped, were 6.5 s of the windowed fitness's 9.7-s XLA compile
+    (deviceless, H100), and forward mode through the iteration in place of the difference
+    half of the rest of the guess's. Shapes (..., n) [rad], [rad/s]; the iteration is a loop
+    over the three points at once, so the gravity is compiled once."""
     dyn, k = problem.dynamics, problem.stiffness
 
     def gravity(q):  # g(q) (L, n), the kinematics' small products elementwise (see above)
         with _small.dots("elementwise" if jax.default_backend() == "gpu" else _small.SMALL_DOTS):
             return jax.vmap(jax.grad(dyn.potential))(q)
     p, v = (x.reshape(-1, x.shape[-1]) for x in (pos, vel))
+    eps = QUASI_STATIC_RATE_STEP
+    points = jnp.concatenate([p, p + eps * v, p - eps * v])  # (3L, n)
 
-    def update(p, d):
-        return gravity(p - d) / k[None, :]
+    def body(_, d):
+        return gravity(points - d) / k[None, :]
 
-    def body(_, carry):
-        d, dd = carry
-        return jax.jvp(update, (p, d), (v, dd))
-
-    zero = jnp.zeros_like(p)
-    d, dd = jax.lax.fori_loop(0, iterations, body, (zero, zero))
-    return d.reshape(pos.shape), dd.reshape(pos.shape)
+    d = jax.lax.fori_loop(0, iterations, body, jnp.zeros_like(points))
+    d, ahead, behind = jnp.split(d, 3)
+    return d.reshape(pos.shape), ((ahead - behind) / (2 * eps)).reshape(pos.shape)
 
 
 def simulate_windows(problem: rollout.Problem, increments, windows: int, passes: int = 2,

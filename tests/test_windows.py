@@ -219,6 +219,26 @@ def test_near_linear_single_joint_arm_is_corrected_in_one_pass():
     assert np.all(np.asarray(out.ok))
 
 
+def test_quasi_static_guess_is_the_static_deflection_and_its_rate():
+    """The windows' start guess against ``energy.static_deflection`` (Newton's method to
+    round-off) at random motor angles, and its rate against forward mode through that solve
+    along random θ̇: measured 2.4e-9 and 4.8e-9 relative (four fixed-point iterations; the
+    central difference at 1e-3 s instead of 1e-4 s leaves 9.5e-8 in the rate)."""
+    from flexjax import energy
+
+    p = _problem("lbr4")
+    rng = np.random.default_rng(3)
+    theta = jnp.asarray(np.radians(rng.uniform(-60, 60, (2, 3, 4))))
+    rate = jnp.asarray(rng.normal(0, 0.3, (2, 3, 4)))
+    d, dd = jax.jit(lambda a, b: windows._quasi_static(p, a, b))(theta, rate)
+    exact = jax.vmap(lambda q: energy.static_deflection(p.dynamics, p.stiffness, q))
+    d_ref, dd_ref = jax.jvp(exact, (theta.reshape(-1, 4),), (rate.reshape(-1, 4),))
+    for got, ref, tol in ((d, d_ref, 1e-8), (dd, dd_ref, 2e-8)):
+        ref = ref.reshape(got.shape)
+        assert float(jnp.max(jnp.abs(got - ref)) / jnp.max(jnp.abs(ref))) < tol
+    assert float(jnp.max(jnp.abs(dd_ref))) > 1e-3  # the rates are not trivially zero
+
+
 # --------------------------------------------------------------------------------------------
 # The Pallas segment kernel.
 

@@ -279,11 +279,13 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
     return "scan"
 
 
-#: ``simulation.windows = "auto"``: GPU threads the windows' lanes should come to, about twice
-#: what an H100 keeps resident at the kernels' 255 registers a thread (256 a multiprocessor ×
-#: 132): experiment A's 64 particles in 29 windows (× 9 lanes × 4 stage threads, 66,816),
-#: the fastest count measured (0.585 s, against 0.66–0.72 s at 11 windows and 0.63–0.92 s at
-#: 55; benchmarks/RESULTS.md, sessions 24–25).
+#: ``simulation.windows = "auto"``: GPU threads the windows' lanes should come to at most,
+#: about twice what an H100 keeps resident at the kernels' 255 registers a thread (256 a
+#: multiprocessor × 132). Set when the segments ran the stages layout (4 threads a lane for
+#: gl3), where experiment A's 64 particles in 29 windows (66,816 threads) ran fastest (0.585 s,
+#: against 0.66–0.72 s at 11 windows and 0.63–0.92 s at 55; benchmarks/RESULTS.md, sessions
+#: 24–25); with the lanes layout's thread a lane the shortest window binds first up to 128
+#: particles (experiment A: 31 windows, 17,856 threads).
 AUTO_WINDOW_THREADS = 67_584
 #: ``"auto"``'s most lanes (particles × stiffness samples × tasks): fast_a's time per iteration
 #: on an H100 went from 4.91 to 3.08 ms with 9 windows at 64 particles, but from 5.02 to 5.12 ms
@@ -296,13 +298,21 @@ AUTO_WINDOW_MAX_LANES = 128
 AUTO_WINDOW_MIN_STEPS = 50
 
 
+#: The layout of the windows' segment kernel, whichever Pallas kernel runs the serial
+#: simulation: "lanes", a thread per lane. The windows' lanes (particles × windows × 2n + 1
+#: copies) fill the GPU, so the stages layout's extra threads buy little and its Triton build
+#: costs more: experiment A at 29 windows on one H100 (benchmarks/gpu_h100_s26/call1) compiled
+#: in 7.46 s and ran in 0.581 s with "lanes", 8.97-9.28 s and 0.527-0.531 s with "stages".
+SEGMENT_LAYOUT = "lanes"
+
+
 def resolve_windows(cfg: cfgmod.Config, problem: rollout.Problem, kernel: str) -> int:
     """``simulation.windows`` as run (``kernel`` resolved). ``"auto"`` is 1 but on a GPU with a
     Pallas kernel, float64, an objective at arrival and at most :data:`AUTO_WINDOW_MAX_LANES`
     lanes (particles × stiffness samples × tasks), where it is the most windows that keep the
     threads within :data:`AUTO_WINDOW_THREADS` (each window's 2n + 1 lanes, a thread per lane
-    and stage in the stages layout) and each window at least :data:`AUTO_WINDOW_MIN_STEPS`
-    steps long; 1 where that leaves fewer than 2."""
+    in :data:`SEGMENT_LAYOUT`'s lanes layout) and each window at least
+    :data:`AUTO_WINDOW_MIN_STEPS` steps long; 1 where that leaves fewer than 2."""
     windows = cfg.simulation.windows
     if windows != "auto":
         return windows
@@ -313,7 +323,7 @@ def resolve_windows(cfg: cfgmod.Config, problem: rollout.Problem, kernel: str) -
             or o.objective not in rollout.AT_ARRIVAL or swarm_lanes > AUTO_WINDOW_MAX_LANES):
         return 1
     threads = swarm_lanes * (2 * problem.n_joints + 1) * (
-        lanes._pow2(problem.stages) if kernel == "pallas-stages" else 1)
+        lanes._pow2(problem.stages) if SEGMENT_LAYOUT == "stages" else 1)
     w = min(AUTO_WINDOW_THREADS // threads, problem.n_steps // AUTO_WINDOW_MIN_STEPS, 1024)
     return w if w >= 2 else 1
 
@@ -410,8 +420,9 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
                 segment = windows.segment_scan
             else:
                 prob = dataclasses.replace(prob, dynamics=problem.dynamics)
-                segment = functools.partial(lanes.simulate_segments_pallas, layout=layout,
-                                            block=PALLAS_BLOCK, num_warps=PALLAS_NUM_WARPS)
+                segment = functools.partial(lanes.simulate_segments_pallas,
+                                            layout=SEGMENT_LAYOUT, block=PALLAS_BLOCK,
+                                            num_warps=PALLAS_NUM_WARPS)
             m = windows.simulate_windows(prob, inc, n_windows, segment=segment)
         elif kernel != "scan":
             # The kernel folds the robot model into its code, so it takes the model from the

@@ -313,26 +313,31 @@ def _resolved_windows(monkeypatch, backend, **over):
 
 
 def test_auto_windows_fill_a_gpu_with_a_small_swarm(monkeypatch):
-    """"auto": on a GPU with the stages kernel, fast_a's 64 particles (9 lanes a window, 4
-    stage threads a lane) get 67,584 // 2,304 = 29 windows by the thread budget, cut to
-    495 // 50 = 9 by the shortest window; experiment A's 1,595 steps at gl3 12.5 ms keep the 29
-    measured fastest there; 100 particles get 18; above 128 particles (where 7 windows did not
-    pay at 256 on an H100) 1. The default stays 1."""
+    """"auto": on a GPU with a Pallas kernel, the segment kernel's lanes layout (a thread a
+    lane, experiments.SEGMENT_LAYOUT): fast_a's 64 particles (9 lanes a window) get
+    67,584 // 576 = 117 windows by the thread budget, cut to 495 // 50 = 9 by the shortest
+    window; experiment A's 1,595 steps at gl3 12.5 ms 1,595 // 50 = 31, as do 100 particles
+    (75 by the budget); above 128 particles (where 7 windows did not pay at 256 on an H100) 1.
+    The default stays 1."""
     from flexjax import experiments
     from flexjax.io.config import load_config
 
     assert load_config("fast_a").simulation.windows == 1
-    assert experiments.AUTO_WINDOW_THREADS // (64 * 9 * 4) == 29
-    gpu = {"simulation.kernel": "pallas-stages"}
+    assert experiments.SEGMENT_LAYOUT == "lanes"
+    assert experiments.AUTO_WINDOW_THREADS // (64 * 9) == 117
     expa = {"task.duration_s": 20.0, "simulation.dt": 0.0125}
-    assert _resolved_windows(monkeypatch, "gpu", **gpu) == 495 // 50
-    assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa) == 29
-    assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa, **{"optimizer.swarm": 100}) == 18
-    assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa, **{"optimizer.swarm": 129}) == 1
-    # the lanes layout: a thread a lane
-    assert _resolved_windows(monkeypatch, "gpu", **{"simulation.kernel": "pallas",
-                                                    "task.duration_s": 20.0,
-                                                    "simulation.dt": 0.0125}) == 31
+    for kernel in ("pallas-stages", "pallas"):
+        gpu = {"simulation.kernel": kernel}
+        assert _resolved_windows(monkeypatch, "gpu", **gpu) == 495 // 50
+        assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa) == 1595 // 50
+        assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa,
+                                 **{"optimizer.swarm": 100}) == 31
+        assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa,
+                                 **{"optimizer.swarm": 129}) == 1
+    # where the budget binds: 128 particles are 1,152 threads a window
+    monkeypatch.setattr(experiments, "AUTO_WINDOW_THREADS", 1152 * 19 + 1151)
+    assert _resolved_windows(monkeypatch, "gpu", **expa, **{"simulation.kernel": "pallas",
+                                                            "optimizer.swarm": 128}) == 19
 
 
 def test_auto_windows_are_one_where_windows_do_not_pay_or_cannot_run(monkeypatch):

@@ -285,7 +285,7 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
 #: gl3), where experiment A's 64 particles in 29 windows (66,816 threads) ran fastest (0.585 s,
 #: against 0.66–0.72 s at 11 windows and 0.63–0.92 s at 55; benchmarks/RESULTS.md, sessions
 #: 24–25); with the lanes layout's thread a lane the shortest window binds first up to 128
-#: particles (experiment A: 31 windows, 17,856 threads).
+#: particles (experiment A: 29 windows, 16,704 threads).
 AUTO_WINDOW_THREADS = 67_584
 #: ``"auto"``'s most lanes (particles × stiffness samples × tasks): fast_a's time per iteration
 #: on an H100 went from 4.91 to 3.08 ms with 9 windows at 64 particles, but from 5.02 to 5.12 ms
@@ -294,8 +294,9 @@ AUTO_WINDOW_MAX_LANES = 128
 #: ``"auto"``'s shortest window [steps]: at 50–55 steps the windows' E_vib is within ~3e-5
 #: of the serial run's (experiment A at 29 windows, benchmarks/bench_windows.py; fast_a at 10,
 #: benchmarks/bench_windows_config.py); shorter windows leave more (fast_a at 18 steps:
-#: 2.3e-4).
-AUTO_WINDOW_MIN_STEPS = 50
+#: 2.3e-4). 55, not 50: experiment A's 1,595 steps in 29 windows ran 0.571-0.573 s on an H100,
+#: in 31 (51 or 52 steps) 0.596-0.598 s (benchmarks/gpu_h100_s26/call2).
+AUTO_WINDOW_MIN_STEPS = 55
 
 
 #: The layout of the windows' segment kernel, whichever Pallas kernel runs the serial

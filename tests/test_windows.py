@@ -315,8 +315,8 @@ def _resolved_windows(monkeypatch, backend, **over):
 def test_auto_windows_fill_a_gpu_with_a_small_swarm(monkeypatch):
     """"auto": on a GPU with a Pallas kernel, the segment kernel's lanes layout (a thread a
     lane, experiments.SEGMENT_LAYOUT): fast_a's 64 particles (9 lanes a window) get
-    67,584 // 576 = 117 windows by the thread budget, cut to 495 // 50 = 9 by the shortest
-    window; experiment A's 1,595 steps at gl3 12.5 ms 1,595 // 50 = 31, as do 100 particles
+    67,584 // 576 = 117 windows by the thread budget, cut to 495 // 55 = 9 by the shortest
+    window; experiment A's 1,595 steps at gl3 12.5 ms 1,595 // 55 = 29, as do 100 particles
     (75 by the budget); above 128 particles (where 7 windows did not pay at 256 on an H100) 1.
     The default stays 1."""
     from flexjax import experiments
@@ -328,10 +328,10 @@ def test_auto_windows_fill_a_gpu_with_a_small_swarm(monkeypatch):
     expa = {"task.duration_s": 20.0, "simulation.dt": 0.0125}
     for kernel in ("pallas-stages", "pallas"):
         gpu = {"simulation.kernel": kernel}
-        assert _resolved_windows(monkeypatch, "gpu", **gpu) == 495 // 50
-        assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa) == 1595 // 50
+        assert _resolved_windows(monkeypatch, "gpu", **gpu) == 495 // 55 == 9
+        assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa) == 1595 // 55 == 29
         assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa,
-                                 **{"optimizer.swarm": 100}) == 31
+                                 **{"optimizer.swarm": 100}) == 29
         assert _resolved_windows(monkeypatch, "gpu", **gpu, **expa,
                                  **{"optimizer.swarm": 129}) == 1
     # where the budget binds: 128 particles are 1,152 threads a window

@@ -648,9 +648,19 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
             state, meta = _restore_for_resume(checkpointer, state_shape, fingerprint, seeds)
             history = [list(h) for h in meta["history"]]
             resume_warning = _resume_warning(meta.get("ran_on"), ran_on)
+    advance_c = None
     if state is None:
+        # A fresh run needs both programs: the initial swarm's XLA compile runs in a thread
+        # (XLA releases the GIL) while the loop program is traced and compiled here, so the
+        # compile costs the longer of the two, not their sum. Lowered (traced) first, here:
+        # tracing reads process-wide settings (_small.SMALL_DOTS) that a second tracing thread
+        # could see changed.
         c0 = time.perf_counter()
-        init_c = init_j.lower(keys).compile()
+        init_lowered = init_j.lower(keys)
+        with concurrent.futures.ThreadPoolExecutor(1) as pool:
+            init_job = pool.submit(init_lowered.compile)
+            advance_c = advance_j.lower(state_shape, probs, jnp.int32(0)).compile()
+            init_c = init_job.result()
         compile_time += time.perf_counter() - c0
         state = init_c(keys)
     # Iteration −1: the initial swarm, evaluated by the first chunk's first step.
@@ -658,7 +668,7 @@ def run_pso(opt: Optimisation, seeds, checkpoint_dir: str | None = None,
     pending = done < 0
     done = max(done, 0)
     resumed_from = done
-    if pending or done < o.iterations:  # compiled outside the timed loop
+    if advance_c is None and (pending or done < o.iterations):  # outside the timed loop
         c0 = time.perf_counter()
         advance_c = advance_j.lower(state_shape, probs, jnp.int32(0)).compile()
         compile_time += time.perf_counter() - c0

@@ -4,15 +4,16 @@ A's CP-PSO program compiled and run in fresh processes on a GPU, variants side b
 Reads each call folder's ``summary.txt`` (a line a run: label, round, windows, compile_s, run_s,
 best fitness, XLA's HLO-pass and IR-emission seconds) and ``gpu.txt`` (the card), and writes one
 table a call: medians and ranges over the rounds of each label. With ``--record``, the section
-"gpu_compile_s25" of RESULTS.md and, from the call named by ``--records-from``, the records
-``expA_gpu_wall_s`` and ``gpu_pso_compile_s`` (label ``--label``, the windowed program) and their
-``_pallas_stages`` (serial, label ``--serial-label``) counterparts in results.json.
+"gpu_compile_s<SESSION>" of RESULTS.md and, from the call named by ``--records-from``, the
+records ``expA_gpu_wall_s`` and ``gpu_pso_compile_s`` (label ``--label``, the windowed program)
+and, unless ``--serial-label`` is empty, their ``_pallas_stages`` (serial) counterparts in
+results.json.
 
 Usage::
 
     python benchmarks/record_gpu_compile.py --dirs benchmarks/gpu_h100_s25/call1,... \\
         [--records-from benchmarks/gpu_h100_s25/call2] [--label new] [--serial-label new1]
-        [--record]
+        [--session 25] [--kernel-note TEXT] [--record]
 """
 
 from __future__ import annotations
@@ -74,14 +75,15 @@ def _cell(values: list[float], digits: int = 2) -> str:
     return f"{med:.{digits}f} [{min(values):.{digits}f}–{max(values):.{digits}f}]"
 
 
-def section(calls: dict[str, dict]) -> str:
-    parts = ["## GPU: the CP-PSO program's compile, session 25 (`gpu_s25_compile.sh`)", "",
+def section(calls: dict[str, dict], session: int = 25) -> str:
+    parts = [f"## GPU: the CP-PSO program's compile, session {session} (`gpu_s25_compile.sh`)",
+             "",
              f"Experiment A's program ({SETTING}) compiled and run in a fresh process per run; "
              "compile = lowering + XLA compile of the CP-PSO loop (what `run_pso` reports), run "
              "= the 200 iterations after it; HLO passes and IR emission are XLA's timers for the "
              "loop's module (the Triton kernel is built during IR emission). Median [min–max] "
-             "over the rounds. Labels and what each call ran: `gpu_h100_s25/README.md`. Made by "
-             "`python benchmarks/record_gpu_compile.py --record`.", ""]
+             f"over the rounds. Labels and what each call ran: `gpu_h100_s{session}/README.md`. "
+             "Made by `python benchmarks/record_gpu_compile.py --record`.", ""]
     for folder, call in calls.items():
         rows = []
         for label, runs in _by_label(call["runs"]).items():
@@ -97,20 +99,23 @@ def section(calls: dict[str, dict]) -> str:
     return "\n".join(parts)
 
 
-def records(call: dict, label: str, serial_label: str, source: str, extra_note: str = ""
-            ) -> list[dict]:
+def records(call: dict, label: str, serial_label: str, source: str, extra_note: str = "",
+            kernel_note: str = "") -> list[dict]:
     """results.json's records from one call: the windowed program (``label``) and the serial
-    one (``serial_label``), medians over the rounds; ``extra_note`` ends each record's note."""
+    one (``serial_label``; none where empty), medians over the rounds; ``extra_note`` ends each
+    record's note and ``kernel_note`` the windowed record's kernel field."""
     by = _by_label(call["runs"])
     out = []
     for lab, suffix in ((label, ""), (serial_label, "_pallas_stages")):
+        if not lab:
+            continue
         runs = by.get(lab)
         if not runs:
             raise SystemExit(f"no runs labelled {lab!r} in {source}")
         w = runs[0]["windows"]
         run_s = statistics.median(r["run_s"] for r in runs)
         compile_s = statistics.median(r["compile_s"] for r in runs)
-        kernel = "pallas-stages" + (f", simulation.windows = {w}" if w > 1 else "")
+        kernel = "pallas-stages" + (f", simulation.windows = {w}{kernel_note}" if w > 1 else "")
         device = f"gpu: {call['card']} (jax 0.11.2)"
         note = (f"median of {len(runs)} fresh processes ({source}); "
                 f"compile {min(r['compile_s'] for r in runs):.2f}-"
@@ -135,18 +140,20 @@ def main(argv=None) -> int:
     p.add_argument("--label", default="new")
     p.add_argument("--serial-label", default="new1")
     p.add_argument("--note", default="", help="appended to the records' notes")
+    p.add_argument("--kernel-note", default="", help="appended to the windowed record's kernel")
+    p.add_argument("--session", type=int, default=25, help="the section's session")
     p.add_argument("--record", action="store_true",
                    help="write RESULTS.md's section (and the records, with --records-from)")
     args = p.parse_args(argv)
     calls = {d: read_call(d) for d in args.dirs.split(",")}
-    text = section(calls)
+    text = section(calls, args.session)
     print(text)
     if args.record:
-        common.update_results_md("gpu_compile_s25", text)
+        common.update_results_md(f"gpu_compile_s{args.session}", text)
         if args.records_from:
             src = args.records_from
             recs = records(calls.get(src) or read_call(src), args.label, args.serial_label, src,
-                           args.note)
+                           args.note, args.kernel_note)
             common.update_results_json(recs)
             print(f"{len(recs)} records written")
     return 0

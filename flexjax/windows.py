@@ -160,9 +160,10 @@ def _quasi_static(problem: rollout.Problem, pos, vel, iterations: int = 4):
     left out (for the 20-s move ~1e-7 rad of δ; the corrections remove what a guess misses, to
     second order). g is the gradient of the kinematics-only potential: on a GPU the full M(q)
     and bias in the guess, vmapped, were 6.5 s of the windowed fitness's 9.7-s XLA compile
-    (deviceless, H100), and forward mode through the iteration in place of the difference
-    half of the rest of the guess's. Shapes (..., n) [rad], [rad/s]; the iteration is a loop
-    over the three points at once, so the gravity is compiled once."""
+    (deviceless, H100); forward mode through the iteration in place of the difference took
+    the CP-PSO program's HLO passes from 1.5-1.7 to 2.2 s and its compile from 6.2-6.4 to
+    7.2 s (deviceless, H100, this 2-core CPU). Shapes (..., n) [rad], [rad/s]; the iteration is
+    a loop over the three points at once, so the gravity is compiled once."""
     dyn, k = problem.dynamics, problem.stiffness
 
     def gravity(q):  # g(q) (L, n), the kinematics' small products elementwise (see above)

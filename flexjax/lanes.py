@@ -1107,7 +1107,9 @@ def segment_drive(problem: rollout.Problem, w, starts, steps: int, layout: str =
     Why outside: the kernel then reads one row a step instead of its waypoints and basis and
     the 3·n·P products that contract them, and Triton's coalescing pass, which walks the whole
     step once per memory access in the step (quadratic in the step's operations), has a
-    smaller step and one access there instead of two.
+    smaller step and one access there instead of two. The cost is memory: W·steps·G·R·S
+    values (experiment A's 64 particles at 29 windows: 52 MB in float64, in either layout),
+    growing with the particles where the kernel's own contraction held nothing.
 
     Args:
       w: (W, G, P, n) waypoints [rad] of G lane groups a window.

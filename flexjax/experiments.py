@@ -307,6 +307,17 @@ AUTO_WINDOW_MIN_STEPS = 55
 SEGMENT_LAYOUT = "lanes"
 
 
+#: The most bytes of drive table (``lanes.segment_drive``) for which a Pallas kernel's serial
+#: simulation of energies at arrival runs as one window of the segment kernel (the kernel's
+#: layout) rather than ``lanes.simulate_batch_pallas``: the step then reads one row instead of
+#: its waypoints and basis and their products, which Triton builds in a fraction of the time
+#: (experiment A's serial CP-PSO program, deviceless for an H100 on this 2-core CPU: HLO
+#: passes 1.6 s against 2.7-3.4 s, compile 8.8-9.5 s against 9.6-13.3 s). The table is
+#: steps × particles rows (experiment A's 64: 52 MB); a larger batch, the throughput
+#: benchmarks', keeps the kernel that contracts its drive itself.
+SERIAL_SEGMENT_TABLE_BYTES = 1 << 30
+
+
 def resolve_windows(cfg: cfgmod.Config, problem: rollout.Problem, kernel: str) -> int:
     """``simulation.windows`` as run (``kernel`` resolved). ``"auto"`` is 1 but on a GPU with a
     Pallas kernel, float64, an objective at arrival and at most :data:`AUTO_WINDOW_MAX_LANES`
@@ -416,13 +427,19 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
         inc = x.reshape(x.shape[0], N, n)
         if at_arrival:  # energies at T: the settle window after T is not needed
             prob = rollout.motion_only(prob)
-        if n_windows > 1:
+        # Energies at arrival from a Pallas kernel: the serial simulation as one window of the
+        # segment kernel where its drive table fits (SERIAL_SEGMENT_TABLE_BYTES).
+        serial_segments = (n_windows == 1 and at_arrival and kernel in ("pallas", "pallas-stages")
+                           and lanes.segment_drive_bytes(prob, 1, prob.n_steps, x.shape[0], layout)
+                           <= SERIAL_SEGMENT_TABLE_BYTES)
+        if n_windows > 1 or serial_segments:
             if kernel == "scan":
                 segment = windows.segment_scan
             else:
                 prob = dataclasses.replace(prob, dynamics=problem.dynamics)
                 segment = functools.partial(lanes.simulate_segments_pallas,
-                                            layout=SEGMENT_LAYOUT, block=PALLAS_BLOCK,
+                                            layout=SEGMENT_LAYOUT if n_windows > 1 else layout,
+                                            block=PALLAS_BLOCK,
                                             num_warps=PALLAS_NUM_WARPS)
             m = windows.simulate_windows(prob, inc, n_windows, segment=segment)
         elif kernel != "scan":

@@ -1098,6 +1098,23 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
                     out[2 * n + 2])
 
 
+def _drive_row(st: _Setup) -> tuple[int, ...]:
+    """The shape of a row of :func:`segment_drive`'s table: (R, S) in the stages layout, (R,) in
+    the lanes layout (R = 3n or 3sn and S = s, each padded to a power of two)."""
+    if st.layout == "stages":
+        return (_pow2(3 * st.n), st.width)
+    return (_pow2(3 * st.s * st.n),)
+
+
+def segment_drive_bytes(problem: rollout.Problem, windows: int, steps: int, groups: int,
+                        layout: str = "stages") -> int:
+    """Bytes of :func:`segment_drive`'s table for ``windows`` windows of ``steps`` steps and
+    ``groups`` waypoint groups (static shapes only: ``problem`` may be traced)."""
+    st = _Setup(problem, False, True, layout)
+    return (windows * steps * groups * int(np.prod(_drive_row(st)))
+            * np.dtype(problem.stiffness.dtype).itemsize)
+
+
 def segment_drive(problem: rollout.Problem, w, starts, steps: int, layout: str = "stages"):
     """The drive of every window's steps for :func:`simulate_segments_pallas`, as ordinary JAX
     outside the kernel: θ, θ̇, θ̈ of waypoint group g at step ``starts[k] + t`` of window k, the
@@ -1137,11 +1154,12 @@ def segment_drive(problem: rollout.Problem, w, starts, steps: int, layout: str =
         x = jnp.moveaxis(w, 2, -1)[:, None, :, None, None, :, :]
     drive = total(mul(b[..., r], x[..., r]) for r in range(P))
     T = idx.shape[1]
+    row = _drive_row(st)
     if layout == "stages":
         drive = drive.reshape(W * T * G, 3 * n, s)
-        return jnp.pad(drive, ((0, 0), (0, _pow2(3 * n) - 3 * n), (0, st.width - s)))
+        return jnp.pad(drive, ((0, 0), (0, row[0] - 3 * n), (0, row[1] - s)))
     drive = drive.reshape(W * T * G, 3 * s * n)
-    return jnp.pad(drive, ((0, 0), (0, _pow2(3 * s * n) - 3 * s * n)))
+    return jnp.pad(drive, ((0, 0), (0, row[0] - 3 * s * n)))
 
 
 def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths, steps: int,

@@ -222,7 +222,10 @@ def simulate_windows(problem: rollout.Problem, increments, windows: int, passes:
 
     pos, vel, _ = _boundary_drive(problem, w, cw.start)  # (B, W, n)
     pos = pos.at[:, 0].set(w[:, 0])  # window 0 starts at t = 0 exactly, as the serial run does
-    d_g, v_g = _quasi_static(problem, pos, vel)
+    if W > 1:
+        d_g, v_g = _quasi_static(problem, pos, vel)
+    else:  # window 0 alone: set below, no guess to make
+        d_g, v_g = jnp.zeros_like(pos), jnp.zeros_like(vel)
     # Window 0 starts where the serial simulation does: at rest in the static deflection.
     d_g = d_g.at[:, 0].set(problem.start_deflection)
     v_g = v_g.at[:, 0].set(0.0)

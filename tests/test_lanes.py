@@ -323,27 +323,42 @@ def test_cp_pso_fitness_and_run_with_the_pallas_kernel():
 
 
 def test_pallas_stages_config_runs_the_kernel_in_the_stages_layout(monkeypatch):
-    """``simulation.kernel = "pallas-stages"`` reaches the kernel as ``layout="stages"`` (the
-    layout's numbers are checked against the vmapped scan above; here the kernel call is
-    recorded while tracing the fitness, and answered by the scan)."""
-    from flexjax import experiments, rollout
+    """``simulation.kernel = "pallas-stages"`` reaches a kernel in the stages layout: for the
+    energies at arrival (the objectives the config admits) the segment kernel, one window
+    of the whole motion, where its drive table fits (experiments.SERIAL_SEGMENT_TABLE_BYTES), else
+    ``simulate_batch_pallas`` (the layouts' numbers are checked against the vmapped scan above
+    and in test_windows.py; here the calls are recorded while tracing the fitness, and answered
+    by the scan)."""
+    from flexjax import experiments, rollout, windows
     from flexjax.io.config import load_config, with_overrides
 
     calls = []
 
     def kernel(prob, inc, tip=True, layout="lanes", **kw):
-        calls.append((layout, tip, inc.shape))
+        calls.append(("batch", layout, tip))
         return jax.vmap(lambda v: rollout.simulate(prob, v, tip=tip))(inc)
 
+    def segments(prob, w, state, starts, lengths, steps, layout="stages", **kw):
+        calls.append(("segments", layout, len(starts), int(lengths[0]) == prob.n_steps))
+        return windows.segment_scan(prob, w, state, starts, lengths, steps)
+
     monkeypatch.setattr(lanes, "simulate_batch_pallas", kernel)
+    monkeypatch.setattr(lanes, "simulate_segments_pallas", segments)
     over = {"optimizer.swarm": 4, "task.duration_s": 0.5, "simulation.settle_s": 0.1,
             "simulation.kernel": "pallas-stages"}
-    opt = experiments.make_optimisation(experiments.make_setup(
-        with_overrides(load_config("quick_a"), over)))
-    d = opt.params.lower.shape[0]
-    out = jax.eval_shape(opt.fitness, jax.ShapeDtypeStruct((4, d), opt.params.lower.dtype))
-    assert out.shape == (4,)  # traced, not compiled: the call is what is checked
-    assert calls and all(c[0] == "stages" and c[1] is False for c in calls)
+
+    def traced(**more):
+        calls.clear()
+        opt = experiments.make_optimisation(experiments.make_setup(
+            with_overrides(load_config("quick_a"), {**over, **more})))
+        d = opt.params.lower.shape[0]
+        out = jax.eval_shape(opt.fitness, jax.ShapeDtypeStruct((4, d), opt.params.lower.dtype))
+        assert out.shape == (4,)  # traced, not compiled: the call is what is checked
+        return list(calls)
+
+    assert traced() == [("segments", "stages", 1, True)]
+    monkeypatch.setattr(experiments, "SERIAL_SEGMENT_TABLE_BYTES", 0)  # the table too large
+    assert traced() == [("batch", "stages", False)]
 
 
 def test_bad_kernel_name_is_a_config_error():

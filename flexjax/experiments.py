@@ -312,7 +312,8 @@ SEGMENT_LAYOUT = "lanes"
 #: layout) rather than ``lanes.simulate_batch_pallas``: the step then reads one row instead of
 #: its waypoints and basis and their products, which Triton builds in a fraction of the time
 #: (experiment A's serial CP-PSO program, deviceless for an H100 on this 2-core CPU: HLO
-#: passes 1.6 s against 2.7-3.4 s, compile 8.8-9.5 s against 9.6-13.3 s). The table is
+#: passes 1.5-1.7 s against 3.6 s; on one H100, benchmarks/gpu_h100_s26/call5: compile 6.53 s
+#: against 7.48 s, run 1.944 s against 2.116-2.137 s, interleaved). The table is
 #: steps × particles rows (experiment A's 64: 52 MB); a larger batch, the throughput
 #: benchmarks', keeps the kernel that contracts its drive itself.
 SERIAL_SEGMENT_TABLE_BYTES = 1 << 30

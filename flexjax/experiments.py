@@ -279,6 +279,8 @@ def resolve_kernel(kernel: str, problem: rollout.Problem) -> str:
     return "scan"
 
 
+#: The ``simulation.kernel`` names of the Pallas kernels (``lanes``), which run windows.
+PALLAS_KERNELS = ("pallas", "pallas-stages")
 #: ``simulation.windows = "auto"``: GPU threads the windows' lanes should come to at most,
 #: about twice what an H100 keeps resident at the kernels' 255 registers a thread (256 a
 #: multiprocessor × 132). Set when the segments ran the stages layout (4 threads a lane for
@@ -331,7 +333,7 @@ def resolve_windows(cfg: cfgmod.Config, problem: rollout.Problem, kernel: str) -
         return windows
     o = cfg.optimizer
     swarm_lanes = o.swarm * o.robust_samples * len(cfg.tasks())
-    if (jax.default_backend() != "gpu" or kernel not in ("pallas", "pallas-stages")
+    if (jax.default_backend() != "gpu" or kernel not in PALLAS_KERNELS
             or cfg.simulation.dtype != "float64"
             or o.objective not in rollout.AT_ARRIVAL or swarm_lanes > AUTO_WINDOW_MAX_LANES):
         return 1
@@ -430,7 +432,7 @@ def make_optimisation(setup: Setup, problem: rollout.Problem | None = None) -> O
             prob = rollout.motion_only(prob)
         # Energies at arrival from a Pallas kernel: the serial simulation as one window of the
         # segment kernel where its drive table fits (SERIAL_SEGMENT_TABLE_BYTES).
-        serial_segments = (n_windows == 1 and at_arrival and kernel in ("pallas", "pallas-stages")
+        serial_segments = (n_windows == 1 and at_arrival and kernel in PALLAS_KERNELS
                            and lanes.segment_drive_bytes(prob, 1, prob.n_steps, x.shape[0], layout)
                            <= SERIAL_SEGMENT_TABLE_BYTES)
         if n_windows > 1 or serial_segments:

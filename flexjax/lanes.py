@@ -1098,20 +1098,22 @@ def simulate_batch_pallas(problem: rollout.Problem, increments: jax.Array, tip: 
                     out[2 * n + 2])
 
 
-def _drive_row(st: _Setup) -> tuple[int, ...]:
-    """The shape of a row of :func:`segment_drive`'s table: (R, S) in the stages layout, (R,) in
-    the lanes layout (R = 3n or 3sn and S = s, each padded to a power of two)."""
-    if st.layout == "stages":
-        return (_pow2(3 * st.n), st.width)
-    return (_pow2(3 * st.s * st.n),)
+def _drive_row(problem: rollout.Problem, layout: str):
+    """A row of :func:`segment_drive`'s table: its shape (R, S) in the stages layout, (R,) in
+    the lanes layout, and the part of it the drive fills, (3n, s) or (3sn,) (R and S padded to
+    powers of two). Static shapes only: ``problem`` may be traced."""
+    n, s = problem.n_joints, problem.stages
+    if layout == "stages":
+        return (_pow2(3 * n), _pow2(s)), (3 * n, s)
+    return (_pow2(3 * s * n),), (3 * s * n,)
 
 
 def segment_drive_bytes(problem: rollout.Problem, windows: int, steps: int, groups: int,
                         layout: str = "stages") -> int:
     """Bytes of :func:`segment_drive`'s table for ``windows`` windows of ``steps`` steps and
-    ``groups`` waypoint groups (static shapes only: ``problem`` may be traced)."""
-    st = _Setup(problem, False, True, layout)
-    return (windows * steps * groups * int(np.prod(_drive_row(st)))
+    ``groups`` waypoint groups."""
+    row, _ = _drive_row(problem, layout)
+    return (windows * steps * groups * int(np.prod(row))
             * np.dtype(problem.stiffness.dtype).itemsize)
 
 
@@ -1139,10 +1141,9 @@ def segment_drive(problem: rollout.Problem, w, starts, steps: int, layout: str =
       3n and S = s padded to powers of two); (W·steps·G, R) in the lanes layout, entry
       (which·s + i)·n + j (R = 3sn padded).
     """
-    st = _Setup(problem, False, True, layout)
-    n, s, P = st.n, st.s, st.P
-    W, G = w.shape[:2]
-    idx = np.minimum(np.asarray(starts)[:, None] + np.arange(steps)[None, :], st.n_total - 1)
+    W, G, P = w.shape[:3]
+    idx = np.minimum(np.asarray(starts)[:, None] + np.arange(steps)[None, :],
+                     problem.basis_pos.shape[0] - 1)
     basis = jnp.stack([t[idx] for t in (problem.basis_pos, problem.basis_vel,
                                         problem.basis_acc)], axis=2)  # (W, T, 3, s, P)
     w = jnp.asarray(w, basis.dtype)
@@ -1153,13 +1154,9 @@ def segment_drive(problem: rollout.Problem, w, starts, steps: int, layout: str =
         b = basis[:, :, None, :, :, None, :]
         x = jnp.moveaxis(w, 2, -1)[:, None, :, None, None, :, :]
     drive = total(mul(b[..., r], x[..., r]) for r in range(P))
-    T = idx.shape[1]
-    row = _drive_row(st)
-    if layout == "stages":
-        drive = drive.reshape(W * T * G, 3 * n, s)
-        return jnp.pad(drive, ((0, 0), (0, row[0] - 3 * n), (0, row[1] - s)))
-    drive = drive.reshape(W * T * G, 3 * s * n)
-    return jnp.pad(drive, ((0, 0), (0, row[0] - 3 * s * n)))
+    row, filled = _drive_row(problem, layout)
+    drive = drive.reshape((W * idx.shape[1] * G,) + filled)
+    return jnp.pad(drive, ((0, 0),) + tuple((0, a - b) for a, b in zip(row, filled)))
 
 
 def simulate_segments_pallas(problem: rollout.Problem, w, state, starts, lengths, steps: int,
